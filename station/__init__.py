@@ -1,0 +1,1 @@
+"""The station: service, job queue, dashboard, configuration and the `station` command line."""

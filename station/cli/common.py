@@ -1,0 +1,29 @@
+"""Exit codes and error reporting shared by every command (DESIGN.md, command line)."""
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any, NoReturn
+
+import typer
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_BAD_INPUT = 2
+EXIT_NOT_CATALOGABLE = 3
+
+
+def fail(message: str, code: int = EXIT_FAILURE) -> NoReturn:
+    """Print `message` to stderr as `station: error: ...` and exit with `code`."""
+    typer.echo(f"station: error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def emit_json(obj: Any) -> None:
+    json.dump(obj, sys.stdout, indent=2, sort_keys=False)
+    sys.stdout.write("\n")
+
+
+def not_yet(what: str) -> NoReturn:
+    """For commands whose stage has not been built yet: say so clearly, exit 1."""
+    fail(f"'{what}' is not available in this version of the station yet.", EXIT_FAILURE)

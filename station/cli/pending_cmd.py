@@ -1,0 +1,43 @@
+"""Commands whose pipeline stages are not built yet. Each says so and exits 1."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from station.cli.apps import app
+from station.cli.common import not_yet
+
+
+@app.command("process")
+def process(
+    capture_dir: Path = typer.Argument(..., help="Capture folder (images/, rig.json, capture.json)."),
+    out: Path = typer.Option(..., "--out", help="Job folder to write."),
+    mode: str = typer.Option("calibrated", "--mode", help="Reconstruction mode: calibrated or sfm."),
+) -> None:
+    """Run the whole pipeline on one capture folder; writes report.json and the stage folders."""
+    not_yet("station process")
+
+
+@app.command("bench")
+def bench(
+    synthetic: int = typer.Option(0, "--synthetic", help="Number of random catalog products."),
+    seed: int = typer.Option(0, "--seed", help="Random seed."),
+    real: Optional[Path] = typer.Option(None, "--real", help="Folder with manifest.json of real scans."),
+    out: Path = typer.Option(..., "--out", help="Output folder (bench.json, bench.md)."),
+) -> None:
+    """Capture and process products end to end; write bench.json and bench.md."""
+    not_yet("station bench")
+
+
+@app.command("train")
+def train(out: Path = typer.Option(..., "--out", help="Output folder for the training set and models.")) -> None:
+    """Build the training set from the simulated rig and train the classifiers (ONNX)."""
+    not_yet("station train")
+
+
+@app.command("serve")
+def serve(config: Optional[Path] = typer.Option(None, "--config", help="TOML configuration file.")) -> None:
+    """Run the service and dashboard (default: SQLite and the simulated rig)."""
+    not_yet("station serve")
