@@ -1,0 +1,1 @@
+"""The archetypes of the five macro families. Each module exposes `ARCHETYPES`."""

@@ -1,0 +1,93 @@
+"""Family 02: boxes. First level 01: one rectangular profile extruded. Second level: the lid
+(01 sharp, 02 rounded vertical edges, 03 tapered lid, 04 arched lid)."""
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from catalog.archetype import Archetype
+from catalog.params import Bound, ParamSchema
+from catalog.sections import Rect, RoundedRect
+from catalog.shape import ExtrudedProfile, Run, Stack
+from catalog.families._common import F, S, T, P
+
+ARCH_SAMPLES = 15  # interior points of the arched lid's arc (odd: one lies on the crest)
+
+
+def _base() -> list:
+    return [
+        P("width", 20, 320, 120, F, "width (X, the wider side)"),
+        P("depth", 10, 220, 60, S, "depth (Y)", hi_b=Bound(lambda p: p["width"], "no deeper than wide")),
+        P("height", 20, 360, 180, F, "overall height"),
+    ]
+
+
+def _whd(p: Mapping[str, float]):
+    return p["width"], p["depth"], p["height"]
+
+
+def _sharp(p):
+    s = Rect(p["width"] / 2, p["depth"] / 2)
+    return Stack([Run("ruled", [(0.0, s), (p["height"], s)])])
+
+
+def _rounded(p):
+    s = RoundedRect(p["width"] / 2, p["depth"] / 2, p["corner_radius"])
+    return Stack([Run("ruled", [(0.0, s), (p["height"], s)])])
+
+
+def _tapered(p):
+    s = Rect(p["width"] / 2, p["depth"] / 2)
+    z1 = p["height"] - p["lid_height"]
+    lid = Rect(p["lid_top_width"] / 2, p["lid_top_depth"] / 2)
+    return Stack([Run("ruled", [(0.0, s), (z1, s), (p["height"], lid)])])
+
+
+def arch_profile(width: float, height: float, rise: float) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """Front profile (x, z) of a box whose lid is a circular arc of `rise` over its width,
+    counter-clockwise seen from -Y; and the (start, crest, end) indices of the arc."""
+    w2 = width / 2
+    R = (w2**2 + rise**2) / (2 * rise)
+    zc = height - R
+    z_wall = height - rise
+    th0 = np.arcsin(w2 / R)  # half-angle of the arc
+    th = np.linspace(th0, -th0, ARCH_SAMPLES + 2)[1:-1]  # from the right wall to the left
+    arc = np.column_stack([R * np.sin(th), zc + R * np.cos(th)])
+    pts = np.vstack([[[-w2, 0.0], [w2, 0.0], [w2, z_wall]], arc, [[-w2, z_wall]]])
+    crest = 3 + ARCH_SAMPLES // 2
+    return pts, (2, crest, 3 + ARCH_SAMPLES)
+
+
+def _arched(p):
+    prof, arc = arch_profile(p["width"], p["height"], p["lid_height"])
+    return ExtrudedProfile(prof, p["depth"], arcs=[arc])
+
+
+ARCHETYPES = [
+    Archetype("020101", "sharp box", "rectangular profile extruded; flat top, sharp edges.",
+              ParamSchema(tuple(_base())), _sharp, _whd,
+              first_level="one rectangular profile extruded", second_level="flat top, sharp edges"),
+    Archetype("020102", "rounded-edge box", "rounded-rectangle profile extruded; flat top.",
+              ParamSchema(tuple(_base() + [
+                  P("corner_radius", 1, 60, 8, T, "radius of the vertical edges (top view)",
+                    hi_b=Bound(lambda p: min(p["width"], p["depth"]) / 2 - 1, "less than half the smaller side, minus 1 mm")),
+              ])), _rounded, _whd,
+              first_level="one rounded-rectangle profile extruded", second_level="flat top, rounded vertical edges"),
+    Archetype("020103", "box with tapered lid", "rectangular body with a lid that tapers to a smaller flat top.",
+              ParamSchema(tuple(_base() + [
+                  P("lid_height", 4, 120, 30, F, "height of the tapered part",
+                    hi_b=Bound(lambda p: 0.45 * p["height"], "at most 0.45 of the height")),
+                  P("lid_top_width", 6, 316, 80, F, "width of the lid's flat top",
+                    hi_b=Bound(lambda p: p["width"] - 4, "narrower than the box by at least 4 mm")),
+                  P("lid_top_depth", 4, 216, 36, S, "depth of the lid's flat top",
+                    hi_b=Bound(lambda p: p["depth"] - 4, "shallower than the box by at least 4 mm")),
+              ])), _tapered, _whd,
+              first_level="one rectangular profile extruded", second_level="tapered lid"),
+    Archetype("020104", "box with arched lid", "rectangular body with a lid arched across its width.",
+              ParamSchema(tuple(_base() + [
+                  P("lid_height", 3, 120, 20, F, "rise of the arch over the side walls",
+                    hi_b=Bound(lambda p: min(0.45 * p["height"], p["width"] / 2), "at most 0.45 of the height and half the width")),
+              ])), _arched, _whd,
+              first_level="one rectangular profile extruded", second_level="arched lid"),
+]

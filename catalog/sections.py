@@ -1,0 +1,172 @@
+"""Closed section curves ("reference curves" of the paper): sampled for meshes, exact for CAD.
+
+Every section is centred on the Z axis and sampled counter-clockwise (seen from +Z) starting on
+the +X axis, so rings of the same sample count line up slot by slot and join into quads.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# Samples around a curved section (ellipse, superellipse, rounded rectangle).
+RING_SAMPLES = 48
+# Samples a superellipse's CAD spline passes through.
+SPLINE_SAMPLES = 96
+
+
+@dataclass(frozen=True)
+class Ellipse:
+    """Ellipse with half-axes `a` (X) and `b` (Y), mm. A circle when a == b."""
+
+    a: float
+    b: float
+
+    def points(self, n: int = RING_SAMPLES) -> np.ndarray:
+        """(n, 2) float, mm."""
+        t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+        return np.column_stack([self.a * np.cos(t), self.b * np.sin(t)])
+
+    @property
+    def half_extents(self) -> tuple[float, float]:
+        return self.a, self.b
+
+    def scaled(self, sx: float, sy: float | None = None) -> "Ellipse":
+        return Ellipse(self.a * sx, self.b * (sx if sy is None else sy))
+
+    def edges(self, z: float):
+        import cadquery as cq
+
+        V = cq.Vector
+        if abs(self.a - self.b) < 1e-9:
+            return [cq.Edge.makeCircle(self.a, V(0, 0, z), V(0, 0, 1))]
+        if self.a >= self.b:
+            return [cq.Edge.makeEllipse(self.a, self.b, V(0, 0, z), V(0, 0, 1), V(1, 0, 0))]
+        # OCC wants the major radius first: the major axis along +Y, the edge started a quarter
+        # turn back so that it still starts on +X and runs counter-clockwise like the others.
+        return [cq.Edge.makeEllipse(self.b, self.a, V(0, 0, z), V(0, 0, 1), V(0, 1, 0), -90.0, 270.0)]
+
+    def area(self) -> float:
+        return math.pi * self.a * self.b
+
+
+@dataclass(frozen=True)
+class SuperEllipse:
+    """|x/a|^n + |y/b|^n = 1: n = 2 is an ellipse, larger n tends to a rectangle (top view).
+
+    Sampled from the +X axis at equal steps of arc length plus turning (so corners get their
+    share of samples); n = 2 is sampled as an ellipse. The curve's own angle parameter is
+    singular on the axes for n > 2.
+    """
+
+    a: float
+    b: float
+    n: float = 2.0
+
+    def _is_ellipse(self) -> bool:
+        return abs(self.n - 2.0) < 1e-9
+
+    def points(self, n: int = RING_SAMPLES) -> np.ndarray:
+        if self._is_ellipse():
+            return Ellipse(self.a, self.b).points(n)
+        t = np.linspace(0.0, 2 * np.pi, 4097)
+        c, s = np.cos(t), np.sin(t)
+        e = 2.0 / self.n
+        dense = np.column_stack([self.a * np.sign(c) * np.abs(c) ** e, self.b * np.sign(s) * np.abs(s) ** e])
+        seg = np.diff(dense, axis=0)
+        length = np.hypot(seg[:, 0], seg[:, 1])
+        heading = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+        turn = np.abs(np.diff(np.r_[heading, heading[0] + 2 * np.pi]))
+        # half the samples by arc length, half by turning: corners get their share
+        step = length + length.sum() / (2 * np.pi) * turn
+        m = np.r_[0.0, np.cumsum(step)]
+        want = np.linspace(0.0, m[-1], n, endpoint=False)
+        return np.column_stack([np.interp(want, m, dense[:, 0]), np.interp(want, m, dense[:, 1])])
+
+    @property
+    def half_extents(self) -> tuple[float, float]:
+        return self.a, self.b
+
+    def scaled(self, sx: float, sy: float | None = None) -> "SuperEllipse":
+        return SuperEllipse(self.a * sx, self.b * (sx if sy is None else sy), self.n)
+
+    def edges(self, z: float):
+        if self._is_ellipse():
+            return Ellipse(self.a, self.b).edges(z)
+        import cadquery as cq
+
+        # A periodic spline through the samples, with their steps as its
+        # parameters: every section of a loft shares one parametrisation, so ruled surfaces join
+        # the same slots that the mesh joins, and lofts do not twist.
+        pts = self.points(SPLINE_SAMPLES)
+        params = list(np.linspace(0.0, 1.0, SPLINE_SAMPLES + 1))
+        return [cq.Edge.makeSpline([cq.Vector(float(x), float(y), z) for x, y in pts], periodic=True, parameters=params)]
+
+
+@dataclass(frozen=True)
+class RoundedRect:
+    """Rectangle with half-sizes `a`, `b` and corner radius `r` (0 < r < min(a, b)), mm."""
+
+    a: float
+    b: float
+    r: float
+
+    def points(self, n: int = RING_SAMPLES) -> np.ndarray:
+        if n % 4:
+            raise ValueError("rounded-rectangle rings need a multiple of 4 samples")
+        k = n // 4 - 1  # arc samples per corner, ends included
+        a, b, r = self.a, self.b, self.r
+        th = np.linspace(0.0, np.pi / 2, k)
+        arc = np.column_stack([a - r + r * np.cos(th), b - r + r * np.sin(th)])
+        q0 = np.vstack([[a, 0.0], arc])                       # from +X mid-edge to the top edge
+        q1 = np.vstack([[0.0, b], (arc * [-1, 1])[::-1]])     # mirrored about Y
+        return np.vstack([q0, q1, -q0, -q1])
+
+    @property
+    def half_extents(self) -> tuple[float, float]:
+        return self.a, self.b
+
+    def edges(self, z: float):
+        import cadquery as cq
+
+        a, b, r = self.a, self.b, self.r
+        V = lambda x, y: cq.Vector(float(x), float(y), z)  # noqa: E731
+        m = r * (1 - math.sqrt(0.5))  # arc midpoint inset from the corner
+        corners = [  # (arc start, arc middle, arc end), counter-clockwise from the +X edge
+            ((a, b - r), (a - m, b - m), (a - r, b)),
+            ((-(a - r), b), (-(a - m), b - m), (-a, b - r)),
+            ((-a, -(b - r)), (-(a - m), -(b - m)), (-(a - r), -b)),
+            ((a - r, -b), (a - m, -(b - m)), (a, -(b - r))),
+        ]
+        edges = [cq.Edge.makeLine(V(a, 0), V(*corners[0][0]))]
+        for i, (s, mid, e) in enumerate(corners):
+            edges.append(cq.Edge.makeThreePointArc(V(*s), V(*mid), V(*e)))
+            nxt = corners[(i + 1) % 4][0] if i < 3 else (a, 0)
+            edges.append(cq.Edge.makeLine(V(*e), V(*nxt)))
+        return edges
+
+    def area(self) -> float:
+        return 4 * self.a * self.b - (4 - math.pi) * self.r**2
+
+
+@dataclass(frozen=True)
+class Rect:
+    """Sharp rectangle with half-sizes `a`, `b`; sampled at its 4 corners."""
+
+    a: float
+    b: float
+
+    def points(self, n: int = 4) -> np.ndarray:
+        a, b = self.a, self.b
+        return np.array([[a, -b], [a, b], [-a, b], [-a, -b]], dtype=float)
+
+    @property
+    def half_extents(self) -> tuple[float, float]:
+        return self.a, self.b
+
+    def edges(self, z: float):
+        import cadquery as cq
+
+        pts = [cq.Vector(float(x), float(y), z) for x, y in self.points()]
+        return cq.Wire.makePolygon(pts, close=True).Edges()
