@@ -170,3 +170,71 @@ class Rect:
 
         pts = [cq.Vector(float(x), float(y), z) for x, y in self.points()]
         return cq.Wire.makePolygon(pts, close=True).Edges()
+
+
+@dataclass(frozen=True)
+class BulgedRect:
+    """Rectangle with corners at (±a, ±b) whose sides bow outward as circular arcs: the ±X
+    sides by `ex` at their middle, the ±Y sides by `ey` (mm; 0 is a straight side). Sampled
+    at its corners and evenly along each side, counter-clockwise from the +X side's middle."""
+
+    a: float
+    b: float
+    ex: float = 0.0
+    ey: float = 0.0
+
+    @property
+    def half_extents(self) -> tuple[float, float]:
+        return self.a + self.ex, self.b + self.ey
+
+    def _side(self, p0, p1, sag, k):
+        """k points from p0 towards p1 (p1 excluded) on the arc of sagitta `sag` (outward)."""
+        p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+        t = np.linspace(0.0, 1.0, k, endpoint=False)
+        chord = p1 - p0
+        out = np.array([chord[1], -chord[0]]) / np.linalg.norm(chord)  # right of p0->p1: outward for CCW
+        if sag < 1e-6:
+            return p0 + t[:, None] * chord
+        L = np.linalg.norm(chord) / 2
+        R = (L**2 + sag**2) / (2 * sag)
+        mid = (p0 + p1) / 2
+        centre = mid - out * (R - sag)
+        th0 = np.arcsin(L / R)
+        th = -th0 + 2 * th0 * t  # from p0's angle to p1's, about `out`
+        along = chord / np.linalg.norm(chord)
+        return centre + R * (np.cos(th)[:, None] * out + np.sin(th)[:, None] * along)
+
+    def points(self, n: int = RING_SAMPLES) -> np.ndarray:
+        if n % 8:
+            raise ValueError("bulged-rectangle rings need a multiple of 8 samples")
+        a, b, k = self.a, self.b, n // 4
+        h = k // 2
+        right = self._side((a, -b), (a, b), self.ex, k)
+        top = self._side((a, b), (-a, b), self.ey, k)
+        left = self._side((-a, b), (-a, -b), self.ex, k)
+        bottom = self._side((-a, -b), (a, -b), self.ey, k)
+        ring = np.vstack([right, top, left, bottom])
+        return np.roll(ring, -h, axis=0)  # start on +X, like every other section
+
+    def edges(self, z: float):
+        import cadquery as cq
+
+        a, b = self.a, self.b
+        V = lambda q: cq.Vector(float(q[0]), float(q[1]), z)  # noqa: E731
+        corners = [(a, -b), (a, b), (-a, b), (-a, -b)]
+        mids = [(a + self.ex, 0.0), (0.0, b + self.ey), (-a - self.ex, 0.0), (0.0, -b - self.ey)]
+        sags = [self.ex, self.ey, self.ex, self.ey]
+        pieces = []
+        for i in range(4):
+            p0, p1 = corners[i], corners[(i + 1) % 4]
+            if sags[i] < 1e-6:
+                pieces.append([cq.Edge.makeLine(V(p0), V(mids[i])), cq.Edge.makeLine(V(mids[i]), V(p1))])
+            else:
+                # each side in two arcs, split at its middle, so every section of a loft has
+                # the same eight edges starting on +X whatever its bulge
+                q0 = self._side(p0, p1, sags[i], 4)[1]
+                q1 = self._side(p0, p1, sags[i], 4)[3]
+                pieces.append([cq.Edge.makeThreePointArc(V(p0), V(q0), V(mids[i])),
+                               cq.Edge.makeThreePointArc(V(mids[i]), V(q1), V(p1))])
+        flat = [e for side in pieces for e in side]
+        return flat[1:] + flat[:1]  # start at the +X side's middle

@@ -1,5 +1,7 @@
-"""Family 02: boxes. First level 01: one rectangular profile extruded. Second level: the lid
-(01 sharp, 02 rounded vertical edges, 03 tapered lid, 04 arched lid)."""
+"""Family 02: boxes. First level 01: one rectangular profile extruded; second level: the lid
+(01 sharp, 02 rounded vertical edges, 03 tapered lid, 04 arched lid). First level 02:
+rectangular profiles joined by a smooth loft, the faces bulging between sealed edges (a filled
+carton); second level 01: flat top."""
 from __future__ import annotations
 
 from typing import Mapping
@@ -8,7 +10,7 @@ import numpy as np
 
 from catalog.archetype import Archetype
 from catalog.params import Bound, ParamSchema
-from catalog.sections import Rect, RoundedRect
+from catalog.sections import BulgedRect, Rect, RoundedRect
 from catalog.shape import ExtrudedProfile, Run, Stack
 from catalog.families._common import F, S, T, P
 
@@ -64,6 +66,21 @@ def _arched(p):
     return ExtrudedProfile(prof, p["depth"], arcs=[arc])
 
 
+BULGE_SECTIONS = 9  # odd: one section at mid-height, where the faces bulge most
+
+
+def _bulged(p):
+    a, b, h = p["width"] / 2, p["depth"] / 2, p["height"]
+    zs = np.linspace(0.0, h, BULGE_SECTIONS)
+    st = [(float(z), BulgedRect(a, b, p["bulge_side"] * np.sin(np.pi * z / h), p["bulge_front"] * np.sin(np.pi * z / h)))
+          for z in zs]
+    return Stack([Run("smooth", st)])
+
+
+def _bulged_overall(p):
+    return p["width"] + 2 * p["bulge_side"], p["depth"] + 2 * p["bulge_front"], p["height"]
+
+
 ARCHETYPES = [
     Archetype("020101", "sharp box", "rectangular profile extruded; flat top, sharp edges.",
               ParamSchema(tuple(_base())), _sharp, _whd,
@@ -90,4 +107,13 @@ ARCHETYPES = [
                     hi_b=Bound(lambda p: min(0.45 * p["height"], p["width"] / 2), "at most 0.45 of the height and half the width")),
               ])), _arched, _whd,
               first_level="one rectangular profile extruded", second_level="arched lid"),
+    Archetype("020201", "box with bulging faces",
+              "carton whose faces bow outward between its edges, most at mid-height; flat top and bottom.",
+              ParamSchema(tuple(_base() + [
+                  P("bulge_front", 0, 12, 2.5, S, "how far the front and back faces bow out at their middle (Y)",
+                    hi_b=Bound(lambda p: 0.12 * p["depth"], "at most 0.12 of the depth")),
+                  P("bulge_side", 0, 12, 1.5, F, "how far the side faces bow out at their middle (X)",
+                    hi_b=Bound(lambda p: 0.12 * p["depth"], "at most 0.12 of the depth")),
+              ])), _bulged, _bulged_overall,
+              first_level="rectangular profiles joined by a smooth loft, bulging faces", second_level="flat top"),
 ]
