@@ -1,0 +1,87 @@
+"""Trigger box driver over the line protocol (``drivers/PROTOCOL.md``, trigger box)."""
+from __future__ import annotations
+
+import time
+
+from drivers.errors import ProtocolError
+from drivers.interfaces import FireReport, Identity, TriggerBox
+from drivers.protocol import Reply
+from drivers.serial_line import LineLink, int_or_fail, kv_or_fail
+
+
+class SerialTriggerBox(TriggerBox):
+    """A trigger box on a serial port or any pyserial URL (``socket://``, ``/dev/pts/N``).
+
+    The port is opened on first use and reopened after the link dropped.
+    """
+
+    def __init__(self, url: str, timeout: float = 0.5, retries: int = 1, name: str | None = None):
+        super().__init__(name or f"trigger box {url}")
+        self.url = url
+        self.link = LineLink(url, self.name, timeout=timeout, retries=retries)
+        self._identity: Identity | None = None
+
+    @property
+    def warnings(self) -> list[str]:
+        return self.link.warnings
+
+    def connect(self) -> Identity:
+        self.link.open()
+        return self.identity()
+
+    def _do_identity(self) -> Identity:
+        def parse(r: Reply) -> Identity:
+            kv = kv_or_fail(self.name, r, ("MODEL", "SN", "FW", "CH"))
+            self.channels = int_or_fail(self.name, kv["CH"], "channel count")
+            return Identity(self.kind, kv["MODEL"], kv["SN"], kv["FW"], self.url)
+
+        self._identity = self.link.command("ID?", parse)
+        return self._identity
+
+    def _ensure_ready(self) -> None:
+        if self._identity is None:
+            self._do_identity()
+
+    def _ok(self, r: Reply) -> None:
+        if r.data:
+            raise ProtocolError(self.name, f"expected a bare OK, got 'OK {r.data}'")
+
+    def _do_set_mask(self, mask: int) -> None:
+        self.link.command(f"MASK {mask:02X}", self._ok)
+
+    def _do_get_mask(self) -> int:
+        return self.link.command("MASK?", lambda r: int_or_fail(self.name, r.data, "mask", 16))
+
+    def _do_set_delay(self, channel: int, delay_us: int) -> None:
+        self.link.command(f"DELAY {channel} {delay_us}", self._ok)
+
+    def _do_get_delay(self, channel: int) -> int:
+        return self.link.command(f"DELAY? {channel}", lambda r: int_or_fail(self.name, r.data, "delay"))
+
+    def _do_set_pulse(self, width_us: int) -> None:
+        self.link.command(f"PULSE {width_us}", self._ok)
+
+    def _do_fire(self, timeout: float) -> FireReport:
+        mask = self._do_get_mask()
+        channels = tuple(c for c in range(self.channels) if mask >> c & 1)
+        delays = tuple(self._do_get_delay(c) for c in channels)
+        t0 = time.time()
+        # Not retried: a second FIRE would expose the cameras twice.
+        seq = self.link.command("FIRE", lambda r: int_or_fail(self.name, r.data, "fire sequence number"),
+                                idempotent=False, done=True, done_timeout=timeout)
+        return FireReport(seq, channels, delays, t0, time.time())
+
+    def _do_status(self) -> dict:
+        def parse(r: Reply) -> dict:
+            kv = kv_or_fail(self.name, r, ("STATE", "MASK", "PULSE", "FIRES"))
+            return {"state": kv["STATE"], "mask": int_or_fail(self.name, kv["MASK"], "mask", 16),
+                    "pulse_us": int_or_fail(self.name, kv["PULSE"], "pulse"),
+                    "fires": int_or_fail(self.name, kv["FIRES"], "fire count")}
+
+        return self.link.command("STATUS?", parse)
+
+    def _do_save(self) -> None:
+        self.link.command("SAVE", self._ok)
+
+    def _do_close(self) -> None:
+        self.link.close()

@@ -1,0 +1,244 @@
+"""Trigger box emulator: the device model, its line-protocol face and an in-process backend.
+
+`TriggerBoxModel` holds the state (mask, delays, pulse width, fire counter); `handle_line`
+implements the wire protocol of ``drivers/PROTOCOL.md``; `SimTriggerBox` is the
+`drivers.TriggerBox` backend that calls the model directly (no bytes). Fire listeners are
+called once per channel at its delay (``listener(channel, seq, t)``), which is how the
+simulated cameras know when they were exposed.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+from drivers.errors import DeviceRefused, DeviceTimeout
+from drivers.interfaces import FireReport, Identity, TriggerBox
+from drivers.protocol import (TRIGGER_CHANNELS, TRIGGER_MAX_DELAY_US, TRIGGER_PULSE_US, LineError,
+                              format_error)
+from sim.devices.line import LineCommandError
+
+FireListener = Callable[[int, int, float], None]
+
+
+def _int(text: str, base: int = 10) -> int:
+    try:
+        if not text or text.strip() != text or text.startswith(("+", "-")) and base == 16:
+            raise ValueError
+        return int(text, base)
+    except ValueError:
+        raise LineCommandError(LineError.BAD_ARGUMENT) from None
+
+
+class TriggerBoxModel:
+    """State and behaviour of an 8-channel trigger box."""
+
+    model = "CSTB-8"
+    firmware = "1.3.0"
+
+    def __init__(self, serial: str = "TB0001", channels: int = TRIGGER_CHANNELS):
+        self.serial = serial
+        self.channels = channels
+        self.mask = (1 << channels) - 1
+        self.delays = [0] * channels
+        self.pulse_us = 1000
+        self.fires = 0
+        self.saved: dict | None = None
+        self.storage_fails = False       # knob: SAVE answers ERR 7
+        self.busy = False
+        self._sink: Callable[[str], None] | None = None
+        self._listeners: list[FireListener] = []
+        self._lock = threading.Lock()
+        self._done = threading.Condition(self._lock)
+
+    # ---- events
+    def set_event_sink(self, sink: Callable[[str], None] | None) -> None:
+        self._sink = sink
+
+    def add_fire_listener(self, fn: FireListener) -> None:
+        self._listeners.append(fn)
+
+    def remove_fire_listener(self, fn: FireListener) -> None:
+        if fn in self._listeners:
+            self._listeners.remove(fn)
+
+    # ---- API (raises LineCommandError)
+    def set_mask(self, mask: int) -> None:
+        if not 0 <= mask < 1 << self.channels:
+            raise LineCommandError(LineError.OUT_OF_RANGE)
+        self._idle_or_busy()
+        self.mask = mask
+
+    def set_delay(self, ch: int, us: int) -> None:
+        if not 0 <= ch < self.channels or not 0 <= us <= TRIGGER_MAX_DELAY_US:
+            raise LineCommandError(LineError.OUT_OF_RANGE)
+        self._idle_or_busy()
+        self.delays[ch] = us
+
+    def get_delay(self, ch: int) -> int:
+        if not 0 <= ch < self.channels:
+            raise LineCommandError(LineError.OUT_OF_RANGE)
+        return self.delays[ch]
+
+    def set_pulse(self, us: int) -> None:
+        if not TRIGGER_PULSE_US[0] <= us <= TRIGGER_PULSE_US[1]:
+            raise LineCommandError(LineError.OUT_OF_RANGE)
+        self._idle_or_busy()
+        self.pulse_us = us
+
+    def _idle_or_busy(self) -> None:
+        if self.busy:
+            raise LineCommandError(LineError.BUSY)
+
+    def fire(self) -> int:
+        """Start a fire sequence; returns its number. Completion is `wait_done` / ``DONE <seq>``."""
+        with self._lock:
+            self._idle_or_busy()
+            if self.mask == 0:
+                raise LineCommandError(LineError.NO_CHANNELS)
+            self.fires += 1
+            seq = self.fires
+            self.busy = True
+        plan = sorted((self.delays[c], c) for c in range(self.channels) if self.mask >> c & 1)
+        threading.Thread(target=self._run_fire, args=(seq, plan), daemon=True,
+                         name="trigger box fire").start()
+        return seq
+
+    def _run_fire(self, seq: int, plan: list[tuple[int, int]]) -> None:
+        t0 = time.monotonic()
+        for delay_us, ch in plan:
+            wait = t0 + delay_us * 1e-6 - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            t = time.time()
+            for fn in list(self._listeners):
+                fn(ch, seq, t)
+        wait = t0 + (plan[-1][0] + self.pulse_us) * 1e-6 - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        with self._lock:
+            self.busy = False
+            self._done.notify_all()
+        if self._sink:
+            self._sink(f"DONE {seq}")
+
+    def wait_done(self, timeout: float) -> bool:
+        with self._lock:
+            return self._done.wait_for(lambda: not self.busy, timeout)
+
+    def save(self) -> None:
+        if self.storage_fails:
+            raise LineCommandError(LineError.STORAGE)
+        self.saved = {"mask": self.mask, "delays": list(self.delays), "pulse_us": self.pulse_us}
+
+    def status_text(self) -> str:
+        state = "BUSY" if self.busy else "IDLE"
+        return f"STATE={state} MASK={self.mask:02X} PULSE={self.pulse_us} FIRES={self.fires}"
+
+    # ---- wire protocol
+    def handle_line(self, text: str) -> str:
+        cmd, _, rest = text.partition(" ")
+        args = rest.split(" ") if rest else []
+        n = len(args)
+
+        def need(k: int) -> None:
+            if n != k:
+                raise LineCommandError(LineError.BAD_ARGUMENT)
+
+        if cmd == "ID?":
+            need(0)
+            return f"OK MODEL={self.model} SN={self.serial} FW={self.firmware} CH={self.channels}"
+        if cmd == "MASK":
+            need(1)
+            if len(args[0]) > 4:
+                raise LineCommandError(LineError.BAD_ARGUMENT)
+            self.set_mask(_int(args[0], 16))
+            return "OK"
+        if cmd == "MASK?":
+            need(0)
+            return f"OK {self.mask:02X}"
+        if cmd == "DELAY":
+            need(2)
+            self.set_delay(_int(args[0]), _int(args[1]))
+            return "OK"
+        if cmd == "DELAY?":
+            need(1)
+            return f"OK {self.get_delay(_int(args[0]))}"
+        if cmd == "PULSE":
+            need(1)
+            self.set_pulse(_int(args[0]))
+            return "OK"
+        if cmd == "PULSE?":
+            need(0)
+            return f"OK {self.pulse_us}"
+        if cmd == "FIRE":
+            need(0)
+            # The acknowledgement leaves before the sequence starts, so it precedes DONE.
+            with self._lock:
+                self._idle_or_busy()
+                if self.mask == 0:
+                    raise LineCommandError(LineError.NO_CHANNELS)
+            if self._sink:
+                self._sink(f"OK {self.fires + 1}")
+            self.fire()
+            return None  # type: ignore[return-value]
+        if cmd == "STATUS?":
+            need(0)
+            return "OK " + self.status_text()
+        if cmd == "SAVE":
+            need(0)
+            self.save()
+            return "OK"
+        raise LineCommandError(LineError.UNKNOWN_COMMAND)
+
+
+class SimTriggerBox(TriggerBox):
+    """In-process `TriggerBox` backend over a `TriggerBoxModel` (no bytes)."""
+
+    def __init__(self, model: TriggerBoxModel | None = None, name: str = "simulated trigger box"):
+        super().__init__(name)
+        self.model = model or TriggerBoxModel()
+        self.channels = self.model.channels
+
+    def _call(self, fn, *args):
+        try:
+            return fn(*args)
+        except LineCommandError as exc:
+            raise DeviceRefused(self.name, f"refused: {format_error(exc.code)}", int(exc.code)) from None
+
+    def _do_identity(self) -> Identity:
+        m = self.model
+        return Identity(self.kind, m.model, m.serial, m.firmware, "sim://triggerbox")
+
+    def _do_set_mask(self, mask: int) -> None:
+        self._call(self.model.set_mask, mask)
+
+    def _do_get_mask(self) -> int:
+        return self.model.mask
+
+    def _do_set_delay(self, channel: int, delay_us: int) -> None:
+        self._call(self.model.set_delay, channel, delay_us)
+
+    def _do_get_delay(self, channel: int) -> int:
+        return self._call(self.model.get_delay, channel)
+
+    def _do_set_pulse(self, width_us: int) -> None:
+        self._call(self.model.set_pulse, width_us)
+
+    def _do_fire(self, timeout: float) -> FireReport:
+        m = self.model
+        channels = tuple(c for c in range(m.channels) if m.mask >> c & 1)
+        delays = tuple(m.delays[c] for c in channels)
+        t0 = time.time()
+        seq = self._call(m.fire)
+        if not m.wait_done(timeout):
+            raise DeviceTimeout(self.name, f"fire {seq} not completed within {timeout:.3g} s")
+        return FireReport(seq, channels, delays, t0, time.time())
+
+    def _do_status(self) -> dict:
+        m = self.model
+        return {"state": "BUSY" if m.busy else "IDLE", "mask": m.mask, "pulse_us": m.pulse_us,
+                "fires": m.fires}
+
+    def _do_save(self) -> None:
+        self._call(self.model.save)

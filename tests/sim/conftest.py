@@ -1,0 +1,40 @@
+"""Fixtures of the simulated-rig tests: small captures on the CI rig."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REAL_SCANS = Path(__file__).resolve().parents[3] / "shared" / "validation" / "real-scans"
+
+
+def catalog_code() -> str:
+    """A catalog archetype to capture (the first box, else the first archetype)."""
+    try:
+        import catalog
+
+        archs = list(catalog.archetypes())
+    except Exception as exc:  # the catalog is another package; say why the test cannot run
+        pytest.skip(f"catalog not available: {exc}")
+    boxes = [a for a in archs if a.family == "02"]
+    return (boxes or archs)[0].code
+
+
+@pytest.fixture(scope="session")
+def ci_capture(tmp_path_factory) -> Path:
+    """A catalog product captured on the CI rig (640x480, 25 views), truth included."""
+    from sim.capture import simulate_capture
+
+    out = tmp_path_factory.mktemp("ci_capture")
+    return simulate_capture(out, catalog_code(), rig="ci", seed=5, appearance="label")
+
+
+def load_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def view_camera(rig: dict, view: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    cam = next(c for c in rig["cameras"] if c["id"] == view["camera"])
+    return np.array(cam["K"]), np.array(cam["dist"]), np.array(view["R"]), np.array(view["t"])
