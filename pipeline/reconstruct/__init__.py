@@ -1,0 +1,134 @@
+"""The reconstruct stage: capture folder -> product masks and a watertight mesh in the rig frame.
+
+    from pipeline.reconstruct import ReconstructConfig, reconstruct
+    result = reconstruct(Path("capture"), Path("job"))   # writes job/reconstruct/
+
+Outputs under ``job/reconstruct/``:
+  ``masks/<view>.png``  0/255 product masks, one per view;
+  ``mesh.ply``          the visual hull, rig frame, mm, watertight, normals outward;
+  ``stage.json``        inputs, config, timings, warnings, and results (calibration check,
+                        mesh statistics).
+
+Calibrated mode carves the visual hull of the silhouettes as a signed distance field (see
+`pipeline.reconstruct.hull`). Known limits of a visual hull: it cannot see recesses (a can's
+sunken lid, a bottle's concave base) and it is slightly too big where no view lies in the
+plane of a flat face (a shallow tent over the faces of a box between camera directions)
+and over flat tops (a roof whose height is the top's radius times the slope of the
+lowest line of sight). Plane clipping from triangulated features and SfM mode
+(``mode="sfm"``) are not built yet: ``mode="sfm"`` raises `ConfigError`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.errors import ConfigError, ReconstructionError, SegmentationError
+from pipeline.reconstruct.calibration import check_calibration
+from pipeline.reconstruct.capture import Capture, View, load_capture
+from pipeline.reconstruct.hull import FieldGrid, SilhouetteField, carve_field, mesh_field
+from pipeline.reconstruct.segment import SegmentConfig, segment_capture
+from pipeline.stage import StageConfig, open_stage, option
+
+__all__ = [
+    "ReconstructConfig", "reconstruct", "reconstruct_from_masks", "load_capture", "Capture", "View",
+    "SegmentConfig", "segment_capture", "check_calibration",
+]
+
+STAGE = "reconstruct"
+MODES = ("calibrated", "sfm")
+
+
+@dataclass
+class ReconstructConfig(StageConfig):
+    """Settings of the reconstruct stage."""
+
+    mode: str = option("calibrated", "calibrated: carve with the rig calibration; sfm: recover the cameras by structure from motion.", choices=MODES)
+    voxel_mm: float = option(0.5, "Finest grid step of the distance-field carving, mm.", min=0.05, max=10.0)
+    coarse_mm: float = option(8.0, "Grid step of the first carving pass over the whole plate, mm.", min=0.5, max=50.0)
+    max_height_mm: float = option(450.0, "Tallest product the carving looks for, mm above the plate.", min=10.0, max=2000.0)
+    tolerated_misses: int = option(1, "Views a point may fall outside of and still be carved in (0: the exact visual hull; 1-2 tolerate silhouettes that lost part of the product, at the cost of concavities only one view sees).", min=0, max=5)
+    keep_largest: bool = option(True, "Keep only the largest connected piece of the hull (a product is one piece).")
+    check_calibration: bool = option(True, "Re-project the plate targets and flag cameras that moved.")
+    calibration_tolerance_px: float = option(3.0, "Median target re-projection error above which a camera counts as moved, px.", min=0.1, max=100.0)
+    exclude_moved_cameras: bool = option(True, "Leave out of the carving the views of cameras the calibration check flags as moved.")
+    segment: SegmentConfig = field(default_factory=SegmentConfig, metadata={"help": "Segmentation settings."})
+
+    def validate(self) -> None:
+        super().validate()
+        self.segment.validate()
+
+
+def _write_mask(path: Path, mask: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), mask.astype(np.uint8) * 255):
+        raise ReconstructionError(f"cannot write mask {path}")
+
+
+def reconstruct_from_masks(
+    views: list[View], masks: list[np.ndarray], plate_diameter: float, cfg: ReconstructConfig
+) -> tuple["trimesh.Trimesh", FieldGrid]:  # noqa: F821
+    """Carve and mesh the visual hull of calibrated silhouettes (no files written)."""
+    field_ = SilhouetteField.from_masks(views, masks, misses=cfg.tolerated_misses)
+    r = plate_diameter / 2
+    bounds = (np.array([-r, -r, 0.0]), np.array([r, r, cfg.max_height_mm]))
+    grid = carve_field(field_, bounds, cfg.voxel_mm, cfg.coarse_mm)
+    mesh = mesh_field(grid, keep_largest=cfg.keep_largest)
+    if len(mesh.faces) == 0 or mesh.volume <= (4 * cfg.voxel_mm) ** 3:
+        raise ReconstructionError("no product: the carved hull is empty or smaller than a few voxels, the views do not agree on a product")
+    return mesh, grid
+
+
+def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | None = None) -> dict[str, Any]:
+    """Run the reconstruct stage on ``capture_dir``; writes ``job_dir/reconstruct``; returns its stage.json content.
+
+    Raises `CaptureError` / `ImageError` for a capture that does not match its contract,
+    `SegmentationError` when no view shows a product, `ReconstructionError` when the views
+    carve nothing; the job folder is left as it was.
+    """
+    cfg = config or ReconstructConfig()
+    if cfg.mode == "sfm":
+        raise ConfigError("reconstruct mode 'sfm' is not available in this version; use mode 'calibrated'")
+    capture_dir = Path(capture_dir)
+    with open_stage(job_dir, STAGE, inputs={"capture": str(capture_dir.resolve())}, config=cfg) as st:
+        with st.timed("load"):
+            cap = load_capture(capture_dir)
+            images = {v.name: v.read_image() for v in cap.views}
+        views = list(cap.views)
+        if cfg.check_calibration:
+            with st.timed("calibration_check"):
+                calib = check_calibration(cap, images, cfg.calibration_tolerance_px)
+            st.results["calibration"] = calib
+            for cid in calib["moved"]:
+                st.warn(f"camera {cid} moved: its plate targets re-project {calib['cameras'][cid]['median_px']} px "
+                        f"(median) from where rig.json puts them, tolerance {cfg.calibration_tolerance_px} px; recalibrate the rig")
+            if calib["moved"] and cfg.exclude_moved_cameras:
+                views = [v for v in views if v.camera not in calib["moved"]]
+                if not views:
+                    raise ReconstructionError("every camera moved since calibration: no view left to carve with")
+        with st.timed("segment"):
+            masks = segment_capture(cap, cfg.segment, images)
+        (st.dir / "masks").mkdir()
+        for name, m in masks.items():
+            _write_mask(st.dir / "masks" / f"{name}.png", m)
+        empty = [n for n, m in masks.items() if not m.any()]
+        if empty:
+            st.warn(f"no product found in {len(empty)} view(s): {', '.join(empty[:8])}{' ...' if len(empty) > 8 else ''}")
+        used = [v for v in views if masks[v.name].any()]
+        if len(used) < 3:
+            raise SegmentationError(f"the product was found in only {len(used)} view(s) of {capture_dir}, at least 3 are needed")
+        with st.timed("carve_mesh"):
+            mesh, grid = reconstruct_from_masks(used, [masks[v.name] for v in used], cap.plate_diameter, cfg)
+        mesh.export(st.dir / "mesh.ply")
+        st.outputs.update({"mesh": "mesh.ply", "masks": "masks"})
+        lo, hi = mesh.bounds
+        st.results["mesh"] = {
+            "frame": "rig", "units": "mm", "vertices": len(mesh.vertices), "faces": len(mesh.faces),
+            "watertight": bool(mesh.is_watertight), "volume_mm3": float(mesh.volume),
+            "bounds_mm": [lo.tolist(), hi.tolist()], "voxel_mm": grid.spacing, "field_evaluations": grid.evaluated,
+        }
+        st.results["views_used"] = [v.name for v in used]
+        st.results["mode"] = cfg.mode
+    return {"dir": str(Path(job_dir) / STAGE), "warnings": st.warnings, "results": st.results, "timings_s": st.timings}

@@ -1,0 +1,195 @@
+"""Reading a capture folder (images/, rig.json) into calibrated views.
+
+Cameras follow OpenCV: x_cam = R X + t with X in the rig frame (mm), pixel centres at
+integer coordinates, distortion (k1, k2, p1, p2, k3).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.errors import CaptureError, ImageError
+
+
+@dataclass
+class View:
+    """One calibrated image of a capture."""
+
+    name: str
+    camera: str
+    ring: str
+    width: int
+    height: int
+    K: np.ndarray
+    """(3, 3) float, pixels."""
+    dist: np.ndarray
+    """(5,) float: k1, k2, p1, p2, k3."""
+    R: np.ndarray
+    """(3, 3) float: rig frame -> camera rotation at this view's turntable angle."""
+    t: np.ndarray
+    """(3,) float, mm."""
+    turntable_deg: float
+    image_path: Path
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) camera centre in the rig frame, mm."""
+        return -self.R.T @ self.t
+
+    @property
+    def focal(self) -> float:
+        return float(0.5 * (self.K[0, 0] + self.K[1, 1]))
+
+    def to_camera(self, X: np.ndarray) -> np.ndarray:
+        """(n, 3) rig-frame points -> (n, 3) camera-frame points."""
+        return X @ self.R.T + self.t
+
+    def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) rig-frame points -> ((n, 2) pixel coordinates, (n,) depth in mm).
+
+        Distortion applied; points behind the camera get NaN pixels.
+        """
+        Xc = self.to_camera(np.asarray(X, dtype=np.float64).reshape(-1, 3))
+        z = Xc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = Xc[:, 0] / z
+            y = Xc[:, 1] / z
+        k1, k2, p1, p2, k3 = (list(self.dist) + [0.0] * 5)[:5]
+        if k1 or k2 or p1 or p2 or k3:
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+            x, y = xd, yd
+        K = self.K
+        uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=1)
+        uv[z <= 1e-9] = np.nan
+        return uv, z
+
+    def read_image(self) -> np.ndarray:
+        """The view's image as (h, w, 3) uint8 RGB; `ImageError` when empty, unreadable or mis-sized."""
+        return read_rgb(self.image_path, (self.width, self.height))
+
+
+def read_rgb(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"image {path} is missing (listed in rig.json)")
+    if path.stat().st_size == 0:
+        raise ImageError(f"image {path} is empty (0 bytes), expected an 8-bit RGB PNG")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ImageError(f"image {path} is not a readable image, expected an 8-bit RGB PNG")
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        raise ImageError(
+            f"image {path} is {img.shape[1]}x{img.shape[0]} px but its camera in rig.json is "
+            f"{size[0]}x{size[1]} px: the images do not match rig.json"
+        )
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+@dataclass
+class Capture:
+    """A capture folder: its calibrated views and the plate."""
+
+    root: Path
+    views: list[View]
+    plate_diameter: float
+    markers: list[dict[str, Any]] = field(default_factory=list)
+    """Plate targets: ``{"id": int, "corners": (4, 3) mm}`` in cv2.aruco corner order."""
+    aruco_dictionary: str | None = None
+    marker_size: float | None = None
+    rig: dict[str, Any] = field(default_factory=dict)
+    """rig.json as read."""
+
+    def view(self, name: str) -> View:
+        for v in self.views:
+            if v.name == name:
+                return v
+        raise CaptureError(f"view '{name}' is not in {self.root / 'rig.json'}")
+
+
+def _mat(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CaptureError(f"rig.json: {what} is not numeric: {exc}") from exc
+    if arr.shape != shape or not np.all(np.isfinite(arr)):
+        raise CaptureError(f"rig.json: {what} has shape {arr.shape}, expected {shape} of finite numbers")
+    return arr
+
+
+def load_capture(root: Path) -> Capture:
+    """Read ``root/rig.json`` and check that every view's image exists.
+
+    Raises `CaptureError` naming the file and field when the folder does not match the
+    capture contract. Images are read lazily (`View.read_image`).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise CaptureError(f"capture folder {root} does not exist")
+    rig_path = root / "rig.json"
+    if not rig_path.is_file():
+        raise CaptureError(f"{rig_path} is missing: a capture folder holds images/, rig.json and capture.json")
+    try:
+        rig = json.loads(rig_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CaptureError(f"{rig_path} is not readable JSON: {exc}") from exc
+    if rig.get("units", "mm") != "mm":
+        raise CaptureError(f"{rig_path}: units is {rig.get('units')!r}, expected 'mm'")
+    cams: dict[str, dict[str, Any]] = {}
+    for i, c in enumerate(rig.get("cameras") or []):
+        cid = c.get("id")
+        if not cid:
+            raise CaptureError(f"{rig_path}: cameras[{i}] has no id")
+        cams[cid] = c
+    if not cams:
+        raise CaptureError(f"{rig_path}: no cameras, expected a list under 'cameras'")
+    raw_views = rig.get("views") or []
+    if not raw_views:
+        raise CaptureError(f"{rig_path}: no views, expected a list under 'views'")
+    views: list[View] = []
+    for i, v in enumerate(raw_views):
+        name = v.get("name", f"views[{i}]")
+        cam = cams.get(v.get("camera"))
+        if cam is None:
+            raise CaptureError(f"{rig_path}: view {name} names camera {v.get('camera')!r}, not in cameras ({', '.join(cams)})")
+        image = root / v.get("image", f"images/{name}.png")
+        if not image.is_file():
+            raise ImageError(f"image {image} of view {name} is missing: the images do not match rig.json")
+        dist = np.asarray(cam.get("dist", [0, 0, 0, 0, 0]), dtype=np.float64).ravel()
+        views.append(
+            View(
+                name=name,
+                camera=cam["id"],
+                ring=str(cam.get("ring", "")),
+                width=int(cam["width"]),
+                height=int(cam["height"]),
+                K=_mat(cam["K"], (3, 3), f"camera {cam['id']} K"),
+                dist=np.concatenate([dist, np.zeros(max(0, 5 - dist.size))])[:5],
+                R=_mat(v["R"], (3, 3), f"view {name} R"),
+                t=_mat(v["t"], (3,), f"view {name} t"),
+                turntable_deg=float(v.get("turntable_deg", 0.0)),
+                image_path=image,
+            )
+        )
+    plate = rig.get("plate") or {}
+    targets = plate.get("targets") or {}
+    markers = [
+        {"id": int(m["id"]), "corners": _mat(m["corners"], (4, 3), f"plate marker {m.get('id')} corners")}
+        for m in targets.get("markers") or []
+    ]
+    return Capture(
+        root=root,
+        views=views,
+        plate_diameter=float(plate.get("diameter", 400.0)),
+        markers=markers,
+        aruco_dictionary=targets.get("dictionary"),
+        marker_size=targets.get("marker_size"),
+        rig=rig,
+    )

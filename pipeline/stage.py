@@ -1,0 +1,177 @@
+"""Helpers shared by every pipeline stage.
+
+A stage is a function of typed inputs (paths and a config dataclass) to outputs written
+under the job folder, with a ``stage.json`` beside them holding the inputs, the config,
+the timings and the warnings (DESIGN.md). A stage never leaves a half-written folder:
+it writes into a temporary sibling folder and renames it into place when it finishes.
+
+    with open_stage(job_dir, "reconstruct", inputs={"capture": str(capture)}, config=cfg) as st:
+        ...write files under st.dir...
+        st.warn("camera c03 moved")
+        st.timings["carve"] = 1.2
+        st.outputs["mesh"] = "mesh.ply"
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from pipeline.errors import ConfigError, StageInputError
+
+STAGE_FILE = "stage.json"
+STAGE_FORMAT_VERSION = 1
+
+
+def option(default: Any, help: str, **kwargs: Any) -> Any:
+    """A config dataclass field with its documentation (``help``) in the field metadata."""
+    return field(default=default, metadata={"help": help, **kwargs})
+
+
+@dataclass
+class StageConfig:
+    """Base of every stage configuration: a dataclass whose every field has a ``help``."""
+
+    def validate(self) -> None:
+        """Raise `ConfigError` naming the field when a value is out of range."""
+        for f in dataclasses.fields(self):
+            lo, hi = f.metadata.get("min"), f.metadata.get("max")
+            v = getattr(self, f.name)
+            if lo is not None and v < lo or hi is not None and v > hi:
+                raise ConfigError(
+                    f"{type(self).__name__}.{f.name} = {v!r} is out of range, expected "
+                    f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
+                )
+            choices = f.metadata.get("choices")
+            if choices is not None and v not in choices:
+                raise ConfigError(
+                    f"{type(self).__name__}.{f.name} = {v!r} is not one of {', '.join(map(repr, choices))}"
+                )
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def field_help(cls) -> dict[str, str]:
+        """Field name -> its documentation (for command-line help and stage.json readers)."""
+        return {f.name: f.metadata.get("help", "") for f in dataclasses.fields(cls)}
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """Write ``obj`` as JSON to ``path`` atomically (temporary file, then rename)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(_jsonable(obj), fh, indent=2)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@dataclass
+class StageRun:
+    """What a running stage collects; written to ``stage.json`` when it finishes."""
+
+    name: str
+    dir: Path
+    """The temporary folder the stage writes into; renamed to ``job_dir/name`` at the end."""
+    inputs: dict[str, Any]
+    config: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    outputs: dict[str, Any] = field(default_factory=dict)
+    results: dict[str, Any] = field(default_factory=dict)
+
+    def warn(self, message: str) -> None:
+        self.warnings.append(message)
+
+    @contextmanager
+    def timed(self, key: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[key] = round(self.timings.get(key, 0.0) + time.perf_counter() - t0, 4)
+
+
+@contextmanager
+def open_stage(job_dir: Path, name: str, inputs: dict[str, Any], config: StageConfig | None) -> Iterator[StageRun]:
+    """Run a stage that writes ``job_dir/name``: atomically, with ``stage.json`` beside its outputs.
+
+    On success the temporary folder replaces any earlier ``job_dir/name``; on any error it
+    is removed and the earlier output (if any) stays as it was.
+    """
+    job_dir = Path(job_dir)
+    job_dir.mkdir(parents=True, exist_ok=True)
+    if config is not None:
+        config.validate()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=job_dir))
+    run = StageRun(name=name, dir=tmp, inputs=dict(inputs), config=config.to_dict() if config else {})
+    t0 = time.perf_counter()
+    started = time.time()
+    try:
+        yield run
+        run.timings["total"] = round(time.perf_counter() - t0, 4)
+        write_json(
+            tmp / STAGE_FILE,
+            {
+                "stage": name,
+                "version": STAGE_FORMAT_VERSION,
+                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+                "inputs": run.inputs,
+                "config": run.config,
+                "outputs": run.outputs,
+                "results": run.results,
+                "timings_s": run.timings,
+                "warnings": run.warnings,
+            },
+        )
+        final = job_dir / name
+        old = None
+        if final.exists():
+            old = job_dir / f".{name}.old-{os.getpid()}-{int(time.time() * 1e6)}"
+            os.replace(final, old)
+        os.replace(tmp, final)
+        run.dir = final
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def read_stage(job_dir: Path, name: str) -> dict[str, Any]:
+    """The ``stage.json`` of a finished stage; `StageInputError` when the stage has not run."""
+    path = Path(job_dir) / name / STAGE_FILE
+    if not path.is_file():
+        raise StageInputError(f"stage '{name}' has not finished in {job_dir}: {path} is missing (run it first)")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise StageInputError(f"{path} is not readable JSON: {exc}") from exc

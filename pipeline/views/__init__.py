@@ -1,0 +1,189 @@
+"""The views stage: the reconstruction in the product frame and its six metric orthographic views.
+
+    from pipeline.views import ViewsConfig, make_views
+    make_views(Path("job"))          # reads job/reconstruct/, writes job/views/
+
+Outputs under ``job/views/``:
+  ``silhouette_<name>.png``  0/255 binary silhouettes (classifier, measurements);
+  ``color_<name>.png``       colour orthophotos projected from the camera images (dashboard);
+  ``mesh.ply``               the reconstruction in the product frame, mm;
+  ``views.json``             scale, and for every view its pixel axes and the product-frame
+                             position (mm) of the centre of pixel (0, 0);
+  ``stage.json``.
+
+A product-frame point P appears in view ``v`` at column ``(P - origin_mm) . right / mm_per_px``
+and row ``(P - origin_mm) . down / mm_per_px``.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import trimesh
+
+from pipeline.errors import StageInputError
+from pipeline.stage import StageConfig, open_stage, option, read_stage
+from pipeline.views.orient import product_pose
+from pipeline.views.raster import rasterize
+
+STAGE = "views"
+
+#: name -> (look direction, image right, image down), product frame. Front looks along +Y
+#: (front face toward -Y), the right view along -X (DESIGN.md's side view).
+VIEW_AXES: dict[str, tuple[tuple[float, float, float], ...]] = {
+    "front": ((0, 1, 0), (1, 0, 0), (0, 0, -1)),
+    "rear": ((0, -1, 0), (-1, 0, 0), (0, 0, -1)),
+    "right": ((-1, 0, 0), (0, 1, 0), (0, 0, -1)),
+    "left": ((1, 0, 0), (0, -1, 0), (0, 0, -1)),
+    "top": ((0, 0, -1), (1, 0, 0), (0, -1, 0)),
+    "bottom": ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
+}
+
+
+@dataclass
+class ViewsConfig(StageConfig):
+    """Settings of the orthographic views."""
+
+    mm_per_px: float = option(0.2, "Scale of every orthographic view, mm per pixel.", min=0.01, max=10.0)
+    margin_mm: float = option(2.0, "Empty border around the product in every view, mm.", min=0.0, max=100.0)
+    color: bool = option(True, "Also write colour orthophotos projected from the capture images.")
+
+
+@dataclass
+class OrthoView:
+    """One rendered orthographic view."""
+
+    name: str
+    silhouette: np.ndarray
+    """(h, w) bool."""
+    depth: np.ndarray
+    """(h, w) float, mm along the look direction from the product origin; inf where empty."""
+    origin_mm: np.ndarray
+    """(3,) product-frame position of the centre of pixel (0, 0), mm."""
+    look: np.ndarray
+    right: np.ndarray
+    down: np.ndarray
+    mm_per_px: float
+
+    def to_json(self) -> dict[str, Any]:
+        h, w = self.silhouette.shape
+        return {"width": w, "height": h, "origin_mm": self.origin_mm.tolist(), "right": self.right.tolist(),
+                "down": self.down.tolist(), "look": self.look.tolist(), "mm_per_px": self.mm_per_px}
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Product-frame surface points (n, 3) seen in the silhouette, and their (n, 2) pixel (row, col)."""
+        ii, jj = np.nonzero(self.silhouette)
+        P = (self.origin_mm + jj[:, None] * self.mm_per_px * self.right + ii[:, None] * self.mm_per_px * self.down
+             + self.depth[ii, jj][:, None] * self.look)
+        return P, np.stack([ii, jj], 1)
+
+
+def render_ortho(mesh: trimesh.Trimesh, name: str, mm_per_px: float = 0.2, margin_mm: float = 2.0,
+                 origin_mm: np.ndarray | None = None, size: tuple[int, int] | None = None) -> OrthoView:
+    """Render one orthographic view of a product-frame mesh (mm).
+
+    ``origin_mm`` and ``size`` (h, w) fix the pixel grid (to compare with another rendering);
+    by default the grid covers the mesh plus ``margin_mm`` on a multiple of ``mm_per_px``.
+    """
+    look, right, down = (np.asarray(a, float) for a in VIEW_AXES[name])
+    V = np.asarray(mesh.vertices, float)
+    u = V @ right
+    v = V @ down
+    if origin_mm is None:
+        u0 = np.floor((u.min() - margin_mm) / mm_per_px) * mm_per_px
+        v0 = np.floor((v.min() - margin_mm) / mm_per_px) * mm_per_px
+        w = int(np.ceil((u.max() + margin_mm - u0) / mm_per_px)) + 1
+        h = int(np.ceil((v.max() + margin_mm - v0) / mm_per_px)) + 1
+        origin_mm = u0 * right + v0 * down
+    else:
+        origin_mm = np.asarray(origin_mm, float)
+        u0 = origin_mm @ right
+        v0 = origin_mm @ down
+        h, w = size
+    xy = np.stack([(u - u0) / mm_per_px, (v - v0) / mm_per_px], 1)
+    depth, _ = rasterize(xy, V @ look, mesh.faces, (h, w))
+    return OrthoView(name, np.isfinite(depth), depth, origin_mm, look, right, down, mm_per_px)
+
+
+def colour_orthophoto(ov: OrthoView, pose: np.ndarray, capture_views: list, images: dict[str, np.ndarray]) -> np.ndarray:
+    """(h, w, 3) uint8 RGB: each visible surface point coloured from the capture view that
+    looks most nearly along this view's direction (white where empty)."""
+    P, ij = ov.points()
+    out = np.full(ov.silhouette.shape + (3,), 255, np.uint8)
+    if len(P) == 0 or not capture_views:
+        return out
+    X = P @ pose[:3, :3].T + pose[:3, 3]
+    look_rig = pose[:3, :3] @ ov.look
+    centre = X.mean(axis=0)
+    best, score = None, -np.inf
+    for cv_ in capture_views:
+        d = centre - cv_.center
+        d /= np.linalg.norm(d)
+        s = float(d @ look_rig)
+        if s > score:
+            best, score = cv_, s
+    uv, _ = best.project(X)
+    img = images[best.name]
+    n = len(uv)
+    cols = 4096
+    rows = -(-n // cols)
+    m = np.full((rows * cols, 2), -1.0e6, np.float32)
+    m[:n] = np.nan_to_num(uv, nan=-1.0e6)
+    col = cv2.remap(img, m.reshape(rows, cols, 2), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=(255, 255, 255))
+    out[ij[:, 0], ij[:, 1]] = col.reshape(-1, 3)[:n]
+    return out
+
+
+def make_views(job_dir: Path, config: ViewsConfig | None = None, capture_dir: Path | None = None) -> dict[str, Any]:
+    """Run the views stage on ``job_dir`` (which holds a finished ``reconstruct``); writes ``job_dir/views``."""
+    cfg = config or ViewsConfig()
+    job_dir = Path(job_dir)
+    rec = read_stage(job_dir, "reconstruct")
+    mesh_path = job_dir / "reconstruct" / rec.get("outputs", {}).get("mesh", "mesh.ply")
+    if not mesh_path.is_file():
+        raise StageInputError(f"{mesh_path} is missing: the reconstruct stage did not write its mesh")
+    capture_dir = Path(capture_dir) if capture_dir is not None else Path(rec["inputs"]["capture"])
+    with open_stage(job_dir, STAGE, inputs={"mesh": str(mesh_path), "capture": str(capture_dir)}, config=cfg) as st:
+        mesh_rig = trimesh.load(mesh_path, force="mesh", process=False)
+        with st.timed("orient"):
+            pose = product_pose(mesh_rig)
+        mesh = mesh_rig.copy()
+        mesh.apply_transform(np.linalg.inv(pose))
+        mesh.export(st.dir / "mesh.ply")
+        cap_views, images = [], {}
+        if cfg.color:
+            from pipeline.reconstruct.capture import load_capture
+
+            try:
+                cap = load_capture(capture_dir)
+                cap_views = cap.views
+                images = {v.name: v.read_image() for v in cap_views}
+            except Exception as exc:  # colour is for the dashboard: a missing capture only warns
+                st.warn(f"no colour orthophotos: cannot read the capture {capture_dir}: {exc}")
+        entries = {}
+        with st.timed("render"):
+            for name in VIEW_AXES:
+                ov = render_ortho(mesh, name, cfg.mm_per_px, cfg.margin_mm)
+                sil = f"silhouette_{name}.png"
+                cv2.imwrite(str(st.dir / sil), ov.silhouette.astype(np.uint8) * 255)
+                e = ov.to_json()
+                e["silhouette"] = sil
+                if cap_views:
+                    col = f"color_{name}.png"
+                    cv2.imwrite(str(st.dir / col), cv2.cvtColor(colour_orthophoto(ov, pose, cap_views, images), cv2.COLOR_RGB2BGR))
+                    e["color"] = col
+                entries[name] = e
+        lo, hi = mesh.bounds
+        doc = {"version": 1, "frame": "product", "units": "mm", "mm_per_px": cfg.mm_per_px,
+               "pixel_convention": "origin_mm is the centre of pixel (0, 0); column along right, row along down",
+               "pose_in_rig": pose.tolist(), "extents_mm": (hi - lo).tolist(), "mesh": "mesh.ply", "views": entries}
+        (st.dir / "views.json").write_text(json.dumps(doc, indent=2))
+        st.outputs.update({"views": "views.json", "mesh": "mesh.ply"})
+        st.results["pose_in_rig"] = pose.tolist()
+        st.results["extents_mm"] = (hi - lo).tolist()
+    return {"dir": str(job_dir / STAGE), "pose_in_rig": pose, "warnings": st.warnings, "timings_s": st.timings}

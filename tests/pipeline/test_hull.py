@@ -1,0 +1,75 @@
+"""Distance-field visual hull against exact silhouettes and the truth meshes."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.reconstruct import ReconstructConfig, load_capture, reconstruct_from_masks
+from pipeline.reconstruct.hull import bilinear, signed_distance_px
+from tests.pipeline import synth
+
+
+def _truth_masks(root, cap):
+    return [cv2.imread(str(root / "truth" / "masks" / f"{v.name}.png"), cv2.IMREAD_GRAYSCALE) > 0 for v in cap.views]
+
+
+def test_signed_distance_of_a_disc_is_subpixel():
+    yy, xx = np.mgrid[0:200, 0:240]
+    c, r = (120.3, 99.6), 40.7
+    sd = signed_distance_px(((xx - c[0]) ** 2 + (yy - c[1]) ** 2) < r * r)
+    a = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    for dr in (0.0, 1.0, -3.0):
+        p = np.stack([c[0] + (r + dr) * np.cos(a), c[1] + (r + dr) * np.sin(a)], 1).astype(np.float32)
+        v = bilinear(sd, p, -1e4)
+        # Sub-pixel at the boundary (where the surface is placed), within a pixel elsewhere.
+        assert abs(v.mean() + dr) < (0.05 if dr == 0 else 0.3)
+        assert v.std() < 0.25
+
+
+@pytest.fixture(scope="module")
+def hulls(mask_capture):
+    cfg = ReconstructConfig(tolerated_misses=0)  # exact masks: the exact visual hull
+    out = {}
+    for name, (root, mesh, pose) in mask_capture.items():
+        cap = load_capture(root)
+        masks = _truth_masks(root, cap)
+        rec, grid = reconstruct_from_masks(cap.views, masks, cap.plate_diameter, cfg)
+        truth = mesh.copy()
+        truth.apply_transform(pose)
+        out[name] = (cap, masks, rec, truth)
+    return out
+
+
+# Method error of a 28-view visual hull (this rig): the cylinder's top rim and the box's
+# vertical edges and top face are where no view is tangent; the figures bound what it gives.
+@pytest.mark.parametrize("name, mean_tol, p95_tol", [("cylinder", 0.3, 1.3), ("box", 1.0, 3.0)])
+def test_hull_against_truth_mesh(hulls, name, mean_tol, p95_tol):
+    _, _, rec, truth = hulls[name]
+    assert rec.is_watertight
+    assert rec.volume > 0  # normals outward
+    d = synth.surface_distance(rec, truth)
+    assert d.mean() < mean_tol and np.percentile(d, 95) < p95_tol, (d.mean(), np.percentile(d, 95))
+    back = synth.surface_distance(truth, rec)
+    assert back.mean() < mean_tol, back.mean()
+    # A visual hull holds the product: a truth point is at most a fraction of a voxel outside.
+    assert rec.volume > truth.volume * 0.995
+
+
+def test_hull_against_ideal_hull(tmp_path, rig):
+    """Implementation error: 0.5 mm carving against the same silhouettes carved at 0.25 mm."""
+    prod = synth.on_plate(trimesh.creation.capsule(height=40.0, radius=18.0, count=[48, 24]))
+    m_rig, _ = synth.place(prod, 10.0, 5.0, 3.0)
+    synth.write_capture(tmp_path, m_rig, rig, images=False)
+    cap = load_capture(tmp_path)
+    masks = _truth_masks(tmp_path, cap)
+    rec, _ = reconstruct_from_masks(cap.views, masks, cap.plate_diameter, ReconstructConfig(tolerated_misses=0))
+    fine, _ = reconstruct_from_masks(cap.views, masks, cap.plate_diameter, ReconstructConfig(voxel_mm=0.25, tolerated_misses=0))
+    d = synth.surface_distance(rec, fine)
+    assert d.mean() < 0.1 and np.percentile(d, 95) < 0.3, (d.mean(), np.percentile(d, 95))
+
+
+def test_base_is_flat_on_the_plate(hulls):
+    _, _, rec, _ = hulls["box"]
+    assert abs(rec.bounds[0][2]) < 0.05

@@ -1,0 +1,128 @@
+"""Orientation into the product frame and the six orthographic views."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.reconstruct import ReconstructConfig, load_capture, reconstruct_from_masks
+from pipeline.views import VIEW_AXES, make_views, render_ortho
+from pipeline.views.orient import product_pose
+from pipeline.views.raster import coverage, rasterize
+from tests.pipeline import synth
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def boundary_error_px(a: np.ndarray, b: np.ndarray) -> float:
+    """Median distance (px) from the boundary pixels of ``a`` to the boundary of ``b``."""
+    def edge(m):
+        m = m.astype(np.uint8)
+        return (m - cv2.erode(m, np.ones((3, 3), np.uint8))) > 0
+    eb = edge(b)
+    dist = cv2.distanceTransform((~eb).astype(np.uint8), cv2.DIST_L2, 5)
+    return float(np.median(dist[edge(a)]))
+
+
+def test_rasterizer_covers_pixel_centres_exactly():
+    # A 10 x 6 px rectangle with corners off the pixel grid: centres inside are counted.
+    V = np.array([[2.3, 1.2], [12.3, 1.2], [12.3, 7.2], [2.3, 7.2]])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    m = coverage(V, F, (10, 16))
+    assert m.sum() == 10 * 6 and m[2:8, 3:13].all()
+    depth, fid = rasterize(V, np.array([1.0, 2.0, 3.0, 2.0]), F, (10, 16))
+    assert np.isinf(depth[0, 0]) and fid[0, 0] == -1 and np.isfinite(depth[m]).all()
+
+
+def _asymmetric_product() -> trimesh.Trimesh:
+    body = trimesh.creation.box((80.0, 46.0, 100.0))
+    body.apply_translation([0, 0, 50.0])
+    spout = trimesh.creation.cylinder(radius=9.0, height=30.0, sections=48)
+    spout.apply_translation([22.0, 0.0, 115.0])
+    return trimesh.util.concatenate([body, spout])
+
+
+def _reconstruct(tmp, rig, prod, yaw, dx, dy, voxel=1.0):
+    m_rig, pose = synth.place(prod, yaw, dx, dy)
+    synth.write_capture(tmp, m_rig, rig, images=False)
+    cap = load_capture(tmp)
+    masks = [cv2.imread(str(tmp / "truth" / "masks" / f"{v.name}.png"), 0) > 0 for v in cap.views]
+    rec, _ = reconstruct_from_masks(cap.views, masks, cap.plate_diameter, ReconstructConfig(voxel_mm=voxel, tolerated_misses=0))
+    return rec, m_rig, pose
+
+
+def test_pose_recovers_yaw_and_offset_of_a_box():
+    prod = synth.on_plate(trimesh.creation.box((90.0, 40.0, 60.0)))
+    for yaw in (0.0, 33.0, 118.0, -71.0):
+        m_rig, pose = synth.place(prod, yaw, 12.0, -7.0)
+        est = product_pose(m_rig)
+        # Long side along product X, centred where it was placed; 180 degrees is a symmetry.
+        c = abs(est[:2, 0] @ pose[:2, 0])
+        assert c > np.cos(np.radians(0.5))
+        assert np.allclose(est[:2, 3], [12.0, -7.0], atol=0.3)
+        assert np.allclose(est[:3, 2], [0, 0, 1])
+
+
+def test_front_view_is_the_same_at_any_yaw(tmp_path, rig):
+    prod = synth.on_plate(_asymmetric_product())
+    views = {}
+    for yaw in (0.0, 141.0):
+        rec, _, _ = _reconstruct(tmp_path / f"y{int(yaw)}", rig, prod, yaw, 9.0, -4.0)
+        pose = product_pose(rec)
+        m = rec.copy()
+        m.apply_transform(np.linalg.inv(pose))
+        views[yaw] = m
+    # The side and top views differ a little more: the hull's tents over the box's faces
+    # depend on where the cameras were relative to the product.
+    for name, tol in (("front", 0.98), ("top", 0.96), ("right", 0.96)):
+        a = render_ortho(views[0.0], name, 0.5)
+        b = render_ortho(views[141.0], name, 0.5, origin_mm=a.origin_mm, size=a.silhouette.shape)
+        assert iou(a.silhouette, b.silhouette) > tol, (name, iou(a.silhouette, b.silhouette))
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory, mask_capture):
+    """A job folder whose reconstruct stage ran on the cylinder capture (exact masks)."""
+    from pipeline.reconstruct import reconstruct
+
+    root, mesh, pose = mask_capture["cylinder"]
+    job = tmp_path_factory.mktemp("job")
+    reconstruct(root, job, ReconstructConfig(voxel_mm=1.0, check_calibration=False, tolerated_misses=0))
+    make_views(job)
+    return job, mesh, pose
+
+
+def test_views_stage_writes_metric_views(job):
+    job, mesh, true_pose = job
+    doc = json.loads((job / "views" / "views.json").read_text())
+    assert doc["mm_per_px"] == 0.2 and set(doc["views"]) == set(VIEW_AXES)
+    stage = json.loads((job / "views" / "stage.json").read_text())
+    assert stage["config"]["mm_per_px"] == 0.2 and "render" in stage["timings_s"]
+    pose = np.array(doc["pose_in_rig"])
+    # Truth mesh in the estimated product frame, rendered on each view's own pixel grid.
+    truth = mesh.copy()
+    truth.apply_transform(np.linalg.inv(pose) @ true_pose)
+    for name, e in doc["views"].items():
+        sil = cv2.imread(str(job / "views" / e["silhouette"]), 0) > 0
+        assert sil.shape == (e["height"], e["width"])
+        ref = render_ortho(truth, name, e["mm_per_px"], origin_mm=np.array(e["origin_mm"]), size=sil.shape)
+        # 28 views: the hull stands about 0.2 mm (1 px) proud of the cylinder on average.
+        assert iou(sil, ref.silhouette) > 0.975, (name, iou(sil, ref.silhouette))
+        assert boundary_error_px(sil, ref.silhouette) <= 1.5, name
+        assert (job / "views" / e["color"]).is_file()
+    # The cylinder's diameter and height, read off the front view at the recorded scale.
+    e = doc["views"]["front"]
+    sil = cv2.imread(str(job / "views" / e["silhouette"]), 0) > 0
+    cols = np.flatnonzero(sil.any(axis=0))
+    rows = np.flatnonzero(sil.any(axis=1))
+    assert abs((cols[-1] - cols[0] + 1) * 0.2 - 64.0) < 1.0
+    # The flat top gets a roof: no view lies in its plane (lowest cameras 12 degrees up).
+    assert 139.5 < (rows[-1] - rows[0] + 1) * 0.2 < 145.0
+    # Pixel origin: the bottom row of the front view lies on z = 0.
+    z_bottom = e["origin_mm"][2] + rows[-1] * 0.2 * e["down"][2]
+    assert abs(z_bottom) < 0.5
