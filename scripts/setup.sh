@@ -8,8 +8,8 @@ PY=${PYTHON:-python3}
 VENV=${VENV:-.venv}
 
 # System packages: EGL/Mesa for headless rendering of the simulated rig,
-# socat for pseudo-terminal pairs in the device tests.
-APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libglib2.0-0 socat)
+# socat for pseudo-terminal pairs in the device tests, chromium for the dashboard's browser test.
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libglib2.0-0 socat chromium)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

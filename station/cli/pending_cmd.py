@@ -31,13 +31,3 @@ def bench(
     not_yet("station bench")
 
 
-@app.command("train")
-def train(out: Path = typer.Option(..., "--out", help="Output folder for the training set and models.")) -> None:
-    """Build the training set from the simulated rig and train the classifiers (ONNX)."""
-    not_yet("station train")
-
-
-@app.command("serve")
-def serve(config: Optional[Path] = typer.Option(None, "--config", help="TOML configuration file.")) -> None:
-    """Run the service and dashboard (default: SQLite and the simulated rig)."""
-    not_yet("station serve")

@@ -1,0 +1,51 @@
+"""`station train`: build the training set from the simulated products and train the classifier cascade."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from station.cli.apps import app
+from station.cli.common import EXIT_BAD_INPUT, emit_json, fail
+
+
+@app.command("train")
+def train(
+    out: Path = typer.Option(..., "--out", help="Output folder: training and held-out sets, models/, docs/."),
+    seed: int = typer.Option(1, "--seed", help="Seed of the training set."),
+    heldout_seed: int = typer.Option(20261214, "--heldout-seed", help="Seed of the held-out test set (not --seed)."),
+    per_class: int = typer.Option(60, "--per-class", min=3, help="Training products per first-level class."),
+    negatives: int = typer.Option(210, "--negatives", min=3, help="Not-catalogable training products."),
+    heldout_per_class: int = typer.Option(50, "--heldout-per-class", min=1, help="Held-out products per first-level class."),
+    variants: int = typer.Option(1, "--variants", min=1, help="Renderings per training product (the first "
+                                 "upright when more than one, the others tilted by up to 3 degrees)."),
+    epochs: int = typer.Option(12, "--epochs", min=1, help="Training epochs."),
+    size: int = typer.Option(64, "--size", min=32, max=224, help="Network input side, pixels."),
+    width: float = typer.Option(0.5, "--width", min=0.25, max=1.5, help="MobileNetV3 width multiplier."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the data sets."),
+    time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Stop training after this many seconds "
+                                               "(the learning-rate schedule follows the limit)."),
+    docs: Optional[Path] = typer.Option(None, "--docs", help="Folder for classifier.md and its plots (default OUT/docs)."),
+    install: bool = typer.Option(False, "--install", help="Copy the trained model and MANIFEST.json into the "
+                                 "shipped models folder (pipeline/classify/models)."),
+    json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
+) -> None:
+    """Build the training set from the simulated products and train the classifiers (ONNX)."""
+    if heldout_seed == seed:
+        fail(f"--heldout-seed must differ from --seed ({seed}): the test set must be unseen", EXIT_BAD_INPUT)
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        fail("station train needs PyTorch: install the 'train' extra (pip install -e '.[train]')")
+    from pipeline.classify.runtime import MODELS_DIR
+    from pipeline.classify.train import run_training
+
+    man = run_training(out, seed=seed, per_first_level=per_class, negatives=negatives,
+                       variants=variants, heldout_seed=heldout_seed, heldout_per_first_level=heldout_per_class,
+                       heldout_negatives=max(3, round(heldout_per_class * 2.1)), epochs=epochs, size=size,
+                       width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs,
+                       install_dir=MODELS_DIR if install else None,
+                       log=(lambda m: None) if json_out else typer.echo)
+    if json_out:
+        emit_json(man)
