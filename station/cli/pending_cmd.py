@@ -10,16 +10,6 @@ from station.cli.apps import app
 from station.cli.common import not_yet
 
 
-@app.command("process")
-def process(
-    capture_dir: Path = typer.Argument(..., help="Capture folder (images/, rig.json, capture.json)."),
-    out: Path = typer.Option(..., "--out", help="Job folder to write."),
-    mode: str = typer.Option("calibrated", "--mode", help="Reconstruction mode: calibrated or sfm."),
-) -> None:
-    """Run the whole pipeline on one capture folder; writes report.json and the stage folders."""
-    not_yet("station process")
-
-
 @app.command("bench")
 def bench(
     synthetic: int = typer.Option(0, "--synthetic", help="Number of random catalog products."),
