@@ -1,0 +1,126 @@
+"""Measurement + modeling accuracy and speed on synthetic products with known parameters,
+and on the catalogable real scans.
+
+    python benchmarks/measure_model.py [--per-family 50] [--seed 0] [--real DIR] [--families 01,02]
+
+For each macro family: `--per-family` random archetypes of the family with random parameters
+(fixed seed; families 04 and 05 also rotational ones, a fifth of them); each product's views
+rendered in the product frame at 0.2 mm/px; measured with its true code; the model built
+(mesh and GLB, no STEP). Prints per family the parameter error (median, 95th percentile, mm)
+and the reference-to-model deviation (median and mean of the per-product medians and means,
+mm), the share of products flagged for review, and the median measure + model time.
+Acceptance: parameter error median < 0.3 mm and p95 < 1.0 mm; deviation median < 0.3 mm and
+mean < 0.5 mm; measure + model < 1 s median.
+
+With `--real DIR` (a folder with manifest.json, e.g. ../shared/validation/real-scans), the
+catalogable YCB scans are measured with the codes below and compared with the scan.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import catalog  # noqa: E402
+from pipeline.measure import measure  # noqa: E402
+from pipeline.measure.silhouette import load_views  # noqa: E402
+from pipeline.measure.synthetic import write_views  # noqa: E402
+from pipeline.model import model_from_measurements, write_glb  # noqa: E402
+from pipeline.validate import deviation  # noqa: E402
+
+#: Real scans and the archetype an operator would give them (rotational where the top is round).
+REAL = [
+    ("YcbCrackerBox.ply", "020101", None),
+    ("YcbCrackerBox.ply", "020201", None),
+    ("YcbTomatoSoupCan.ply", "040101", True),
+    ("YcbMustardBottle.ply", "050102", None),
+    ("YcbMustardBottle.ply", "040502", None),
+]
+
+
+def one(code: str, params: dict | None, mesh, rotational, work: Path) -> dict:
+    write_views(mesh, work)
+    views = load_views(work)
+    t0 = time.perf_counter()
+    doc = measure(views, code, rotational=rotational)
+    model, _ = model_from_measurements(doc)
+    m = model.mesh
+    write_glb(m, work / "model.glb")
+    t = time.perf_counter() - t0
+    # the model stands on the silhouettes' axis (as the model stage's pose_in_rig says)
+    m = m.copy()
+    m.apply_translation([*doc["silhouette"]["centre_offset_mm"], 0.0])
+    _, dev = deviation(mesh, m)
+    err, worst = [], None
+    if params is not None:
+        arch = catalog.get(code)
+        diffs = {k: doc["parameters"][k] - v for k, v in params.items() if arch.schema[k].unit == "mm"}
+        err = [abs(v) for v in diffs.values()]
+        worst = max(diffs.items(), key=lambda kv: abs(kv[1]))
+    return {"err": err, "worst": worst, "code": code, "rotational": bool(doc["rotational"]), "dev": dev, "time": t, "review": doc["needs_review"], "rms": doc["refinement"]["rms_mm"],
+            "triangles": len(m.faces), "glb_bytes": (work / "model.glb").stat().st_size}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--per-family", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--families", default="01,02,03,04,05")
+    ap.add_argument("--real", type=Path, default=None)
+    ap.add_argument("--real-only", action="store_true", help="only the real scans")
+    a = ap.parse_args()
+    rng = np.random.default_rng(a.seed)
+    rows = []
+    for fam in ([] if a.real_only else a.families.split(",")):
+        archs = catalog.archetypes(fam)
+        res = []
+        for i in range(a.per_family):
+            arch = archs[int(rng.integers(len(archs)))]
+            rot = bool(arch.can_rotate and rng.random() < 0.2)
+            p = arch.sample(rng, rotational=rot)
+            model = arch.build(p, rotational=rot)
+            with tempfile.TemporaryDirectory() as td:
+                try:
+                    r = one(arch.code, dict(model.params), model.mesh, rot, Path(td))
+                except Exception as exc:  # counted, not hidden
+                    print(f"  {arch.code} #{i}: FAILED {type(exc).__name__}: {exc}")
+                    continue
+            res.append(r)
+            if r["worst"] is not None and abs(r["worst"][1]) > 1.0:
+                print(f"  {arch.code}{' rotational' if rot else ''} #{i}: {r['worst'][0]} off by {r['worst'][1]:+.2f} mm "
+                      f"(fit rms {r['rms']:.3f} mm, review {r['review']})", flush=True)
+        errs = np.concatenate([r["err"] for r in res]) if res else np.zeros(1)
+        med = [r["dev"]["median_mm"] for r in res]
+        mean = [r["dev"]["mean_mm"] for r in res]
+        row = {
+            "family": fam, "n": len(res),
+            "param_err_median": float(np.median(errs)), "param_err_p95": float(np.percentile(errs, 95)),
+            "dev_median": float(np.median(med)), "dev_mean": float(np.mean(mean)),
+            "review": sum(r["review"] for r in res), "time_median_s": statistics.median(r["time"] for r in res),
+            "max_triangles": max(r["triangles"] for r in res), "max_glb_kB": max(r["glb_bytes"] for r in res) / 1024,
+        }
+        rows.append(row)
+        print(f"family {fam}: n={row['n']} param error median {row['param_err_median']:.3f} mm p95 {row['param_err_p95']:.3f} mm | "
+              f"deviation median {row['dev_median']:.3f} mm mean {row['dev_mean']:.3f} mm | review {row['review']} | "
+              f"measure+model median {row['time_median_s']:.2f} s | max {row['max_triangles']} tris {row['max_glb_kB']:.0f} kB", flush=True)
+    if a.real is not None:
+        import trimesh
+
+        for name, code, rot in REAL:
+            mesh = trimesh.load(a.real / name, force="mesh")
+            with tempfile.TemporaryDirectory() as td:
+                r = one(code, None, mesh, rot, Path(td))
+            d = r["dev"]
+            print(f"{name} as {code}{' rotational' if rot else ''}: deviation median {d['median_mm']:.3f} mean {d['mean_mm']:.3f} "
+                  f"p95 {d['p95_mm']:.3f} max {d['max_mm']:.3f} mm | fit rms {r['rms']:.3f} mm | review {r['review']} | {r['time']:.2f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,364 @@
+"""The measurement stage: an archetype's parameters from the orthographic silhouettes
+(paper, section 3.4).
+
+    from pipeline.measure import MeasureConfig, measure_views
+    result = measure_views(Path("job"), "050302")   # reads job/views/, writes job/measure/
+
+Steps: silhouette curves of the front, right (side) and top views (`cv2.findContours`,
+sub-pixel edges, 1D median filter; `pipeline.measure.silhouette`); derivative analysis of the
+half-front and half-side profiles placing the archetype's reference geometries in Z, sizes
+read at those heights (`pipeline.measure.families`); refinement by least squares over the
+archetype's parameters against the model's own silhouettes, residual reported
+(`pipeline.measure.fit`); section-shape parameters (squareness, corner radius) fitted to the
+top outline. Rotational products (families 04 and 05 with circular top views) also get their
+(radius, z) profile points straight from the silhouettes, for `catalog.revolve`.
+
+Outputs under ``job/measure/``:
+  ``measurements.json``  archetype, rotational, parameters (name -> value), and per parameter
+                         its view, the curve feature it came from, the first (derivative
+                         analysis) and refined values, its uncertainty, its range and whether it
+                         is in range and meets the catalog's constraints; the refinement's
+                         residual; ``needs_review`` and its reasons; the revolve ``profile``;
+  ``stage.json``.
+
+A value out of its range is reported (``needs_review``), never clamped here. Empty views and a
+product cut off by the view border raise `EmptyViewError` / `CutOffError`.
+"""
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.measure.errors import CutOffError, EmptyViewError, MeasureError, UnmeasurableError
+from pipeline.measure.families import Initial, measure_initial
+from pipeline.measure.fit import _rows, profile_residual, refine, refine_top
+from pipeline.measure.silhouette import Profile, View, load_views, product_blob, top_radial, vertical_profile
+from pipeline.stage import StageConfig, open_stage, option, write_json
+
+__all__ = ["MeasureConfig", "measure_views", "measure", "MeasureError", "EmptyViewError", "CutOffError",
+           "UnmeasurableError", "revolve_profile"]
+
+STAGE = "measure"
+TOP_ANGLES = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+
+
+@dataclass
+class MeasureConfig(StageConfig):
+    """Settings of the measurement stage."""
+
+    median_px: int = option(5, "Length of the 1D median filter along Z on the half-profiles, pixels.", min=1, max=31)
+    max_nfev: int = option(80, "Most model evaluations of the least-squares refinement.", min=0, max=2000)
+    max_rms_mm: float = option(0.6, "Refinement residual (RMS, mm) above which the fit needs review.", min=0.0)
+    max_uncertainty_mm: float = option(2.0, "Parameter uncertainty (mm) above which it needs review.", min=0.0)
+    profile_tolerance_mm: float = option(0.05, "Largest distance of the revolve profile's polyline from the measured points, mm.", min=0.001, max=5.0)
+    profile_max_points: int = option(40, "Most points of the revolve profile.", min=4, max=400)
+    round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
+
+
+def _archetype(code: str):
+    import catalog
+
+    try:
+        return catalog.get(code)
+    except catalog.UnknownArchetype as exc:
+        raise UnmeasurableError(str(exc)) from exc
+
+
+def is_round(top: View, F: Profile, S: Profile, cfg: MeasureConfig) -> tuple[bool, float]:
+    """Whether the top outline is a circle and the front and side profiles agree."""
+    r = top_radial(top, TOP_ANGLES)
+    spread = float(np.std(r) / max(np.mean(r), 1e-9))
+    zq = F.z[(F.z > F.z_bottom + 1) & (F.z < F.z_top - 1)]
+    agree = float(np.median(np.abs(F.at(zq) - S.at(zq)))) if zq.size else np.inf
+    return spread < cfg.round_circle_tolerance and agree < 0.3, spread
+
+
+def corner_radius_initial(top: View, blob: np.ndarray, a: float, b: float) -> float:
+    """Radius of a rounded corner from the top outline: along the ray to the corner (a, b) of
+    the bounding rectangle the outline stops short of it; for a corner of radius r centred at
+    (a - r, b - r) that ray meets the arc where (a - r + r cos t, b - r + r sin t) lies on it."""
+    th = np.arctan2(b, a)
+    rho = float(top_radial(top, np.array([th]), blob)[0])
+    c, s_ = np.cos(th), np.sin(th)
+    # solve |rho_r * (c, s) - (a - r, b - r)| = r for r by bisection over (0, min(a, b))
+    def f(r):
+        cx, cy = a - r, b - r
+        # the ray's far intersection with the circle
+        B = cx * c + cy * s_
+        C = cx * cx + cy * cy - r * r
+        D = max(B * B - C, 0.0)
+        return B + np.sqrt(D) - rho
+    lo, hi = 1e-3, min(a, b) - 1e-3
+    if f(lo) * f(hi) > 0:
+        return max(1.0, 0.1 * min(a, b))
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if f(lo) * f(mid) <= 0:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
+
+
+def revolve_profile(F: Profile, S: Profile | None, tol: float = 0.05, max_points: int = 40) -> np.ndarray:
+    """(m, 2) (radius, z) points for `catalog.revolve`, base to top: the half-front profile
+    (mean with the half-side one), simplified (Douglas-Peucker) to within ``tol`` mm."""
+    r = F.half.copy()
+    if S is not None:
+        r = 0.5 * (r + S.at(F.z))
+    z = F.z - F.z_bottom
+    pts = np.column_stack([np.r_[r[0], r, r[-1]], np.r_[0.0, z, F.height]])
+    pts[:, 0] = np.maximum(pts[:, 0], 0.2)
+    eps = tol
+    while True:
+        c = cv2.approxPolyDP(pts.astype(np.float32).reshape(-1, 1, 2), eps, False).reshape(-1, 2).astype(float)
+        if len(c) <= max_points:
+            break
+        eps *= 1.5
+    c[0, 1], c[-1, 1] = 0.0, F.height
+    keep = np.r_[True, np.diff(c[:, 1]) > 1e-6]  # z must rise
+    return c[keep]
+
+
+def _check_ranges(arch, params: dict[str, float]) -> dict[str, str]:
+    """Parameter -> why it violates its range or constraint (none: in range)."""
+    out = {}
+    for p in arch.params:
+        v = params[p.name]
+        if v < p.min or v > p.max:
+            out[p.name] = f"{p.name} = {v:.3f} {p.unit} is out of its range [{p.min:g}, {p.max:g}] {p.unit}"
+    for p in arch.params:
+        if p.name in out:
+            continue
+        v = params[p.name]
+        try:
+            if p.lo is not None and v < p.lo.fn(params) - 1e-6:
+                out[p.name] = f"{p.name} = {v:.3f} {p.unit} breaks its constraint: {p.lo.text} (>= {p.lo.fn(params):.3f})"
+            elif p.hi is not None and v > p.hi.fn(params) + 1e-6:
+                out[p.name] = f"{p.name} = {v:.3f} {p.unit} breaks its constraint: {p.hi.text} (<= {p.hi.fn(params):.3f})"
+        except KeyError:
+            pass
+    return out
+
+
+def _one_blas_thread():
+    """Small dense least-squares problems run hundreds of times faster on one BLAS thread
+    than on a machine whose cores are busy."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(1, user_api="blas")
+
+
+def measure(views: dict[str, View], code: str, config: MeasureConfig | None = None,
+            rotational: bool | None = None) -> dict[str, Any]:
+    """Measure archetype ``code`` on loaded views (front, right, top). Returns the
+    measurements document (see the module docstring)."""
+    with _one_blas_thread():
+        return _measure(views, code, config, rotational)
+
+
+def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
+             rotational: bool | None) -> dict[str, Any]:
+    cfg = config or MeasureConfig()
+    arch = _archetype(code)
+    t0 = time.perf_counter()
+    for name in ("front", "right"):
+        if name not in views:
+            raise UnmeasurableError(f"archetype {code} is measured on the front and right views; the '{name}' view is missing")
+    blobs = {name: product_blob(v) for name, v in views.items()}
+    F = vertical_profile(views["front"], cfg.median_px, blobs["front"])
+    S = vertical_profile(views["right"], cfg.median_px, blobs["right"])
+    if abs(F.height - S.height) > 2.0:
+        raise UnmeasurableError(f"the front view is {F.height:.1f} mm tall and the right view {S.height:.1f} mm: "
+                                "expected the same product in both (views disagree)")
+    # measure in the model's frame: base on z = 0
+    zb = F.z_bottom
+    for P in (F, S):
+        P.z = P.z - zb
+        P.z_top, P.z_bottom = P.z_top - zb, P.z_bottom - zb
+    reasons: list[str] = []
+    warnings: list[str] = []
+    top = views.get("top")
+    round_ = False
+    spread = None
+    if top is not None and arch.can_rotate:
+        round_, spread = is_round(top, F, S, cfg)
+    if rotational is None:
+        rotational = bool(round_)
+    elif rotational and not arch.can_rotate:
+        raise UnmeasurableError(f"archetype {code} ({arch.name}) has no rotational development")
+    off = float(np.median(F.centre)), float(np.median(S.centre))
+    if max(abs(off[0]), abs(off[1])) > 2.0:
+        warnings.append(f"the silhouettes are off the Z axis by ({off[0]:.2f}, {off[1]:.2f}) mm: the product is not symmetric about its axis")
+
+    t1 = time.perf_counter()
+    fr, sr = _rows(F), _rows(S)
+
+    def cost(p):
+        q = arch.circular(p) if rotational else p
+        try:
+            r = profile_residual(arch, q, F, S, rotational, fr, sr)
+        except Exception:
+            return np.inf
+        return float(np.sum(np.sqrt(1 + (r / 0.15) ** 2) - 1))
+
+    ini: Initial = measure_initial(arch, F, S, cost)
+    start = arch.defaults()
+    start.update(ini.values)
+    if rotational:
+        start = arch.circular(start)
+    top_names = [p.name for p in arch.params if p.view.value == "top"]
+    free = [p.name for p in arch.params if p.name not in top_names
+            and not (rotational and p.name.startswith("depth_"))]
+    fit = refine(arch, start, free, F, S, rotational, cfg.max_nfev)
+    if fit.rms_mm > 0.08 and (arch.family == "05" or any(k.startswith("z_") for k in free)):
+        # stations of a smooth loft are weak features: also start from stations spread evenly
+        # and from the strongest slope changes of the profiles
+        from pipeline.measure.families import combined_changes, step_px
+
+        zn = sorted((k for k in free if k.startswith("z_")), key=lambda k: int(k[2:]))
+        if zn:
+            bt = fit.params["height"] - sum(fit.params.get(k, 0.0) for k in ("dome_height", "shoulder_height", "neck_height", "cap_height", "cone_height"))
+            starts = [("evenly spread stations", list(np.linspace(0, bt, len(zn) + 2)[1:-1]))]
+            ch = combined_changes(F, S, step_px(code), 6.0, bt - 6.0, thresh=0.01)
+            ch = sorted(z for z, _ in sorted(ch, key=lambda t: -t[1])[: len(zn)])
+            if len(ch) == len(zn):
+                starts.append(("strongest slope changes", ch))
+            # and from the best of a coarse grid of station heights (sizes read there)
+            best, best_c = None, np.inf
+            for combo in itertools.combinations(np.linspace(6.0, bt - 6.0, 14), len(zn)):
+                trial = dict(fit.params)
+                for k, z in zip(zn, combo):
+                    trial[k] = float(z)
+                    trial[f"width_{k[2:]}"] = 2 * float(F.at(z))
+                    trial[f"depth_{k[2:]}"] = 2 * float(S.at(z))
+                c = cost(trial)
+                if c < best_c:
+                    best, best_c = list(combo), c
+            if best is not None:
+                starts.append(("the best of a coarse grid of stations", best))
+            alts = []
+            for how, zs in starts:
+                alt = dict(fit.params)
+                for k, z in zip(zn, zs):
+                    alt[k] = float(z)
+                    alt[f"width_{k[2:]}"] = 2 * float(F.at(z))
+                    alt[f"depth_{k[2:]}"] = 2 * float(S.at(z))
+                if rotational:
+                    alt = arch.circular(alt)
+                alts.append((cost(alt), how, alt))
+            alts.sort(key=lambda t: t[0])
+            for _, how, alt in alts[:2]:  # refine from the two most promising starts
+                fit2 = refine(arch, alt, free, F, S, rotational, cfg.max_nfev)
+                if fit2.rms_mm < fit.rms_mm:
+                    fit = fit2
+                    for k in zn:
+                        ini.trace[k]["feature"] = ini.trace[k]["feature"].split("; refined from")[0] + f"; refined from {how}"
+    params = dict(fit.params)
+    top_fit = {}
+    for name in top_names:
+        if rotational:
+            params[name] = 2.0 if name == "squareness" else params[name]
+            continue
+        if top is None:
+            reasons.append(f"{name} is measured on the top view, which is missing; left at its default {params[name]:g}")
+            continue
+        angles = TOP_ANGLES
+        if name == "squareness":
+            x0 = 3.0
+        else:  # a rounded corner: rays packed over the four corners, where the radius shows
+            a, b = params["width"] / 2, params["depth"] / 2
+            rmax = min(a, b)
+            x0 = corner_radius_initial(top, blobs["top"], a, b)
+            q = np.linspace(np.arctan2(b - rmax, a), np.arctan2(b, a - rmax), 60)
+            angles = np.concatenate([q, np.pi - q, np.pi + q, -q])
+        r = top_radial(top, angles, blobs["top"])
+        v, rms, u = refine_top(arch, params, name, r, angles, x0)
+        params[name] = v
+        top_fit[name] = {"rms_mm": rms, "uncertainty": u}
+        ini.set(name, x0, "top", "section shape fitted to the top outline radius (180 rays)")
+    if rotational:
+        params = arch.circular(params)
+    t2 = time.perf_counter()
+
+    bad = _check_ranges(arch, params)
+    records = []
+    for p in arch.params:
+        tr = ini.trace.get(p.name, {"view": p.view.value, "feature": "refinement only (no direct feature)"})
+        if rotational and p.name.startswith("depth_"):
+            tr = {"view": "front", "feature": f"circular section: equal to width_{p.name[6:]}"}
+        u = fit.uncertainty.get(p.name, top_fit.get(p.name, {}).get("uncertainty"))
+        rec = {"name": p.name, "value": round(params[p.name], 4), "unit": p.unit, "view": tr["view"], "feature": tr["feature"],
+               "initial": round(ini.values.get(p.name, start.get(p.name, p.default)), 4),
+               "uncertainty": None if u is None or not np.isfinite(u) else round(u, 4),
+               "min": p.min, "max": p.max, "in_range": p.name not in bad}
+        if "z_mm" in tr:
+            rec["z_mm"] = tr["z_mm"]
+        if p.name in bad:
+            rec["violation"] = bad[p.name]
+            reasons.append(bad[p.name])
+        if u is not None and (not np.isfinite(u) or u > cfg.max_uncertainty_mm):
+            reasons.append(f"{p.name} cannot be measured reliably from these views (uncertainty {u:.2f} {p.unit})")
+        records.append(rec)
+    if fit.rms_mm > cfg.max_rms_mm:
+        reasons.append(f"archetype {code} does not fit the silhouettes: residual {fit.rms_mm:.2f} mm RMS "
+                       f"(expected under {cfg.max_rms_mm:g} mm)")
+    doc = {
+        "archetype": code, "name": arch.name, "family": arch.family, "rotational": bool(rotational),
+        "top_outline_spread": spread, "units": "mm", "mm_per_px": F.mm_per_px, "step_px": _step(code),
+        "parameters": {k: round(float(v), 4) for k, v in params.items()},
+        "measurements": records,
+        "refinement": {"method": "scipy.optimize.least_squares (trf, soft_l1) over the front/side profiles",
+                       "free": fit.free, "rms_mm": round(fit.rms_mm, 4), "p95_mm": round(fit.p95_mm, 4),
+                       "max_mm": round(fit.max_mm, 4), "nfev": fit.nfev, "converged": fit.success,
+                       "message": fit.message, "top": top_fit},
+        "silhouette": {"height_front_mm": round(F.height, 3), "height_side_mm": round(S.height, 3),
+                       "centre_offset_mm": [round(off[0], 3), round(off[1], 3)], "rows_front": int(len(F.z))},
+        "needs_review": bool(reasons), "review_reasons": reasons, "warnings": warnings + ini.notes,
+        "timings_s": {"profiles": round(t1 - t0, 4), "fit": round(t2 - t1, 4)},
+    }
+    if rotational:
+        doc["profile"] = revolve_profile(F, S, cfg.profile_tolerance_mm, cfg.profile_max_points).round(4).tolist()
+    doc["_profiles"] = (F, S)
+    return doc
+
+
+def _step(code: str) -> int:
+    from pipeline.measure.families import step_px
+
+    return step_px(code)
+
+
+def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
+                  rotational: bool | None = None) -> dict[str, Any]:
+    """Run the measurement stage on ``job_dir/views`` for archetype ``code``; writes
+    ``job_dir/measure/measurements.json`` and ``stage.json``. ``rotational`` None decides from
+    the top view. Returns the measurements document."""
+    cfg = config or MeasureConfig()
+    job_dir = Path(job_dir)
+    views_dir = job_dir / "views"
+    with open_stage(job_dir, STAGE, inputs={"views": str(views_dir), "archetype": code, "rotational": rotational},
+                    config=cfg) as st:
+        views = load_views(views_dir)
+        with st.timed("measure"):
+            doc = measure(views, code, cfg, rotational)
+        doc.pop("_profiles", None)
+        write_json(st.dir / "measurements.json", doc)
+        st.outputs["measurements"] = "measurements.json"
+        st.results.update({"archetype": code, "rotational": doc["rotational"], "parameters": doc["parameters"],
+                           "needs_review": doc["needs_review"], "rms_mm": doc["refinement"]["rms_mm"]})
+        for r in doc["review_reasons"]:
+            st.warn(r)
+        for w in doc["warnings"]:
+            st.warn(w)
+    return doc

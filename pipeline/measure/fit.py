@@ -1,0 +1,152 @@
+"""Refinement: least squares over the archetype's parameters, comparing the model's own
+orthographic silhouettes (`pipeline.measure.shapes`) with the measured half-profiles.
+
+The fit is not bounded by the catalog's ranges (a value outside them is reported by the
+caller, not clamped): only by physical limits (positive sizes).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from pipeline.measure.shapes import make_shape, outline_polylines, polygon_radial, right_chain, ring_polygons, row_mean_half
+from pipeline.measure.silhouette import Profile
+
+#: Weight of the height residual against one profile row.
+HEIGHT_WEIGHT = 8.0
+#: Most rows per view used by the fit (every k-th row beyond it).
+MAX_ROWS = 300
+#: Inflation of the least-squares standard errors for the correlation of neighbouring rows.
+ROW_CORRELATION = 2.0
+#: Robust loss scale, mm: rows farther off than this (corners, steps) count less.
+LOSS_SCALE_MM = 0.15
+
+
+@dataclass
+class FitResult:
+    params: dict[str, float]
+    free: list[str]
+    rms_mm: float            # RMS of the front/side profile residual
+    p95_mm: float
+    max_mm: float
+    uncertainty: dict[str, float]
+    nfev: int
+    success: bool
+    message: str
+
+
+def _rows(P: Profile, max_rows: int = MAX_ROWS) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rows grouped in bins of k consecutive rows (at most ``max_rows`` bins): (bin centre z,
+    mean half-size, bin height mm). The model is averaged over the same bins, so no row's
+    information is dropped."""
+    k = max(1, int(np.ceil(len(P.z) / max_rows)))
+    m = len(P.z) // k * k
+    z = P.z[:m].reshape(-1, k).mean(axis=1)
+    h = P.half[:m].reshape(-1, k).mean(axis=1)
+    return z, h, k * P.mm_per_px
+
+
+def profile_residual(arch, params: Mapping[str, float], F: Profile, S: Profile, rotational: bool,
+                     front_rows=None, side_rows=None) -> np.ndarray:
+    """Model minus measured half-sizes on the front and side rows, and the height residual."""
+    zf, hf, bf = front_rows if front_rows is not None else (F.z, F.half, F.mm_per_px)
+    zs, hs, bs = side_rows if side_rows is not None else (S.z, S.half, S.mm_per_px)
+    shape = make_shape(arch, params, rotational)
+    fp, sp, closed = outline_polylines(shape)
+    if closed:
+        fp = right_chain(fp)
+    rf = row_mean_half(fp, zf, bf) - hf
+    rs = row_mean_half(sp, zs, bs) - hs
+    zmax = float(fp[:, 1].max())
+    return np.concatenate([rf, rs, [HEIGHT_WEIGHT * (zmax - F.z_top)]])
+
+
+def _robust_cost(r: np.ndarray) -> float:
+    z = (np.asarray(r) / LOSS_SCALE_MM) ** 2
+    return float(np.sum(2 * (np.sqrt(1 + z) - 1)))
+
+
+def refine(arch, start: Mapping[str, float], free: list[str], F: Profile, S: Profile,
+           rotational: bool = False, max_nfev: int = 60) -> FitResult:
+    """Least-squares fit of the parameters ``free`` (others held at ``start``)."""
+    fr, sr = _rows(F), _rows(S)
+    base = dict(start)
+    n_res = len(fr[0]) + len(sr[0]) + 1
+    x0 = np.array([base[k] for k in free], float)
+    schema = {p.name: p for p in arch.params}
+    lo = np.array([max(0.05, 0.3 * schema[k].min) for k in free])
+    hi = np.array([2.0 * schema[k].max for k in free])
+    x0 = np.clip(x0, lo + 1e-6, hi - 1e-6)
+
+    def fun(x):
+        p = dict(base)
+        p.update(zip(free, map(float, x)))
+        try:
+            return profile_residual(arch, p, F, S, rotational, fr, sr)
+        except Exception:  # geometry the builder refuses (stations out of order): far off
+            return np.full(n_res, 50.0)
+
+    if free:
+        res = least_squares(fun, x0, bounds=(lo, hi), method="trf", loss="soft_l1", f_scale=LOSS_SCALE_MM,
+                            diff_step=0.02 / np.maximum(np.abs(x0), 1.0), x_scale=np.maximum(np.abs(x0), 1.0) * 0.05, max_nfev=max_nfev)
+        x, nfev, ok, msg, J = res.x, res.nfev, bool(res.success), str(res.message), res.jac
+        r0 = fun(x0)
+        if _robust_cost(r0) < _robust_cost(res.fun):
+            # the fit wandered off (a step into geometry the builder refuses, say): keep the start
+            # and take the Jacobian there for the uncertainty
+            from scipy.optimize._numdiff import approx_derivative
+
+            x, msg = x0, msg + "; the start fitted better and was kept"
+            J = approx_derivative(fun, x0, rel_step=0.02 / np.maximum(np.abs(x0), 1.0), f0=r0, bounds=(lo, hi))
+    else:
+        x, nfev, ok, msg, J = x0, 0, True, "nothing to fit", np.zeros((n_res, 0))
+    params = dict(base)
+    params.update(zip(free, map(float, x)))
+    r = fun(x)[:-1]
+    rms = float(np.sqrt(np.mean(r**2)))
+    unc = {}
+    if free:
+        q = F.mm_per_px / np.sqrt(12.0)  # quantisation of one edge
+        try:
+            cov = np.linalg.pinv(J.T @ J) * max(rms, q) ** 2
+            # neighbouring rows share their edge quantisation (an edge moves one pixel over many
+            # rows): about a quarter of the rows are independent
+            d = np.sqrt(np.clip(np.diag(cov), 0, None)) * ROW_CORRELATION
+        except np.linalg.LinAlgError:
+            d = np.full(len(free), np.inf)
+        unc = {k: float(np.hypot(v, q)) for k, v in zip(free, d)}
+    a = np.abs(r)
+    return FitResult(params, list(free), rms, float(np.percentile(a, 95)), float(a.max()), unc, int(nfev), ok, msg)
+
+
+def refine_top(arch, params: Mapping[str, float], name: str, radial: np.ndarray, angles: np.ndarray,
+               x0: float) -> tuple[float, float, float]:
+    """Fit one section-shape parameter (squareness, corner radius) to the top outline radius
+    along ``angles``; (value, RMS residual mm, uncertainty)."""
+    base = dict(params)
+    schema = {p.name: p for p in arch.params}
+    P = schema[name]
+    lo, hi = P.min * 0.5 if P.min > 0 else 0.0, P.max * 1.5
+
+    def fun(x):
+        p = dict(base)
+        p[name] = float(x[0])
+        try:
+            polys = ring_polygons(make_shape(arch, p, False))
+        except Exception:
+            return np.full(len(angles), 50.0)
+        return polygon_radial(polys, angles) - radial
+
+    x0 = float(np.clip(x0, lo + 1e-6, hi - 1e-6))
+    res = least_squares(fun, [x0], bounds=([lo], [hi]), loss="soft_l1", f_scale=LOSS_SCALE_MM, diff_step=1e-3, max_nfev=40)
+    r = fun(res.x)
+    rms = float(np.sqrt(np.mean(r**2)))
+    J = res.jac
+    try:
+        u = float(np.sqrt(np.linalg.pinv(J.T @ J)[0, 0]) * max(rms, 0.05))
+    except np.linalg.LinAlgError:
+        u = float("inf")
+    return float(res.x[0]), rms, u

@@ -1,0 +1,162 @@
+"""The modeling stage: the archetype builder turns the measured parameters into the model
+(paper, section 3.5).
+
+    from pipeline.model import ModelConfig, build_model
+    result = build_model(Path("job"))    # reads job/measure/ (and job/views/), writes job/model/
+
+Outputs under ``job/model/``: ``model.step`` (mm, Z up, product frame), ``model.glb`` (glTF:
+metres, Y up), ``model.stl`` (mm), ``model.obj`` (quad-dominant, mm), ``params.json``,
+level-of-detail GLBs ``model_lod<N>.glb`` (at most N triangles each, libigl edge-collapse
+decimation), ``model.json`` (archetype, parameters, rotational, ``pose_in_rig`` 4x4 from
+product to rig frame, mesh counts, outputs) and ``stage.json``. ``pose_in_rig`` is the views'
+product frame moved by the measured offset of the silhouettes' centre lines (the model's axis
+is the product's).
+
+Rotational products are revolved from their measured (radius, z) profile (`catalog.revolve`);
+the others are built by their archetype's builder. A parameter outside its range (reported by
+the measurement) is brought to the nearest valid value for the build, and that is written as
+a warning: never silently.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from pipeline.errors import PipelineError, StageInputError
+from pipeline.stage import StageConfig, open_stage, option, read_stage, write_json
+
+__all__ = ["ModelConfig", "ModelError", "build_model", "model_from_measurements", "lod_meshes", "write_glb"]
+
+STAGE = "model"
+# glTF is metres, Y up; the station is millimetres, Z up.
+GLTF_FROM_PRODUCT = np.array([[0.001, 0, 0, 0], [0, 0, 0.001, 0], [0, -0.001, 0, 0], [0, 0, 0, 1]], dtype=float)
+
+
+class ModelError(PipelineError):
+    """The model cannot be built from the measurements."""
+
+
+@dataclass
+class ModelConfig(StageConfig):
+    """Settings of the modeling stage."""
+
+    lods: tuple = option((5000, 2000, 500), "Triangle budgets of the level-of-detail GLBs.")
+    step: bool = option(True, "Also write model.step (needs the CAD kernel: a few seconds).")
+
+
+def _nearest_valid(arch, params: dict[str, float]) -> tuple[dict[str, float], list[str]]:
+    """Parameters brought into their ranges and constraints (in declaration order), and what changed."""
+    out = dict(params)
+    notes = []
+    for p in arch.params:
+        v = out[p.name]
+        lo, hi = p.min, p.max
+        if p.lo is not None:
+            lo = max(lo, p.lo.fn(out))
+        if p.hi is not None:
+            hi = min(hi, p.hi.fn(out))
+        w = min(max(v, lo), hi) if lo <= hi else lo
+        if abs(w - v) > 1e-9:
+            notes.append(f"{p.name} = {v:.3f} {p.unit} is outside [{lo:.3f}, {hi:.3f}] {p.unit}: built with {w:.3f}")
+            out[p.name] = w
+    return out, notes
+
+
+def model_from_measurements(doc: dict[str, Any]):
+    """(catalog Model, warnings) from a measurements document (measure stage)."""
+    import catalog
+
+    code = doc["archetype"]
+    if doc.get("rotational") and doc.get("profile"):
+        prof = np.asarray(doc["profile"], float)
+        return catalog.revolve(prof), []
+    arch = catalog.get(code)
+    params, notes = _nearest_valid(arch, {k: float(v) for k, v in doc["parameters"].items()})
+    try:
+        return arch.build(params, rotational=bool(doc.get("rotational"))), notes
+    except catalog.CatalogError as exc:
+        raise ModelError(f"archetype {code} cannot be built from the measured parameters: {exc}") from exc
+
+
+def lod_meshes(mesh: trimesh.Trimesh, budgets) -> dict[int, trimesh.Trimesh]:
+    """Decimated copies of ``mesh`` with at most each budget of triangles (libigl)."""
+    import igl
+
+    out = {}
+    V = np.asarray(mesh.vertices, float)
+    Fc = np.asarray(mesh.faces, np.int64)
+    for n in sorted(budgets, reverse=True):
+        if len(Fc) <= n:
+            out[n] = mesh.copy()
+            continue
+        r = igl.decimate(V, Fc, int(n))
+        U, G = (r[1], r[2]) if isinstance(r[0], (bool, np.bool_)) else (r[0], r[1])
+        out[n] = trimesh.Trimesh(np.asarray(U), np.asarray(G), process=True)
+    return out
+
+
+def write_glb(mesh: trimesh.Trimesh, path: Path, metadata: dict | None = None) -> int:
+    g = mesh.copy()
+    g.apply_transform(GLTF_FROM_PRODUCT)
+    if metadata:
+        g.metadata = dict(metadata)
+    data = g.export(file_type="glb")
+    Path(path).write_bytes(data)
+    return len(data)
+
+
+def build_model(job_dir: Path, config: ModelConfig | None = None) -> dict[str, Any]:
+    """Run the modeling stage on ``job_dir/measure`` (and the pose from ``job_dir/views``);
+    writes ``job_dir/model``. Returns the model.json document."""
+    cfg = config or ModelConfig()
+    job_dir = Path(job_dir)
+    read_stage(job_dir, "measure")
+    mpath = job_dir / "measure" / "measurements.json"
+    if not mpath.is_file():
+        raise StageInputError(f"{mpath} is missing: the measure stage did not write it")
+    doc = json.loads(mpath.read_text())
+    pose = np.eye(4)
+    vj = job_dir / "views" / "views.json"
+    if vj.is_file():
+        pose = np.asarray(json.loads(vj.read_text()).get("pose_in_rig", np.eye(4).tolist()), float)
+    # the model stands on the silhouettes' axis: the views' product frame moved by the measured
+    # offset of the silhouettes' centre lines
+    off = doc.get("silhouette", {}).get("centre_offset_mm", [0.0, 0.0])
+    shift = np.eye(4)
+    shift[:2, 3] = off
+    pose = pose @ shift
+    with open_stage(job_dir, STAGE, inputs={"measurements": str(mpath), "views": str(vj)}, config=cfg) as st:
+        with st.timed("build"):
+            model, notes = model_from_measurements(doc)
+            mesh = model.mesh
+        for n in notes:
+            st.warn(n)
+        formats = ("step", "glb", "obj", "stl") if cfg.step else ("glb", "obj", "stl")
+        with st.timed("export"):
+            paths = model.export(st.dir, formats)
+        with st.timed("lod"):
+            lods = {}
+            meta = {"archetype": doc["archetype"], "parameters": model.params}
+            for n, m in lod_meshes(mesh, cfg.lods).items():
+                name = f"model_lod{n}.glb"
+                size = write_glb(m, st.dir / name, meta)
+                lods[str(n)] = {"path": name, "triangles": int(len(m.faces)), "bytes": size}
+        qm = model.quad_mesh
+        out = {
+            "archetype": doc["archetype"], "rotational": bool(model.rotational), "parameters": model.params,
+            "pose_in_rig": pose.tolist(), "frame": "product (mm, Z up, base on z = 0); glb: metres, Y up",
+            "outputs": {k: p.name for k, p in paths.items()}, "lods": lods,
+            "mesh": {"triangles": int(len(mesh.faces)), "quads": int(qm.n_quads), "vertices": int(len(mesh.vertices)),
+                     "bytes": int((st.dir / "model.glb").stat().st_size), "watertight": bool(mesh.is_watertight)},
+            "warnings": list(st.warnings),
+        }
+        write_json(st.dir / "model.json", out)
+        st.outputs.update({k: p.name for k, p in paths.items()})
+        st.outputs["model"] = "model.json"
+        st.results.update({"pose_in_rig": pose.tolist(), "mesh": out["mesh"], "lods": lods})
+    return out

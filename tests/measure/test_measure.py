@@ -1,0 +1,182 @@
+"""Measurement, modeling and validation on synthetic ground truth."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+import catalog
+from pipeline.measure import CutOffError, EmptyViewError, UnmeasurableError, measure, measure_views
+from pipeline.measure.shapes import half_size_at, make_shape, outline_polylines
+from pipeline.measure.silhouette import load_views, vertical_profile
+from pipeline.measure.synthetic import write_views
+from pipeline.model import model_from_measurements
+from pipeline.validate import deviation
+
+# A few products per macro family: (code, seed of the random parameters; None = defaults).
+CASES = [
+    ("010101", None), ("010102", 4),
+    ("020101", 1), ("020102", 2), ("020103", 3), ("020104", None),
+    ("030101", None), ("030102", 5),
+    ("040102", 6), ("040303", 7), ("040501", 8),
+    ("050101", 9), ("050204", None),
+]
+
+
+def _errors(doc, truth):
+    return np.array([abs(doc["parameters"][k] - v) for k, v in truth.items()
+                     if catalog.get(doc["archetype"]).schema[k].unit == "mm"])
+
+
+def test_half_profile_is_subpixel(job_factory):
+    job, p, _ = job_factory("020101", {"width": 83.37, "depth": 41.13, "height": 60.07})
+    v = load_views(job / "views")
+    F = vertical_profile(v["front"])
+    S = vertical_profile(v["right"])
+    assert abs(np.median(F.half) - 83.37 / 2) < 0.1
+    assert abs(np.median(S.half) - 41.13 / 2) < 0.1
+    assert abs(F.height - 60.07) < 0.2
+    assert abs(np.median(F.centre)) < 0.1
+
+
+def test_model_silhouette_from_shape_matches_rendering(job_factory):
+    job, p, _ = job_factory("050202")
+    v = load_views(job / "views")
+    F = vertical_profile(v["front"], median_px=1)
+    fp, sp, closed = outline_polylines(make_shape(catalog.get("050202"), p))
+    model = half_size_at(fp, F.z - F.z_bottom, closed)
+    assert np.median(np.abs(model - F.half)) < 0.1
+
+
+@pytest.mark.parametrize("code,seed", CASES)
+def test_measures_known_products(job_factory, code, seed):
+    job, truth, mesh = job_factory(code, seed=seed)
+    doc = measure(load_views(job / "views"), code)
+    e = _errors(doc, truth)
+    assert np.median(e) < 0.3, doc["parameters"]
+    assert e.max() < 1.0, {k: (doc["parameters"][k], truth[k]) for k in truth}
+    assert doc["refinement"]["rms_mm"] < 0.2
+    # a value within its error of a range bound may be reported out of range; nothing else
+    assert not [r for r in doc["review_reasons"] if "out of its range" not in r], doc["review_reasons"]
+    model = model_from_measurements(doc)[0].mesh
+    _, st = deviation(mesh, model)
+    assert st["median_mm"] < 0.3 and st["mean_mm"] < 0.5, st
+    # every parameter is traced to a view and a feature
+    for rec in doc["measurements"]:
+        assert rec["view"] in ("front", "right", "top") and rec["feature"]
+        assert rec["uncertainty"] is not None and rec["uncertainty"] < 2.0
+
+
+def test_section_shape_from_top_view(job_factory):
+    job, truth, _ = job_factory("040101", {**catalog.get("040101").defaults(), "squareness": 4.2})
+    doc = measure(load_views(job / "views"), "040101")
+    assert abs(doc["parameters"]["squareness"] - 4.2) < 0.15
+    assert next(r for r in doc["measurements"] if r["name"] == "squareness")["view"] == "top"
+
+
+def test_rotational_product_is_revolved_from_its_profile(job_factory):
+    job, truth, mesh = job_factory("050103", rotational=True, seed=11)
+    doc = measure(load_views(job / "views"), "050103")
+    assert doc["rotational"]
+    prof = np.asarray(doc["profile"])
+    assert prof[0, 1] == 0.0 and abs(prof[-1, 1] - truth["height"]) < 0.3 and len(prof) <= 40
+    model = catalog.revolve(prof).mesh
+    _, st = deviation(mesh, model)
+    assert st["median_mm"] < 0.3 and st["mean_mm"] < 0.5, st
+    for k in range(3):
+        assert doc["parameters"][f"depth_{k}"] == doc["parameters"][f"width_{k}"]
+
+
+def test_non_round_product_is_not_rotational(job_factory):
+    job, _, _ = job_factory("050101")
+    assert not measure(load_views(job / "views"), "050101")["rotational"]
+
+
+# ------------------------------------------------------------------ bad input
+
+def test_empty_views_raise(job_factory):
+    job, _, _ = job_factory("020101")
+    for name in ("front", "right", "top"):
+        cv2.imwrite(str(job / "views" / f"silhouette_{name}.png"), np.zeros((200, 300), np.uint8))
+    doc = json.loads((job / "views" / "views.json").read_text())
+    for e in doc["views"].values():
+        e["width"], e["height"] = 300, 200
+    (job / "views" / "views.json").write_text(json.dumps(doc))
+    with pytest.raises(EmptyViewError, match="front.*empty"):
+        measure(load_views(job / "views"), "020101")
+
+
+def test_product_cut_off_by_the_border_raises(tmp_path):
+    box = trimesh.creation.box((60, 30, 80))
+    box.apply_translation([0, 0, 40])
+    write_views(box, tmp_path / "views", margin_mm=0.0)
+    with pytest.raises(CutOffError, match="border of the 'front' view"):
+        measure(load_views(tmp_path / "views"), "020101")
+
+
+def test_unknown_code_and_missing_views(job_factory):
+    job, _, _ = job_factory("020101")
+    with pytest.raises(UnmeasurableError, match="unknown archetype code '029999'"):
+        measure(load_views(job / "views"), "029999")
+    with pytest.raises(UnmeasurableError, match="'right' view is missing"):
+        measure({"front": load_views(job / "views")["front"]}, "020101")
+
+
+def test_wrong_archetype_needs_review(job_factory):
+    job, _, _ = job_factory("050204")  # a curved bottle with a cone, measured as a sharp box
+    doc = measure(load_views(job / "views"), "020101")
+    assert doc["needs_review"]
+    assert any("does not fit the silhouettes" in r for r in doc["review_reasons"])
+
+
+def test_out_of_range_is_reported_not_clamped(tmp_path):
+    box = trimesh.creation.box((400, 100, 150))  # wider than a catalog box may be (320 mm)
+    box.apply_translation([0, 0, 75])
+    write_views(box, tmp_path / "views")
+    doc = measure(load_views(tmp_path / "views"), "020101")
+    assert abs(doc["parameters"]["width"] - 400) < 0.3
+    rec = next(r for r in doc["measurements"] if r["name"] == "width")
+    assert not rec["in_range"] and "out of its range" in rec["violation"]
+    assert doc["needs_review"]
+
+
+# ------------------------------------------------------------------ stages
+
+def test_stages_write_their_outputs(job_factory):
+    from pipeline.model import ModelConfig, build_model
+    from pipeline.validate import ValidateConfig, validate
+
+    job, truth, mesh = job_factory("040202", seed=12)
+    mesh.export(job / "reference.ply")
+    doc = measure_views(job, "040202")
+    assert (job / "measure" / "measurements.json").is_file() and (job / "measure" / "stage.json").is_file()
+    out = build_model(job, ModelConfig(step=True))
+    for f in ("model.step", "model.glb", "model.stl", "model.obj", "params.json", "model.json", "stage.json"):
+        assert (job / "model" / f).is_file(), f
+    assert np.allclose(out["pose_in_rig"], np.eye(4), atol=0.2)
+    assert out["mesh"]["triangles"] < 5000 and out["mesh"]["bytes"] < 300_000
+    for n, lod in out["lods"].items():
+        assert lod["triangles"] <= int(n) and (job / "model" / lod["path"]).is_file()
+    assert "v " in (job / "model" / "model.obj").read_text()[:2000]
+    v = validate(job, job / "reference.ply", ValidateConfig(reference_frame="product"))
+    assert v["median_mm"] < 0.3 and v["mean_mm"] < 0.5
+    for f in ("validation.json", "deviation.png", "overlay.png", "stage.json"):
+        assert (job / "validate" / f).is_file(), f
+    st = json.loads((job / "validate" / "stage.json").read_text())
+    assert st["results"]["p95_mm"] >= st["results"]["median_mm"]
+
+
+def test_every_archetype_default_glb_is_light(tmp_path):
+    from pipeline.model import lod_meshes, write_glb
+
+    for a in catalog.archetypes():
+        for rot in ([False, True] if a.can_rotate else [False]):
+            m = a.build(None, rotational=rot).mesh
+            n = write_glb(m, tmp_path / "m.glb")
+            assert len(m.faces) < 5000 and n < 300_000, (a.code, rot, len(m.faces), n)
+    lods = lod_meshes(catalog.build("050302").mesh, (2000, 500))
+    assert len(lods[2000].faces) <= 2000 and len(lods[500].faces) <= 500
+    assert lods[500].is_watertight
