@@ -1,6 +1,8 @@
 """The reconstruct stage on a rendered capture from the simulated rig (CI preset, 25 views)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -14,7 +16,9 @@ from tests.pipeline import synth
 def sim_capture(tmp_path_factory):
     capture = pytest.importorskip("sim.capture")
     root = tmp_path_factory.mktemp("simcap")
-    scan = "/work/shared/validation/real-scans/YcbTomatoSoupCan.ply"
+    scan = Path(__file__).resolve().parents[3] / "shared" / "validation" / "real-scans" / "YcbTomatoSoupCan.ply"
+    if not scan.is_file():
+        pytest.skip(f"real scans not present at {scan.parent}")
     try:
         capture.simulate_capture(root, scan, rig="ci", seed=3, depth=False)
     except Exception as exc:  # no headless OpenGL on this machine
