@@ -10,7 +10,7 @@ import importlib
 from station.cli.apps import app
 
 # Each module registers its commands on the apps of `station.cli.apps`.
-_COMMAND_MODULES = ("catalog_cmd", "sim_cmd", "rig_cmd", "serve_cmd", "process_cmd", "pending_cmd", "train_cmd")
+_COMMAND_MODULES = ("catalog_cmd", "sim_cmd", "rig_cmd", "serve_cmd", "process_cmd", "bench_cmd", "train_cmd")
 
 
 def _load() -> None:

@@ -23,7 +23,3 @@ def emit_json(obj: Any) -> None:
     json.dump(obj, sys.stdout, indent=2, sort_keys=False)
     sys.stdout.write("\n")
 
-
-def not_yet(what: str) -> NoReturn:
-    """For commands whose stage has not been built yet: say so clearly, exit 1."""
-    fail(f"'{what}' is not available in this version of the station yet.", EXIT_FAILURE)

@@ -1,0 +1,67 @@
+"""The pipeline chain on one capture folder (`station process`, `station bench`): the stages
+of `station.stages` after the capture, resumable, and the job's report.json."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Callable
+
+from station.errors import StationError
+
+MODES = ("calibrated", "sfm")
+
+
+class ProcessInputError(StationError):
+    """The capture folder, the job folder or an option is not what `process` expects."""
+
+
+def link_capture(capture_dir: Path, job_dir: Path) -> None:
+    """The job's ``capture/`` is the given capture folder (linked, never copied or changed)."""
+    dest = job_dir / "capture"
+    if dest.is_symlink() and dest.resolve() == capture_dir.resolve():
+        return
+    if dest.exists() or dest.is_symlink():
+        raise ProcessInputError(f"{job_dir} already holds another capture ({dest}); choose an empty job folder")
+    job_dir.mkdir(parents=True, exist_ok=True)
+    os.symlink(capture_dir.resolve(), dest, target_is_directory=True)
+
+
+def process_capture(capture_dir: Path, job_dir: Path, mode: str = "calibrated", archetype: str | None = None,
+                    on_stage: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run reconstruct .. validate on ``capture_dir`` into ``job_dir``; return report.json.
+
+    Finished stages are kept (a job folder resumes after its last finished stage). With
+    ``archetype`` the measurement uses that code instead of the classifier's. Raises
+    ProcessInputError for a bad capture folder or option, and the stages' own errors
+    (`pipeline.errors.PipelineError`) as they come.
+    """
+    from pipeline.stage import write_json
+    from station.stages import STAGES, compose_report, finished
+
+    capture_dir, job_dir = Path(capture_dir), Path(job_dir)
+    if mode not in MODES:
+        raise ProcessInputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if not (capture_dir / "rig.json").is_file() or not (capture_dir / "images").is_dir():
+        raise ProcessInputError(f"{capture_dir} is not a capture folder: expected rig.json and images/")
+    if archetype is not None:
+        import catalog
+
+        try:
+            catalog.get(archetype)
+        except catalog.UnknownArchetype as exc:
+            raise ProcessInputError(str(exc)) from None
+    link_capture(capture_dir, job_dir)
+    if archetype is not None:
+        write_json(job_dir / "overrides.json", {"archetype": archetype})
+    settings = SimpleNamespace(pipeline={"reconstruct": {"mode": mode}})
+    stages = [s for s in STAGES if s.name != "capture"]
+    for st in stages:
+        if finished(job_dir, st.name):
+            continue
+        if on_stage is not None:
+            on_stage(st.name)
+        st.run(job_dir, settings)
+    report = compose_report(job_dir, stages)
+    write_json(job_dir / "report.json", report)
+    return report

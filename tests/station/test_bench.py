@@ -1,0 +1,71 @@
+"""`station bench`, small and real: one synthetic product and one real scan on the CI rig."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from station.bench import BenchConfig, BenchError, run_bench, summarize
+
+SCANS = Path(__file__).resolve().parents[3] / "shared" / "validation" / "real-scans"
+# Regression guard for the whole chain at 320x240 on 25 views. Loose: segmentation of the
+# simulated images still loses product pixels (see the reconstruct stage's notes); tighten
+# as the pipeline improves.
+MAX_MEAN_DEVIATION_MM = 25.0
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    if not (SCANS / "YcbTomatoSoupCan.ply").is_file():
+        pytest.skip(f"real scans not present at {SCANS}")
+    root = tmp_path_factory.mktemp("bench")
+    real = root / "real"
+    real.mkdir()
+    manifest = json.loads((SCANS / "manifest.json").read_text())
+    manifest["items"] = [i for i in manifest["items"] if i["file"] == "YcbTomatoSoupCan.ply"]
+    (real / "manifest.json").write_text(json.dumps(manifest))
+    shutil.copy(SCANS / "YcbTomatoSoupCan.ply", real)
+    cfg = BenchConfig(out=root / "out", synthetic=1, seed=0, real=real, rig="ci", width=320, height=240,
+                      given_code=True)
+    return run_bench(cfg, log=lambda s: None), root / "out"
+
+
+def test_bench_runs_and_reports(bench):
+    doc, out = bench
+    assert (out / "bench.md").read_text().startswith("# Benchmark")
+    assert json.loads((out / "bench.json").read_text()) == doc
+    assert [e["source"] for e in doc["products"]] == ["synthetic", "real"]
+    for e in doc["products"]:
+        assert e["ok"], e.get("error")
+        assert e["timings_s"]["total"] > 0
+        if e["catalogable"]:  # a model was built and validated against the truth mesh
+            assert set(e["deviation_mm"]) == {"median", "mean", "p95", "max"}
+            assert all(np.isfinite(v) for v in e["deviation_mm"].values())
+            assert e["deviation_mm"]["mean"] < MAX_MEAN_DEVIATION_MM, e
+            assert e["mesh"]["triangles"] and e["mesh"]["reference_triangles"]
+    syn = doc["products"][0]
+    assert syn["catalogable"] and "deviation_mm" in syn
+    assert syn["archetype"] == syn["expected"]["archetype"] and syn["code_ok"]
+    assert set(syn["param_abs_err_mm"]) <= set(syn["expected"]["parameters"])
+
+
+def test_bench_summary_is_recomputable_from_the_job_folders(bench):
+    doc, out = bench
+    assert summarize(doc["products"]) == doc["summary"]
+    for e in doc["products"]:
+        if "deviation_mm" not in e:
+            continue
+        val = json.loads((out / e["folder"] / "job" / "validate" / "validation.json").read_text())
+        assert val["mean_mm"] == e["deviation_mm"]["mean"]
+        report = json.loads((out / e["folder"] / "job" / "report.json").read_text())
+        assert report["archetype"] == e["archetype"]
+
+
+def test_bench_bad_input(tmp_path):
+    with pytest.raises(BenchError, match="nothing to run"):
+        run_bench(BenchConfig(out=tmp_path))
+    with pytest.raises(BenchError, match="manifest"):
+        run_bench(BenchConfig(out=tmp_path, real=tmp_path))
