@@ -1,0 +1,214 @@
+"""The synthetic training set: orthographic silhouettes of catalog products at random
+in-range parameters and of not-catalogable shapes, with the augmentations of the paper
+(black-and-white silhouettes, black padding so a random rotation cuts nothing, 1:1, resize)
+and those a real station meets (small tilts of the product on the plate, slight
+perspective, noisy reconstruction edges).
+
+Views are rendered as the views stage renders a perfect reconstruction: the product is
+placed by the same `product_pose` (footprint principal axes, long axis along X) and drawn
+by the same orthographic rasteriser. Products are split 70/20/10 into train / validation /
+test by product (all the images of one product fall in one split).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import cv2
+import numpy as np
+import trimesh
+from trimesh.transformations import rotation_matrix
+
+from pipeline.classify import labels, preprocess, shapes
+
+RENDER_PX = 160  # pixels along the product's largest extent when rendering
+SPLITS = ("train", "val", "test")
+SPLIT_FRACTIONS = (0.7, 0.2, 0.1)
+ROTATIONAL_SHARE = 0.3  # share of family 04/05 products built with circular sections
+
+
+@dataclass
+class ProductSpec:
+    """One synthetic product: a catalog code (or None for not catalogable) and how to build it."""
+
+    index: int
+    code: str | None
+    kind: str
+    """'catalog', 'rotational' or a negative shape kind."""
+    seed: int
+
+
+def plan(seed: int, per_first_level: int, negatives: int) -> list[ProductSpec]:
+    """Products to generate: `per_first_level` per first-level class (archetypes drawn
+    uniformly inside it, families 04/05 partly rotational) and `negatives` not catalogable."""
+    import catalog
+
+    rng = np.random.default_rng(seed)
+    by_fl: dict[str, list[str]] = {}
+    for c in labels.all_codes():
+        by_fl.setdefault(c[:4], []).append(c)
+    specs: list[ProductSpec] = []
+    for fl in sorted(by_fl):
+        codes = by_fl[fl]
+        for k in range(per_first_level):
+            code = codes[k % len(codes)]
+            rot = catalog.get(code).can_rotate and rng.random() < ROTATIONAL_SHARE
+            specs.append(ProductSpec(len(specs), code, "rotational" if rot else "catalog", int(rng.integers(2**31))))
+    for k in range(negatives):
+        specs.append(ProductSpec(len(specs), None, shapes.KINDS[k % len(shapes.KINDS)], int(rng.integers(2**31))))
+    return specs
+
+
+def split_of(specs: list[ProductSpec], seed: int) -> dict[int, str]:
+    """70/20/10 by product, stratified by first-level class (or not catalogable)."""
+    rng = np.random.default_rng(seed + 7919)
+    groups: dict[str, list[int]] = {}
+    for s in specs:
+        groups.setdefault(s.code[:4] if s.code else "neg", []).append(s.index)
+    out: dict[int, str] = {}
+    for g in sorted(groups):
+        idx = np.array(groups[g])
+        rng.shuffle(idx)
+        n = len(idx)
+        n_tr = int(round(n * SPLIT_FRACTIONS[0]))
+        n_va = int(round(n * SPLIT_FRACTIONS[1]))
+        for j, i in enumerate(idx):
+            out[int(i)] = "train" if j < n_tr else "val" if j < n_tr + n_va else "test"
+    return out
+
+
+def build_mesh(spec: ProductSpec) -> trimesh.Trimesh:
+    rng = np.random.default_rng(spec.seed)
+    if spec.code is None:
+        return shapes.negative(rng, spec.kind)[1]
+    import catalog
+
+    a = catalog.get(spec.code)
+    rot = spec.kind == "rotational"
+    return a.build(a.sample(rng, rotational=rot), rotational=rot).mesh
+
+
+def tilt(mesh: trimesh.Trimesh, rng: np.random.Generator, max_deg: float) -> trimesh.Trimesh:
+    """The mesh leaning by up to `max_deg` degrees (a product not quite upright), back on z = 0."""
+    m = mesh.copy()
+    ang = np.radians(rng.uniform(0, max_deg))
+    az = rng.uniform(0, 2 * np.pi)
+    m.apply_transform(rotation_matrix(ang, [np.cos(az), np.sin(az), 0]))
+    m.apply_transform(rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1]))  # any yaw on the plate
+    m.apply_translation([0, 0, -m.bounds[0, 2]])
+    return m
+
+
+def render_silhouettes(mesh: trimesh.Trimesh, names: Iterable[str] = ("front", "right", "top", "bottom"),
+                       px: int = RENDER_PX) -> dict[str, np.ndarray]:
+    """Orthographic silhouettes of a plate-frame mesh as the views stage makes them."""
+    from pipeline.views import render_ortho
+    from pipeline.views.orient import product_pose
+
+    # the pose is scale-free but for the origin: find it on a mesh scaled to a small
+    # footprint (the footprint raster is the costly part), then scale the origin back
+    k = 80.0 / max(float(max(mesh.extents[:2])), 1e-6)
+    small = mesh.copy()
+    small.apply_scale(k)
+    pose = product_pose(small)
+    pose[:3, 3] /= k
+    m = mesh.copy()
+    m.apply_transform(np.linalg.inv(pose))
+    mm_per_px = float(max(m.extents)) / px
+    return {n: render_ortho(m, n, mm_per_px, margin_mm=2 * mm_per_px).silhouette for n in names}
+
+
+def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, upright_first: bool = True) -> list[dict]:
+    """`variants` renderings (the first upright unless not `upright_first`, the others tilted)
+    as canvases + features."""
+    mesh = build_mesh(spec)
+    rng = np.random.default_rng(spec.seed + 1)
+    out = []
+    for v in range(variants):
+        m = mesh if (v == 0 and upright_first) else tilt(mesh, rng, max_tilt_deg)
+        cans, feats = preprocess.product_inputs(render_silhouettes(m))
+        out.append({"canvases": cans, "features": feats})
+    return out
+
+
+# ---- 2-D augmentation (online, per epoch) -------------------------------------------
+
+def augment(canvas: np.ndarray, rng: np.random.Generator, rot_deg: float = 6.0, persp: float = 0.03,
+            edge_px: float = 1.5) -> np.ndarray:
+    """Random in-plane rotation and slight perspective (the black padding keeps the shape
+    whole), then noisy edges (erode/dilate and a smooth random boundary), on a uint8 canvas."""
+    n = canvas.shape[0]
+    src = np.float32([[0, 0], [n, 0], [n, n], [0, n]])
+    dst = src + rng.uniform(-persp, persp, size=(4, 2)).astype(np.float32) * n
+    c = n / 2
+    a = np.radians(rng.uniform(-rot_deg, rot_deg))
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]], np.float32)
+    dst = (dst - c) @ R.T + c
+    H = cv2.getPerspectiveTransform(src, dst.astype(np.float32))
+    img = cv2.warpPerspective(canvas.astype(np.float32) / 255.0, H, (n, n), flags=cv2.INTER_LINEAR, borderValue=0)
+    # noisy edges: blur, add a smooth noise field, threshold
+    noise = cv2.resize(rng.normal(0, 1, (n // 8, n // 8)).astype(np.float32), (n, n), interpolation=cv2.INTER_CUBIC)
+    sig = max(0.5, edge_px)
+    img = cv2.GaussianBlur(img, (0, 0), sig)
+    thr = 0.5 + rng.uniform(-0.15, 0.15) + 0.12 * noise * rng.uniform(0, 1)
+    out = (img > thr).astype(np.uint8) * 255
+    if rng.random() < 0.2:  # specks of reconstruction noise
+        k = int(rng.integers(1, 4))
+        for _ in range(k):
+            y, x = rng.integers(0, n, 2)
+            cv2.circle(out, (int(x), int(y)), int(rng.integers(1, 3)), 255 if rng.random() < 0.5 else 0, -1)
+    return out
+
+
+def _render_args(args: tuple) -> list[dict]:
+    return render_product(*args)
+
+
+# ---- the dataset on disk -------------------------------------------------------------
+
+def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, variants: int = 2,
+             workers: int = 1, log=print, upright_first: bool = True) -> Path:
+    """Render the dataset into ``out_dir/dataset.npz`` (+ ``dataset.json``); returns the npz path."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    specs = plan(seed, per_first_level, negatives)
+    split = split_of(specs, seed)
+    if workers > 1:
+        from multiprocessing import get_context
+
+        rendered = []
+        with get_context("fork").Pool(workers) as pool:
+            for i, r in enumerate(pool.imap(_render_args, [(s, variants, 3.0, upright_first) for s in specs], chunksize=4)):
+                rendered.append(r)
+                if log and (i + 1) % 100 == 0:
+                    log(f"rendered {i + 1}/{len(specs)} products")
+    else:
+        rendered = []
+        for i, s in enumerate(specs):
+            rendered.append(render_product(s, variants, 3.0, upright_first))
+            if log and (i + 1) % 100 == 0:
+                log(f"rendered {i + 1}/{len(specs)} products")
+    names = ("front", "right", "top", "bottom")
+    X, F, prod = [], [], []
+    for s, rs in zip(specs, rendered):
+        for r in rs:
+            X.append(np.stack([r["canvases"][n] for n in names]))
+            F.append(r["features"])
+            prod.append(s.index)
+    path = out_dir / "dataset.npz"
+    np.savez_compressed(
+        path, images=np.asarray(X, np.uint8), features=np.asarray(F, np.float32), product=np.asarray(prod, np.int32),
+        code=np.array([s.code or "" for s in specs]), kind=np.array([s.kind for s in specs]),
+        split=np.array([split[s.index] for s in specs]), views=np.array(names))
+    (out_dir / "dataset.json").write_text(json.dumps({
+        "seed": seed, "per_first_level": per_first_level, "negatives": negatives, "variants": variants,
+        "products": len(specs), "images": len(X), "upright_first": upright_first, "canvas": preprocess.CANVAS,
+        "splits": {k: sum(1 for v in split.values() if v == k) for k in SPLITS}}, indent=2))
+    return path
+
+
+def load(path: Path) -> dict[str, np.ndarray]:
+    d = np.load(path)
+    return {k: d[k] for k in d.files}

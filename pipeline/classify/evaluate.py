@@ -1,0 +1,242 @@
+"""Evaluation of a trained cascade (onnxruntime) on a held-out synthetic set, confusion
+matrices (plots like the paper's Figure 7) and the report ``classifier.md``."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.classify import dataset, labels, preprocess
+from pipeline.classify.runtime import Cascade
+
+VIEWS = ("front", "right", "top", "bottom")
+NOT_CAT = "not cat."
+
+
+def evaluate(cascade: Cascade, data_path: Path, variant: int = 1, seed: int = 12345) -> dict[str, Any]:
+    """Run the cascade on every product of a dataset (its `variant`-th rendering, tilted when
+    1, with one fixed random augmentation: rotation, perspective, noisy edges)."""
+    data = dataset.load(data_path)
+    rng = np.random.default_rng(seed)
+    prod = data["product"]
+    rows = []
+    t_net = 0.0
+    for p in range(len(data["code"])):
+        idx = np.flatnonzero(prod == p)
+        i = idx[min(variant, len(idx) - 1)]
+        cans = {}
+        for k, v in enumerate(VIEWS):
+            c = dataset.augment(data["images"][i, k], rng)
+            cans[v] = c if c.any() else data["images"][i, k]
+        feats = preprocess.symmetry_features(cans)
+        img = np.stack([preprocess.to_input(cans[v], cascade.size) for v in cascade.views])[None]
+        t0 = time.perf_counter()
+        lo = cascade.logits_batch(img, feats[None])
+        t_net += time.perf_counter() - t0
+        res = cascade.decide({k: v[0] for k, v in lo.items()}, cans, feats)
+        truth = str(data["code"][p]) or None
+        rows.append({"product": p, "truth": truth, "kind": str(data["kind"][p]), "catalogable": res.catalogable,
+                     "archetype": res.archetype, "first_level": res.first_level, "rotational": res.rotational,
+                     "confidence": res.confidence, "needs_review": res.needs_review,
+                     "candidates": [c["archetype"] for c in res.candidates]})
+    return {"rows": rows, "metrics": metrics(rows), "network_ms_per_product": 1000 * t_net / max(len(rows), 1)}
+
+
+def _frac(a: list[bool]) -> tuple[int, int, float | None]:
+    return int(sum(a)), len(a), (round(float(np.mean(a)), 4) if a else None)
+
+
+def metrics(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    cat = [r for r in rows if r["truth"]]
+    fam45 = [r for r in cat if r["truth"][:2] in ("04", "05")]
+    m = {
+        "products": len(rows),
+        "catalogable": _frac([bool(r["catalogable"]) == bool(r["truth"]) for r in rows]),
+        "first_level_04_05": _frac([r["first_level"] == r["truth"][:4] for r in fam45]),
+        "first_level_all": _frac([r["first_level"] == r["truth"][:4] for r in cat]),
+        "family": _frac([(r["archetype"] or "")[:2] == r["truth"][:2] for r in cat]),
+        "code": _frac([r["archetype"] == r["truth"] for r in cat]),
+        "rotational": _frac([r["rotational"] == (r["kind"] == "rotational") for r in cat]),
+        "needs_review": _frac([r["needs_review"] for r in rows]),
+        "right_when_not_review": _frac([(r["archetype"] == r["truth"]) if r["truth"] else (not r["catalogable"])
+                                        for r in rows if not r["needs_review"]]),
+        "truth_in_candidates_when_review": _frac([r["truth"] in r["candidates"] for r in rows if r["needs_review"]]),
+    }
+    return m
+
+
+def confusion(rows: list[dict[str, Any]], key: str, classes: list[str]) -> np.ndarray:
+    """(n, n) counts, row = truth, column = prediction; `key` 'first_level' or 'catalogable'."""
+    ix = {c: i for i, c in enumerate(classes)}
+    M = np.zeros((len(classes), len(classes)), int)
+    for r in rows:
+        if key == "catalogable":
+            t, p = ("catalogable" if r["truth"] else NOT_CAT), ("catalogable" if r["catalogable"] else NOT_CAT)
+        elif key == "first_level":
+            t = r["truth"][:4] if r["truth"] else NOT_CAT
+            p = r["first_level"] or NOT_CAT
+        else:
+            t, p = r["truth"] or NOT_CAT, r["archetype"] or NOT_CAT
+        if t in ix:
+            M[ix[t], ix.get(p, ix.get(NOT_CAT, 0))] += 1
+    return M
+
+
+def plot_confusion(M: np.ndarray, classes: list[str], title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(classes)
+    fig, ax = plt.subplots(figsize=(max(4, 0.45 * n + 2), max(3.5, 0.45 * n + 1.5)), dpi=110)
+    ax.imshow(M, cmap="Blues")
+    for i in range(n):
+        for j in range(n):
+            if M[i, j]:
+                ax.text(j, i, str(M[i, j]), ha="center", va="center", fontsize=7,
+                        color="white" if M[i, j] > M.max() / 2 else "black")
+    ax.set_xticks(range(n), classes, rotation=90, fontsize=7)
+    ax.set_yticks(range(n), classes, fontsize=7)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_confusions(rows: list[dict[str, Any]], out_dir: Path) -> dict[str, str]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fl = list(labels.first_levels())
+    fl45 = [c for c in fl if c[:2] in ("04", "05")]
+    figs = {}
+    specs = [("catalogable", "catalogable", ["catalogable", NOT_CAT], "stage 1: catalogable or not"),
+             ("first_level_04_05", "first_level", fl45,
+              "stage 2: first-level features of families 04 and 05 (cf. paper Fig. 7)"),
+             ("first_level", "first_level", fl + [NOT_CAT], "stage 2: family and first level (whole cascade)"),
+             ("code", "code", list(labels.all_codes()) + [NOT_CAT], "whole cascade: six-digit code")]
+    for name, key, classes, title in specs:
+        M = confusion([r for r in rows if key != "first_level" or name != "first_level_04_05"
+                       or (r["truth"] or "")[:2] in ("04", "05")], key, classes)
+        f = out_dir / f"confusion_{name}.png"
+        plot_confusion(M, classes, title, f)
+        figs[name] = f.name
+    return figs
+
+
+def _pct(t: tuple | list | None) -> str:
+    if not t or t[2] is None:
+        return "-"
+    return f"{100 * t[2]:.1f}% ({t[0]}/{t[1]})"
+
+
+def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], figs: dict[str, str],
+                 fig_dir_rel: str, extra: dict[str, Any] | None = None) -> None:
+    """``classifier.md``: the dataset, the network, per-stage accuracy and the confusion matrices."""
+    tr = manifest["training"]
+    m = heldout["metrics"]
+    lines = [
+        "# The classifier cascade",
+        "",
+        "Generated by `station train`. Method: paper, section 3.3. The station classifies every product with a",
+        "cascade of three stages on its orthographic silhouettes (views stage): (1) catalogable or not, from the",
+        "silhouettes and PCA symmetry measures (mirror overlap about the vertical and principal axes, tilt of the",
+        "principal axis, elongation, centroid offset); (2) macro family and first-level features; (3)",
+        "second-level features, among the codes the catalog holds under the chosen first level. Products whose",
+        "top and bottom silhouettes overlap a circle by at least 95% take the rotational path (families 04/05",
+        "only; the model stage revolves the measured profile). Confidences are temperature-scaled softmax",
+        "probabilities; below the threshold (0.8) at any stage the product goes to `needs_review` with the three",
+        "most likely candidates (the candidates are ranked by P(catalogable) x P(first level) x P(second level)).",
+        "",
+        "## Network",
+        "",
+        f"- {manifest['architecture']}; {manifest['parameters']:,} parameters; input {len(manifest['views'])} x "
+        f"{manifest['input']} x {manifest['input']} (views {', '.join(manifest['views'])}) plus "
+        f"{manifest['n_features']} symmetry features joined before the heads.",
+        "- One shared backbone with one head per stage instead of one network per stage: one forward pass per",
+        "  product for the whole cascade, a third of the training cost of three networks on this machine's two",
+        "  cores. Separate networks per stage were not trained and compared.",
+        f"- Trained with plain PyTorch on CPU ({tr['epochs_run']} epochs, batch {tr['batch']}, AdamW, warm-up and cosine decay from lr "
+        f"{tr['lr']}), {tr['seconds'] / 60:.1f} min; exported to ONNX (`{manifest['model']}`, "
+        f"{next(iter(manifest['files'].values()))['bytes'] / 1e6:.1f} MB), run with onnxruntime.",
+        f"- Temperatures (fitted on the validation split): "
+        + ", ".join(f"{h} {s['temperature']}" for h, s in manifest["stages"].items()) + ".",
+        "",
+        "## Training set",
+        "",
+        f"- Data seed {tr['data_seed']}: {tr['products']} products ({tr['per_first_level']} per first-level class, "
+        f"archetypes uniform within it, 30% of families 04/05 with circular sections; {tr['negatives']} not "
+        f"catalogable: blobs, jugs with handles, cans with spouts, trigger sprayers, figurines, animals, tool-like "
+        f"L shapes), {tr['variants']} renderings each (upright and tilted by up to 3 degrees at a random yaw),"
+        f" {tr['images']} images.",
+        f"- Split by product 70/20/10: {tr['split_products']} products; {tr['split_images']} images.",
+        "- Views are rendered like the views stage renders a perfect reconstruction (same `product_pose`, same",
+        "  orthographic rasteriser), then standardised as in the paper's Figure 6: black-and-white silhouettes,",
+        "  black padding (the product's largest extent is 1/1.3 of the canvas, one scale for all views of a",
+        "  product), 1:1, resize. Online augmentation every epoch: in-plane rotation up to 6 degrees, slight",
+        "  perspective (corners moved by up to 3%), noisy edges (blur, random threshold, smooth noise, specks).",
+        "- Not done: rendering every training product through the whole simulated rig and the reconstruction",
+        "  (visual-hull artefacts are only imitated by the edge noise); it is too slow for now.",
+        "",
+        "## Accuracy",
+        "",
+        "Validation and test splits (images of the training seed's products, augmented), per head:",
+        "",
+        "| stage | validation | test |",
+        "| --- | --- | --- |",
+    ]
+    for h, s in manifest["stages"].items():
+        a = s["accuracy"]
+        lines.append(f"| {h} | {100 * a['val']:.1f}% | {100 * a['test']:.1f}% |" if a["val"] is not None else f"| {h} | - | - |")
+    hs = manifest.get("heldout", {})
+    lines += [
+        "",
+        f"Held-out synthetic set: data seed {hs.get('data_seed', '?')} (never used in training), "
+        f"{m['products']} products, each tilted and augmented once; whole cascade (onnxruntime):",
+        "",
+        "| measure | result |",
+        "| --- | --- |",
+        f"| catalogable or not | {_pct(m['catalogable'])} |",
+        f"| first level, families 04 and 05 | {_pct(m['first_level_04_05'])} |",
+        f"| first level, all families | {_pct(m['first_level_all'])} |",
+        f"| macro family | {_pct(m['family'])} |",
+        f"| six-digit code | {_pct(m['code'])} |",
+        f"| rotational path right | {_pct(m['rotational'])} |",
+        f"| sent to review | {_pct(m['needs_review'])} |",
+        f"| right when not sent to review | {_pct(m['right_when_not_review'])} |",
+        f"| truth among the 3 candidates when sent to review | {_pct(m['truth_in_candidates_when_review'])} |",
+        "",
+    ]
+    for name, f in figs.items():
+        lines += [f"![{name}]({fig_dir_rel}/{f})", ""]
+    lines += ["## Latency and real scans", "",
+              f"`benchmarks/classify.py --docs docs` measures the whole cascade per product and classifies the real",
+              f"scans of `validation/real-scans` through the simulated rig; it writes [{fig_dir_rel}/benchmark.md]"
+              f"({fig_dir_rel}/benchmark.md).", ""]
+    lines += ["## Reproducing", "",
+              "    pip install -e '.[train]'      # torch 2.13 (CPU build) and onnx",
+              "    station train --out /tmp/train --time-limit 600 --docs docs --install   # the shipped run",
+              "",
+              "renders both sets, trains, evaluates the exported ONNX model on the held-out set with onnxruntime,",
+              "writes this page and its plots, and copies `cascade.onnx` and `MANIFEST.json` into",
+              "`pipeline/classify/models` (the station refuses a model whose sha256 differs from the manifest's).",
+              f"Recorded run: training {tr['seconds'] / 60:.1f} min"
+              + (f" (limited to {tr['time_limit_s'] / 60:.0f} min of training)" if tr.get("time_limit_s") else "")
+              + " on two shared CPU cores.", "",
+              "## Known limits", "",
+              "- The training images are orthographic renderings of the exact meshes with imitated reconstruction",
+              "  noise, not the visual hulls of simulated captures; the real-scan check goes through the rig.",
+              "- The rotational path still names a code with the CNN heads (restricted to families 04/05), so that",
+              "  the operator sees one; the model stage revolves the measured profile for such products.",
+              "- The not-catalogable class is only as wide as the shape generators (blobs, handles, spouts,",
+              "  sprayers, figurines, animals, tools); an unseen kind of asymmetric product may pass stage 1.",
+              ""]
+    if extra:
+        for title, body in extra.items():
+            lines += [f"## {title}", "", body, ""]
+    Path(path).write_text("\n".join(lines) + "\n")

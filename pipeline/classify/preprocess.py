@@ -1,0 +1,116 @@
+"""From orthographic silhouettes to classifier inputs (paper, section 3.3, Figure 6).
+
+Every view of a product is cropped to its silhouette and centred on a square black canvas
+whose side is the product's largest view extent times `PAD` (one scale for all the views
+of a product, so their proportions survive; the black border lets a random rotation cut
+nothing), then resized to the network input (1:1, `INPUT` pixels). The same function
+feeds training and inference.
+
+PCA symmetry measures (the first stage's extra features): for the front, side and top
+views, the mirror overlap (IoU) of the silhouette with itself about its vertical axis
+through the centroid and about its principal axis, the tilt of the principal axis, the
+eigenvalue ratio and the centroid's offset from the box centre; for the top and bottom
+views the overlap with the circle of equal area (the rotational test).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+CANVAS = 128
+INPUT = 96
+PAD = 1.3
+VIEW_NAMES = ("front", "rear", "left", "right", "top", "bottom")
+N_FEATURES = 17
+
+
+def _bbox(sil: np.ndarray) -> tuple[int, int, int, int]:
+    rows = np.flatnonzero(sil.any(axis=1))
+    cols = np.flatnonzero(sil.any(axis=0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+def canvases(sils: dict[str, np.ndarray], names: tuple[str, ...], size: int = CANVAS) -> dict[str, np.ndarray]:
+    """(size, size) uint8 0/255 canvases of the named views, one common scale."""
+    boxes = {n: _bbox(sils[n]) for n in names}
+    side = max(max(b[1] - b[0], b[3] - b[2]) for b in boxes.values()) * PAD
+    scale = size / side
+    out = {}
+    for n in names:
+        y0, y1, x0, x1 = boxes[n]
+        crop = sils[n][y0:y1, x0:x1].astype(np.uint8) * np.uint8(255)
+        h, w = crop.shape
+        nh, nw = max(1, int(round(h * scale))), max(1, int(round(w * scale)))
+        small = cv2.resize(crop, (nw, nh), interpolation=cv2.INTER_AREA)
+        can = np.zeros((size, size), np.uint8)
+        oy, ox = (size - nh) // 2, (size - nw) // 2
+        can[oy:oy + nh, ox:ox + nw] = np.where(small >= 128, 255, 0).astype(np.uint8)
+        out[n] = can
+    return out
+
+
+def to_input(canvas: np.ndarray, size: int = INPUT) -> np.ndarray:
+    """(size, size) float32 in [0, 1] from a uint8 canvas."""
+    return cv2.resize(canvas.astype(np.float32) / 255.0, (size, size), interpolation=cv2.INTER_AREA)
+
+
+def _pca(sil: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ys, xs = np.nonzero(sil)
+    P = np.stack([xs, ys], 1).astype(np.float64)
+    c = P.mean(axis=0)
+    ev, evec = np.linalg.eigh(np.cov((P - c).T) + 1e-9 * np.eye(2))
+    return c, ev, evec
+
+
+def _mirror_iou(sil: np.ndarray, c: np.ndarray, axis: np.ndarray) -> float:
+    """IoU of the silhouette with its reflection about the line through c along `axis`."""
+    a = axis / np.linalg.norm(axis)
+    R = 2 * np.outer(a, a) - np.eye(2)  # reflection about the line
+    t = c - R @ c
+    M = np.hstack([R, t[:, None]]).astype(np.float32)
+    s = sil.astype(np.uint8)
+    m = cv2.warpAffine(s, M, (s.shape[1], s.shape[0]), flags=cv2.INTER_NEAREST, borderValue=0)
+    inter = np.count_nonzero(s & m)
+    union = np.count_nonzero(s | m)
+    return inter / max(union, 1)
+
+
+def circle_iou(sil: np.ndarray) -> float:
+    """IoU of a silhouette with the circle of the same area at its centroid."""
+    ys, xs = np.nonzero(sil)
+    if xs.size == 0:
+        return 0.0
+    cx, cy = xs.mean(), ys.mean()
+    r = np.sqrt(xs.size / np.pi)
+    yy, xx = np.mgrid[0:sil.shape[0], 0:sil.shape[1]]
+    disk = (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+    s = sil > 0
+    return float(np.count_nonzero(s & disk) / max(np.count_nonzero(s | disk), 1))
+
+
+def symmetry_features(cans: dict[str, np.ndarray]) -> np.ndarray:
+    """(N_FEATURES,) float32 PCA symmetry measures of the front, right, top and bottom canvases."""
+    f: list[float] = []
+    for n in ("front", "right", "top"):
+        s = cans[n] > 0
+        c, ev, evec = _pca(s)
+        major = evec[:, 1]
+        vertical = np.array([0.0, 1.0]) if n != "top" else np.array([1.0, 0.0])
+        tilt = abs(float(major[0] * vertical[1] - major[1] * vertical[0]))  # |sin| to the reference axis
+        f.append(_mirror_iou(s, c, np.array([0.0, 1.0])))  # about the vertical through the centroid
+        f.append(_mirror_iou(s, c, major))
+        ratio = float(np.sqrt(ev[0] / ev[1]))
+        # the principal axis is only defined for an elongated silhouette: weight by elongation
+        f.append((min(tilt, 1 - tilt) if n == "top" else tilt) * (1 - ratio))
+        f.append(ratio)
+        y0, y1, x0, x1 = _bbox(s)
+        f.append(abs(c[0] - (x0 + x1 - 1) / 2) / max(x1 - x0, 1))
+    f.append(circle_iou(cans["top"] > 0))
+    f.append(_mirror_iou(cans["top"] > 0, _pca(cans["top"] > 0)[0], np.array([1.0, 0.0])))
+    return np.asarray(f, np.float32)
+
+
+def product_inputs(sils: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Canvases of every view the cascade uses and the symmetry features."""
+    cans = canvases(sils, ("front", "right", "top", "bottom"))
+    return cans, symmetry_features(cans)

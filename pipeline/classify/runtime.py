@@ -1,0 +1,192 @@
+"""The classifier cascade at inference: onnxruntime only (no torch).
+
+    cascade = Cascade.load()                   # pipeline/classify/models, checksums verified
+    result = cascade.classify(silhouettes)     # {'front': bool array, 'right': ..., 'top': ..., 'bottom': ...}
+
+Stages (paper, section 3.3): (1) catalogable or not, from the silhouettes and the PCA
+symmetry measures; (2) macro family and first-level features; (3) second-level features,
+among the codes the catalog holds under the chosen first level. Products whose top and
+bottom silhouettes are circles take the rotational path: families 04/05 only, modeled by
+revolving the measured profile. Confidences are softmax probabilities after temperature
+scaling (fitted on the validation split); a product whose confidence at any stage falls
+below the threshold is flagged ``needs_review`` with its three most likely candidates.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.classify import labels, preprocess
+from pipeline.classify.errors import ModelChecksumError, ModelError
+
+MODELS_DIR = Path(__file__).with_name("models")
+MANIFEST = "MANIFEST.json"
+ROTATIONAL_FAMILIES = ("04", "05")
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_manifest(models_dir: Path = MODELS_DIR, verify: bool = True) -> dict[str, Any]:
+    """MANIFEST.json of a model folder; with `verify`, every model file's size and sha256 checked."""
+    models_dir = Path(models_dir)
+    path = models_dir / MANIFEST
+    if not path.is_file():
+        raise ModelError(f"{path} is missing: no classifier models in {models_dir} (run `station train`)")
+    try:
+        man = json.loads(path.read_text())
+        files = man["files"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise ModelError(f"{path} is not a classifier manifest (expected JSON with 'files'): {exc}") from exc
+    if verify:
+        for name, meta in files.items():
+            f = models_dir / name
+            if not f.is_file():
+                raise ModelError(f"model file {f} listed in {path} is missing")
+            got = sha256(f)
+            if got != meta["sha256"]:
+                raise ModelChecksumError(
+                    f"model file {f} has sha256 {got}, but {path} expects {meta['sha256']}: refusing a model "
+                    f"that is not the one trained and recorded")
+    return man
+
+
+def softmax(z: np.ndarray, t: float = 1.0) -> np.ndarray:
+    z = np.asarray(z, np.float64) / t
+    z = z - z.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+@dataclass
+class Classification:
+    catalogable: bool | None
+    archetype: str | None
+    first_level: str | None
+    rotational: bool
+    confidence: dict[str, float]
+    needs_review: bool
+    candidates: list[dict[str, Any]]
+    probabilities: dict[str, dict[str, float]] = field(default_factory=dict)
+    features: dict[str, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"catalogable": self.catalogable, "archetype": self.archetype, "first_level": self.first_level,
+                "rotational": self.rotational, "confidence": self.confidence, "needs_review": self.needs_review,
+                "candidates": self.candidates, "probabilities": self.probabilities, "features": self.features}
+
+
+class Cascade:
+    """The shipped classifier (an ONNX model with one output per stage) and its manifest."""
+
+    def __init__(self, models_dir: Path, manifest: dict[str, Any], threshold: float = 0.8,
+                 rotational_iou: float = 0.95):
+        import onnxruntime as ort
+
+        self.dir = Path(models_dir)
+        self.manifest = manifest
+        self.threshold = threshold
+        self.rotational_iou = rotational_iou
+        self.size = int(manifest["input"])
+        self.views = tuple(manifest["views"])
+        self.stages = manifest["stages"]
+        self.codes = tuple(manifest["codes"])
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = 1  # one small network per product: threads only wait on each other
+        so.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(self.dir / manifest["model"]), so, providers=["CPUExecutionProvider"])
+        self.outputs = [o.name for o in self.session.get_outputs()]
+
+    @classmethod
+    def load(cls, models_dir: Path = MODELS_DIR, **kw: Any) -> "Cascade":
+        return cls(Path(models_dir), load_manifest(models_dir, verify=True), **kw)
+
+    # -- raw network ---------------------------------------------------------------------
+    def inputs(self, sils: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        missing = [v for v in self.views if v not in sils]
+        if missing:
+            from pipeline.classify.errors import ViewsInputError
+
+            raise ViewsInputError(f"silhouettes of views {', '.join(missing)} are missing; the classifier needs "
+                                  f"{', '.join(self.views)}")
+        for v in self.views:
+            if not np.any(sils[v]):
+                from pipeline.classify.errors import ViewsInputError
+
+                raise ViewsInputError(f"the {v} silhouette is empty: no product in that view")
+        cans, feats = preprocess.product_inputs(sils)
+        img = np.stack([preprocess.to_input(cans[v], self.size) for v in self.views])[None].astype(np.float32)
+        return img, feats[None].astype(np.float32), cans
+
+    def logits_batch(self, images: np.ndarray, feats: np.ndarray) -> dict[str, np.ndarray]:
+        out = self.session.run(self.outputs, {"image": images.astype(np.float32), "features": feats.astype(np.float32)})
+        return dict(zip(self.outputs, out))
+
+    # -- the cascade ---------------------------------------------------------------------
+    def decide(self, logits: dict[str, np.ndarray], cans: dict[str, np.ndarray] | None = None,
+               feats: np.ndarray | None = None) -> Classification:
+        """Cascade decision for one product from its raw logits (1-D per stage)."""
+        st = self.stages
+        p_cat = softmax(logits["catalogable"], st["catalogable"]["temperature"])
+        cat_classes = st["catalogable"]["classes"]
+        p_yes = float(p_cat[cat_classes.index(labels.CATALOGABLE)])
+        rot_top = preprocess.circle_iou(cans["top"] > 0) if cans is not None else 0.0
+        rot_bot = preprocess.circle_iou(cans["bottom"] > 0) if cans is not None else 0.0
+        rotational = min(rot_top, rot_bot) >= self.rotational_iou
+        fl_classes = st["first_level"]["classes"]
+        p_fl = softmax(logits["first_level"], st["first_level"]["temperature"])
+        if rotational:  # the rotational path: only families with circular sections
+            mask = np.array([c[:2] in ROTATIONAL_FAMILIES for c in fl_classes], float)
+            p_fl = p_fl * mask
+            p_fl = p_fl / max(p_fl.sum(), 1e-12)
+        sl_classes = st["second_level"]["classes"]
+        p_sl = softmax(logits["second_level"], st["second_level"]["temperature"])
+        # joint candidates: P(code) = P(catalogable) P(first level) P(second level | first level)
+        joint: list[tuple[float, str | None]] = [(1 - p_yes, None)]
+        cond: dict[str, np.ndarray] = {}
+        for i, fl in enumerate(fl_classes):
+            valid = [c[4:] for c in self.codes if c[:4] == fl]
+            m = np.array([s in valid for s in sl_classes], float)
+            q = p_sl * m
+            q = q / max(q.sum(), 1e-12)
+            cond[fl] = q
+            for j, s in enumerate(sl_classes):
+                if m[j]:
+                    joint.append((p_yes * p_fl[i] * q[j], fl + s))
+        joint.sort(key=lambda t: -t[0])
+        candidates = [{"archetype": c, "catalogable": c is not None, "p": round(float(p), 4)} for p, c in joint[:3]]
+        catalogable = p_yes >= 0.5
+        conf = {"catalogable": round(max(p_yes, 1 - p_yes), 4)}
+        code = fl = None
+        if catalogable:
+            i = int(np.argmax(p_fl))
+            fl = fl_classes[i]
+            q = cond[fl]
+            j = int(np.argmax(q))
+            code = fl + sl_classes[j]
+            conf["first_level"] = round(float(p_fl[i]), 4)
+            conf["second_level"] = round(float(q[j]), 4)
+        needs_review = min(conf.values()) < self.threshold
+        probs = {"catalogable": {c: round(float(p), 4) for c, p in zip(cat_classes, p_cat)},
+                 "first_level": {c: round(float(p), 4) for c, p in zip(fl_classes, p_fl)},
+                 "second_level": {c: round(float(p), 4) for c, p in zip(sl_classes, p_sl)}}
+        fdict = {"top_circle_iou": round(rot_top, 4), "bottom_circle_iou": round(rot_bot, 4)}
+        if feats is not None:
+            fdict["symmetry"] = [round(float(x), 4) for x in np.ravel(feats)]
+        return Classification(catalogable, code, fl, bool(rotational and catalogable), conf, needs_review,
+                              candidates, probs, fdict)
+
+    def classify(self, sils: dict[str, np.ndarray]) -> Classification:
+        img, feats, cans = self.inputs(sils)
+        lo = self.logits_batch(img, feats)
+        return self.decide({k: v[0] for k, v in lo.items()}, cans, feats)

@@ -1,0 +1,294 @@
+"""Training of the classifier cascade (needs the ``train`` extra: torch).
+
+One MobileNetV3-small backbone over the front, side, top and bottom silhouettes (4 channels)
+with the PCA symmetry measures joined before three stage heads (catalogable; macro family
+and first level; second level). Training is multi-task: the family and second-level heads
+learn from catalog products only. After training, one temperature per head is fitted on
+the validation split (Guo et al., 2017) and the network is exported to ONNX.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from pipeline.classify import dataset, labels, preprocess
+from pipeline.classify.runtime import MANIFEST, sha256
+
+VIEWS = ("front", "right", "top", "bottom")
+HEADS = labels.STAGES
+
+
+THREADS = 1
+"""torch threads. Measured on this machine's 2 shared cores under load: 1 thread trained at 37 images/s,
+2 threads at 2 images/s (the threads wait on each other while other processes hold the cores)."""
+
+
+def _torch():
+    import torch
+
+    torch.set_flush_denormal(True)  # without it training slows about tenfold after the first epoch
+    torch.set_num_threads(THREADS)
+    return torch
+
+
+def targets(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per-image class indices of each head (-1 where the head does not apply)."""
+    codes = data["code"][data["product"]]
+    fl = labels.stage_classes("first_level")
+    sl = labels.stage_classes("second_level")
+    y_cat = np.array([1 if c else 0 for c in codes], np.int64)
+    y_fl = np.array([fl.index(c[:4]) if c else -1 for c in codes], np.int64)
+    y_sl = np.array([sl.index(c[4:]) if c else -1 for c in codes], np.int64)
+    return {"catalogable": y_cat, "first_level": y_fl, "second_level": y_sl}
+
+
+def make_batch(images: np.ndarray, rng: np.random.Generator | None, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 4, size, size) float32 inputs and (n, F) symmetry features, augmented when `rng` is given."""
+    X = np.empty((len(images), len(VIEWS), size, size), np.float32)
+    F = np.empty((len(images), preprocess.N_FEATURES), np.float32)
+    for i, im in enumerate(images):
+        cans = {}
+        for k, v in enumerate(VIEWS):
+            c = im[k]
+            if rng is not None:
+                c = dataset.augment(c, rng)
+                if not c.any():
+                    c = im[k]
+            cans[v] = c
+            X[i, k] = preprocess.to_input(c, size)
+        F[i] = preprocess.symmetry_features(cans)
+    return X, F
+
+
+def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
+    """The temperature minimising the validation negative log-likelihood (grid, then refine)."""
+    from pipeline.classify.runtime import softmax
+
+    def nll(t: float) -> float:
+        p = softmax(logits, t)
+        return float(-np.mean(np.log(np.clip(p[np.arange(len(y)), y], 1e-12, None))))
+
+    grid = np.exp(np.linspace(np.log(0.3), np.log(10), 60))
+    t = grid[int(np.argmin([nll(g) for g in grid]))]
+    for g in np.linspace(t * 0.9, t * 1.1, 21):
+        if nll(g) < nll(t):
+            t = g
+    return float(t)
+
+
+def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size: int = 64, width: float = 0.5,
+          batch: int = 48, lr: float = 3e-3, log: Callable[[str], None] = print,
+          time_limit_s: float | None = None) -> dict[str, Any]:
+    """Train on ``data_path`` (from `dataset.generate`); write ``model.onnx`` and ``MANIFEST.json``
+    into ``out_dir``; returns the manifest."""
+    torch = _torch()
+    from torch import nn
+
+    from pipeline.classify.net import MobileNetV3Small
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    data = dataset.load(data_path)
+    meta = json.loads((Path(data_path).parent / "dataset.json").read_text())
+    split = data["split"][data["product"]]
+    Y = targets(data)
+    classes = {h: labels.stage_classes(h) for h in HEADS}
+    model = MobileNetV3Small(len(VIEWS), tuple(len(classes[h]) for h in HEADS), preprocess.N_FEATURES, width=width)
+    tr = np.flatnonzero(split == "train")
+    va = np.flatnonzero(split == "val")
+    te = np.flatnonzero(split == "test")
+    # class weights for the catalogable head (fewer negatives than catalog products)
+    n_pos = int(Y["catalogable"][tr].sum())
+    n_neg = len(tr) - n_pos
+    w_cat = torch.tensor([len(tr) / (2 * max(n_neg, 1)), len(tr) / (2 * max(n_pos, 1))], dtype=torch.float32)
+    losses = {"catalogable": nn.CrossEntropyLoss(weight=w_cat),
+              "first_level": nn.CrossEntropyLoss(ignore_index=-1, label_smoothing=0.02),
+              "second_level": nn.CrossEntropyLoss(ignore_index=-1, label_smoothing=0.02)}
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    steps = epochs * int(np.ceil(len(tr) / batch))
+    Xva, Fva = make_batch(data["images"][va], np.random.default_rng(seed + 1), size)
+    best, best_state, history = -1.0, None, []
+    t_start = time.time()
+    step = 0
+    done = False
+
+    def progress() -> float:
+        p = step / steps
+        if time_limit_s:
+            p = max(p, (time.time() - t_start) / time_limit_s)
+        return min(p, 1.0)
+
+    for ep in range(epochs):
+        model.train()
+        t0 = time.time()
+        order = rng.permutation(tr)
+        tot, seen = 0.0, 0
+        for b in range(0, len(order), batch):
+            p = progress()
+            if p >= 1.0:
+                done = True
+                break
+            # warm-up over the first 8%, then cosine decay (over steps, or over the time limit)
+            cur = lr * (p / 0.08 if p < 0.08 else 0.5 * (1 + np.cos(np.pi * (p - 0.08) / 0.92)))
+            for g in opt.param_groups:
+                g["lr"] = max(cur, lr * 1e-3)
+            idx = order[b:b + batch]
+            if len(idx) < 2:  # batch norm needs two samples
+                continue
+            X, F = make_batch(data["images"][idx], rng, size)
+            out = model(torch.from_numpy(X), torch.from_numpy(F))
+            loss = 0.0
+            for h, o in zip(HEADS, out):
+                y = torch.from_numpy(Y[h][idx])
+                if (y >= 0).any():
+                    loss = loss + losses[h](o, y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+            tot += float(loss.detach()) * len(idx)
+            seen += len(idx)
+        acc = evaluate_logits(predict(model, Xva, Fva), {h: Y[h][va] for h in HEADS})
+        vals = [v for v in acc.values() if v is not None]
+        score = float(np.mean(vals)) if vals else 0.0
+        history.append({"epoch": ep + 1, "loss": round(tot / max(seen, 1), 4), "val": acc,
+                        "seconds": round(time.time() - t0, 1)})
+        log(f"epoch {ep + 1}/{epochs}: loss {tot / max(seen, 1):.4f}, validation {acc}, {time.time() - t0:.0f} s")
+        if score >= best:
+            best = score
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        if done or progress() >= 1.0:
+            if ep + 1 < epochs:
+                log(f"stopping after epoch {ep + 1}: the time limit of {time_limit_s:.0f} s is spent")
+            break
+    model.load_state_dict(best_state)
+    model.eval()
+    lv = predict(model, Xva, Fva)
+    temps = {}
+    for h in HEADS:
+        m = Y[h][va] >= 0
+        temps[h] = fit_temperature(lv[h][m], Y[h][va][m]) if m.any() else 1.0
+    Xte, Fte = make_batch(data["images"][te], np.random.default_rng(seed + 2), size)
+    acc_val = evaluate_logits(lv, {h: Y[h][va] for h in HEADS})
+    acc_test = evaluate_logits(predict(model, Xte, Fte), {h: Y[h][te] for h in HEADS})
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    onnx_path = out_dir / "cascade.onnx"
+    export_onnx(model, onnx_path, size)
+    n_params = int(sum(p.numel() for p in model.parameters()))
+    manifest = {
+        "format": 1,
+        "model": onnx_path.name,
+        "architecture": f"MobileNetV3-small, width {width}, shared backbone, 3 stage heads",
+        "parameters": n_params,
+        "input": size, "canvas": preprocess.CANVAS, "pad": preprocess.PAD, "views": list(VIEWS),
+        "n_features": preprocess.N_FEATURES,
+        "codes": list(labels.all_codes()),
+        "training": {"data_seed": meta["seed"], "torch_seed": seed, "epochs_run": len(history), "epochs": epochs,
+                     "batch": batch, "lr": lr, "time_limit_s": time_limit_s, "steps": step, "products": meta["products"], "images": meta["images"],
+                     "split_products": meta["splits"], "split_images": {"train": len(tr), "val": len(va), "test": len(te)},
+                     "per_first_level": meta["per_first_level"], "negatives": meta["negatives"],
+                     "variants": meta["variants"], "seconds": round(time.time() - t_start, 1), "history": history},
+        "stages": {h: {"classes": list(classes[h]), "temperature": round(temps[h], 4),
+                       "accuracy": {"val": acc_val[h], "test": acc_test[h]}} for h in HEADS},
+        "files": {onnx_path.name: {"sha256": sha256(onnx_path), "bytes": onnx_path.stat().st_size}},
+    }
+    (out_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def predict(model, X: np.ndarray, F: np.ndarray, batch: int = 128) -> dict[str, np.ndarray]:
+    torch = _torch()
+    model.eval()
+    outs: dict[str, list[np.ndarray]] = {h: [] for h in HEADS}
+    with torch.no_grad():
+        for b in range(0, len(X), batch):
+            o = model(torch.from_numpy(X[b:b + batch]), torch.from_numpy(F[b:b + batch]))
+            for h, t in zip(HEADS, o):
+                outs[h].append(t.numpy())
+    model.train()
+    return {h: np.concatenate(v) for h, v in outs.items()}
+
+
+def evaluate_logits(logits: dict[str, np.ndarray], y: dict[str, np.ndarray]) -> dict[str, float]:
+    acc = {}
+    for h in HEADS:
+        m = y[h] >= 0
+        acc[h] = round(float(np.mean(np.argmax(logits[h][m], 1) == y[h][m])), 4) if m.any() else None
+    return acc
+
+
+def export_onnx(model, path: Path, size: int) -> None:
+    torch = _torch()
+    model.eval()
+    x = torch.zeros(1, len(VIEWS), size, size)
+    f = torch.zeros(1, preprocess.N_FEATURES)
+    torch.onnx.export(model, (x, f), str(path), input_names=["image", "features"], output_names=list(HEADS),
+                      dynamic_axes={"image": {0: "n"}, "features": {0: "n"}, **{h: {0: "n"} for h in HEADS}},
+                      opset_version=17, dynamo=False)
+
+
+def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives: int = 400, variants: int = 1,
+                 heldout_seed: int = 20261214, heldout_per_first_level: int = 50, heldout_negatives: int = 105,
+                 epochs: int = 40, size: int = 64, width: float = 0.5, workers: int = 2,
+                 time_limit_s: float | None = None, docs_dir: Path | None = None, install_dir: Path | None = None,
+                 log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None) -> dict[str, Any]:
+    """The whole of `station train`: training set, training, held-out evaluation with the
+    exported ONNX model (onnxruntime), confusion matrices and ``classifier.md``."""
+    if heldout_seed == seed:
+        raise ValueError(f"the held-out seed must differ from the training seed ({seed})")
+    out = Path(out)
+    t0 = time.time()
+    train_npz = out / "train" / "dataset.npz"
+    if not train_npz.is_file():
+        log(f"rendering the training set (seed {seed}) into {train_npz.parent}")
+        dataset.generate(train_npz.parent, seed, per_first_level, negatives, variants, workers=workers, log=log,
+                         upright_first=variants > 1)
+    held_npz = out / "heldout" / "dataset.npz"
+    if not held_npz.is_file():
+        log(f"rendering the held-out set (seed {heldout_seed}) into {held_npz.parent}")
+        dataset.generate(held_npz.parent, heldout_seed, heldout_per_first_level, heldout_negatives, 1,
+                         workers=workers, log=log, upright_first=False)
+    t_data = time.time() - t0
+    models = out / "models"
+    manifest = train(train_npz, models, epochs=epochs, size=size, width=width, log=log, time_limit_s=time_limit_s)
+    manifest["training"]["data_seconds"] = round(t_data, 1)
+    (models / "MANIFEST.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    res = finish(out, heldout_seed, docs_dir, install_dir, log, extra_report)
+    log(f"done in {(time.time() - t0) / 60:.1f} min: held-out {res['metrics']}")
+    return json.loads((out / "models" / "MANIFEST.json").read_text())
+
+
+def finish(out: Path, heldout_seed: int, docs_dir: Path | None = None, install_dir: Path | None = None,
+           log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None) -> dict[str, Any]:
+    """Evaluate ``out/models`` on ``out/heldout`` with onnxruntime, record it in the manifest,
+    write the confusion matrices and ``classifier.md``, optionally install the models."""
+    import shutil
+
+    from pipeline.classify import evaluate as ev
+    from pipeline.classify.runtime import Cascade
+
+    out = Path(out)
+    models = out / "models"
+    held_npz = out / "heldout" / "dataset.npz"
+    cascade = Cascade.load(models)
+    manifest = cascade.manifest
+    res = ev.evaluate(cascade, held_npz)
+    manifest["heldout"] = {"data_seed": heldout_seed, **res["metrics"],
+                           "network_ms_per_product": round(res["network_ms_per_product"], 3)}
+    (models / "MANIFEST.json").write_text(json.dumps(manifest, indent=2) + "\n")  # the model file is unchanged
+    (out / "heldout_predictions.json").write_text(json.dumps(res["rows"], indent=1))
+    docs_dir = Path(docs_dir) if docs_dir is not None else out / "docs"
+    figs = ev.write_confusions(res["rows"], docs_dir / "classifier")
+    ev.write_report(docs_dir / "classifier.md", manifest, res, figs, "classifier", extra_report)
+    if install_dir is not None:
+        install_dir = Path(install_dir)
+        install_dir.mkdir(parents=True, exist_ok=True)
+        for f in (manifest["model"], "MANIFEST.json"):
+            shutil.copy2(models / f, install_dir / f)
+        log(f"installed the models into {install_dir}")
+    return res

@@ -1,0 +1,174 @@
+"""The shipped cascade, run with onnxruntime alone."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.classify import (ClassifyConfig, Cascade, ModelChecksumError, ModelError, ViewsInputError, classify,
+                               classify_silhouettes, load_manifest, MODELS_DIR)
+from pipeline.classify import dataset, labels, preprocess, shapes
+from pipeline.classify.runtime import softmax
+
+
+@pytest.fixture(scope="module")
+def cascade():
+    return Cascade.load()
+
+
+def test_manifest_records_training_and_checksums():
+    man = load_manifest(MODELS_DIR)
+    assert man["training"]["data_seed"] != man["heldout"]["data_seed"]
+    for name, meta in man["files"].items():
+        f = MODELS_DIR / name
+        assert f.stat().st_size == meta["bytes"]
+        assert len(meta["sha256"]) == 64
+        assert f.stat().st_size < 20e6
+    for h in labels.STAGES:
+        acc = man["stages"][h]["accuracy"]
+        chance = 1 / len(man["stages"][h]["classes"])
+        assert chance < acc["val"] <= 1.0 and chance < acc["test"] <= 1.0
+        assert 0.2 < man["stages"][h]["temperature"] < 10
+    assert set(man["codes"]) == set(labels.all_codes())
+
+
+def test_checksum_mismatch_is_refused(tmp_path):
+    d = tmp_path / "models"
+    shutil.copytree(MODELS_DIR, d)
+    man = json.loads((d / "MANIFEST.json").read_text())
+    f = d / man["model"]
+    b = bytearray(f.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    f.write_bytes(bytes(b))
+    with pytest.raises(ModelChecksumError, match="sha256"):
+        Cascade.load(d)
+    with pytest.raises(ModelChecksumError):
+        classify_silhouettes({}, ClassifyConfig(models_dir=str(d)))
+    (d / "MANIFEST.json").unlink()
+    with pytest.raises(ModelError, match="MANIFEST.json is missing"):
+        Cascade.load(d)
+
+
+def test_cascade_on_fresh_products(cascade, fresh_products):
+    right_cat = right_code = in_cands = 0
+    for spec, sils in fresh_products:
+        r = cascade.classify(sils)
+        right_cat += r.catalogable == (spec.code is not None)
+        right_code += (r.archetype == spec.code) if spec.code else (not r.catalogable)
+        in_cands += spec.code in [c["archetype"] for c in r.candidates]
+        assert len(r.candidates) == 3
+        assert all(0 <= c["p"] <= 1 for c in r.candidates)
+        assert r.candidates[0]["p"] >= r.candidates[1]["p"] >= r.candidates[2]["p"]
+        if r.catalogable:
+            assert r.archetype in labels.all_codes() and r.archetype[:4] == r.first_level
+            assert set(r.confidence) == set(labels.STAGES)
+        else:
+            assert r.archetype is None and set(r.confidence) == {"catalogable"}
+    n = len(fresh_products)
+    # as good as the manifest says the model is on its held-out set (3 standard deviations)
+    held = load_manifest()["heldout"]
+
+    def floor(p: float) -> float:
+        return n * p - 3 * np.sqrt(n * p * (1 - p)) - 0.5
+
+    # a quarter of these are not catalogable, the harder class (about 90% right on fresh seeds)
+    assert right_cat >= floor(0.9), f"catalogable right for {right_cat}/{n}"
+    assert right_code >= floor(min(held["code"][2], 0.99)), f"code (or not catalogable) right for {right_code}/{n}"
+    assert in_cands >= right_code
+
+
+def test_needs_review_below_threshold(fresh_products):
+    spec, sils = fresh_products[0]
+    strict = classify_silhouettes(sils, ClassifyConfig(threshold=1.0))
+    assert strict.needs_review
+    assert len(strict.candidates) == 3 and len({c["archetype"] for c in strict.candidates}) == 3
+    lax = classify_silhouettes(sils, ClassifyConfig(threshold=0.0))
+    assert not lax.needs_review
+    assert lax.archetype == strict.archetype and lax.confidence == strict.confidence
+
+
+def test_onnx_outputs_match_the_manifest(cascade, fresh_products):
+    (_, a), (_, b) = fresh_products[3], fresh_products[-1]
+    ia, fa, _ = cascade.inputs(a)
+    ib, fb, _ = cascade.inputs(b)
+    assert ia.shape == (1, len(cascade.views), cascade.size, cascade.size) and ia.dtype == np.float32
+    assert fa.shape == (1, preprocess.N_FEATURES)
+    one = cascade.logits_batch(ia, fa)
+    both = cascade.logits_batch(np.concatenate([ia, ib]), np.concatenate([fa, fb]))
+    for h in labels.STAGES:
+        assert one[h].shape == (1, len(cascade.stages[h]["classes"]))
+        np.testing.assert_allclose(both[h][0], one[h][0], atol=1e-4)
+        p = softmax(one[h][0], cascade.stages[h]["temperature"])
+        assert abs(p.sum() - 1) < 1e-9
+    # a mirrored product is the same product: the catalogable decision does not change
+    mir = {k: v[:, ::-1] for k, v in a.items()}
+    assert cascade.classify(mir).catalogable == cascade.classify(a).catalogable
+
+
+def test_rotational_path(cascade):
+    import catalog
+
+    rng = np.random.default_rng(31)
+    a = catalog.get("040201")
+    can = a.build(a.sample(rng, rotational=True), rotational=True).mesh
+    r = cascade.classify(dataset.render_silhouettes(can))
+    assert r.features["top_circle_iou"] > 0.97 and r.features["bottom_circle_iou"] > 0.97
+    assert r.rotational and r.catalogable and r.archetype[:2] in ("04", "05")
+    box = catalog.get("020101").build(None).mesh
+    rb = cascade.classify(dataset.render_silhouettes(box))
+    assert not rb.rotational and rb.features["top_circle_iou"] < 0.9
+
+
+def _write_views(job, mesh):
+    from pipeline.stage import open_stage
+    from pipeline.views import render_ortho, VIEW_AXES
+
+    with open_stage(job, "views", inputs={}, config=None) as st:
+        entries = {}
+        for n in VIEW_AXES:
+            ov = render_ortho(mesh, n, 0.2, 2.0)
+            cv2.imwrite(str(st.dir / f"silhouette_{n}.png"), ov.silhouette.astype(np.uint8) * 255)
+            entries[n] = {**ov.to_json(), "silhouette": f"silhouette_{n}.png"}
+        (st.dir / "views.json").write_text(json.dumps({"views": entries, "mm_per_px": 0.2}))
+
+
+def test_stage_writes_classification(tmp_path):
+    import catalog
+
+    job = tmp_path / "job"
+    _write_views(job, catalog.get("050102").build(None).mesh)
+    out = classify(job)
+    doc = json.loads((job / "classify" / "classification.json").read_text())
+    st = json.loads((job / "classify" / "stage.json").read_text())
+    assert doc["catalogable"] is True and doc["archetype"][:2] in ("04", "05")
+    assert out["archetype"] == doc["archetype"]
+    assert st["results"]["archetype"] == doc["archetype"] and st["outputs"]["classification"] == "classification.json"
+    assert doc["models"]["sha256"] == {k: v["sha256"] for k, v in load_manifest().get("files").items()}
+    assert "cascade" in st["timings_s"]
+
+
+def test_missing_or_empty_views_are_named(tmp_path):
+    from pipeline.classify import read_silhouettes
+
+    with pytest.raises(ViewsInputError, match="silhouette_front.png is missing"):
+        read_silhouettes(tmp_path)
+    for n in ("front", "right", "top", "bottom"):
+        cv2.imwrite(str(tmp_path / f"silhouette_{n}.png"), np.zeros((20, 20), np.uint8))
+    with pytest.raises(ViewsInputError, match="empty"):
+        read_silhouettes(tmp_path)
+
+
+def test_symmetry_features_separate_symmetric_from_not():
+    import catalog
+
+    box = dataset.render_silhouettes(catalog.get("020102").build(None).mesh)
+    _, fb = preprocess.product_inputs(box)
+    _, mesh = shapes.negative(np.random.default_rng(3), "jug")
+    _, fj = preprocess.product_inputs(dataset.render_silhouettes(mesh))
+    assert fb[0] > 0.97 and fb[5] > 0.97  # front and side mirror overlap about the vertical
+    assert fj[0] < 0.9  # the handle breaks the front view's symmetry
+    assert fb.shape == (preprocess.N_FEATURES,) and np.all((fb >= 0) & (fb <= 1))
