@@ -7,20 +7,8 @@ from typing import List, Optional
 import typer
 
 from station.cli.apps import catalog_app
-from station.cli.common import EXIT_BAD_INPUT, emit_json, fail
+from station.cli.common import EXIT_BAD_INPUT, emit_json, fail, parse_sets
 
-
-def _parse_sets(sets: List[str]) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for item in sets:
-        name, sep, value = item.partition("=")
-        if not sep or not name.strip():
-            fail(f"--set expects NAME=VALUE (millimetres), got {item!r}", EXIT_BAD_INPUT)
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            fail(f"--set {name.strip()}: expected a number in mm, got {value!r}", EXIT_BAD_INPUT)
-    return out
 
 
 @catalog_app.command("list")
@@ -54,7 +42,7 @@ def build_cmd(
     """Build one archetype and export it."""
     import catalog
 
-    overrides = _parse_sets(set_)
+    overrides = parse_sets(set_)
     try:
         arch = catalog.get(code)
         params = arch.resolve(overrides, rotational=rotational)

@@ -23,3 +23,16 @@ def emit_json(obj: Any) -> None:
     json.dump(obj, sys.stdout, indent=2, sort_keys=False)
     sys.stdout.write("\n")
 
+
+def parse_sets(pairs: list[str]) -> dict[str, float]:
+    """`--set NAME=VALUE` options (mm) as a dict; exits 2 naming a malformed one."""
+    out: dict[str, float] = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name.strip():
+            fail(f"--set {pair!r}: expected NAME=VALUE (millimetres)", EXIT_BAD_INPUT)
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            fail(f"--set {name.strip()}: expected a number in mm, got {value!r}", EXIT_BAD_INPUT)
+    return out

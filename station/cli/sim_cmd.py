@@ -8,7 +8,7 @@ from typing import List, Optional
 import typer
 
 from station.cli.apps import sim_app
-from station.cli.common import EXIT_BAD_INPUT, EXIT_FAILURE, emit_json, fail
+from station.cli.common import EXIT_BAD_INPUT, EXIT_FAILURE, emit_json, fail, parse_sets
 
 
 def _floats(text: str, what: str) -> list[float]:
@@ -16,19 +16,6 @@ def _floats(text: str, what: str) -> list[float]:
         return [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
         fail(f"{what}: expected comma-separated numbers, got '{text}'", EXIT_BAD_INPUT)
-
-
-def _params(pairs: list[str]) -> dict[str, float]:
-    out = {}
-    for pair in pairs:
-        name, sep, value = pair.partition("=")
-        if not sep or not name.strip():
-            fail(f"--set '{pair}': expected NAME=VALUE", EXIT_BAD_INPUT)
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            fail(f"--set '{pair}': value of '{name.strip()}' must be a number (mm), got '{value}'", EXIT_BAD_INPUT)
-    return out
 
 
 @sim_app.command("capture")
@@ -66,7 +53,7 @@ def capture(
              + (f" (got {', '.join(chosen)})" if chosen else ""), EXIT_BAD_INPUT)
     if set_ and archetype is None:
         fail("--set applies to --archetype only", EXIT_BAD_INPUT)
-    params = _params(set_)
+    params = parse_sets(set_)
     from sim.degrade import Degradations
     from sim.errors import RenderError, SimError
     from sim.rig import rig_preset
