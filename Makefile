@@ -17,6 +17,8 @@ test: setup
 
 bench: setup
 	$(PY) benchmarks/catalog_build.py
+	$(PY) benchmarks/sim_capture.py
+	$(PY) benchmarks/measure_model.py --per-family 10
 
 docs: setup
 	$(VENV)/bin/station catalog render --out docs/catalog
