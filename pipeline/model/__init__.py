@@ -27,14 +27,13 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from catalog.model import GLTF_FROM_PRODUCT  # glTF: metres, Y up
 from pipeline.errors import PipelineError, StageInputError
 from pipeline.stage import StageConfig, open_stage, option, read_stage, write_json
 
 __all__ = ["ModelConfig", "ModelError", "build_model", "model_from_measurements", "lod_meshes", "write_glb"]
 
 STAGE = "model"
-# glTF is metres, Y up; the station is millimetres, Z up.
-GLTF_FROM_PRODUCT = np.array([[0.001, 0, 0, 0], [0, 0, 0.001, 0], [0, -0.001, 0, 0], [0, 0, 0, 1]], dtype=float)
 
 
 class ModelError(PipelineError):
