@@ -38,8 +38,12 @@ def _mean_rotation(Rs: list[np.ndarray]) -> np.ndarray:
     return R
 
 
-def calibrate_rig(capture_dir: Path, out: Path, min_markers: int = 4) -> dict[str, Any]:
+def calibrate_rig(capture_dir: Path, out: Path, min_markers: int = 4, keep_background: bool = True) -> dict[str, Any]:
     """Estimate every camera's K, distortion and pose from the plate targets; write ``out`` (rig.json).
+
+    With ``keep_background`` the capture's images (the empty plate, every view) are kept as the
+    rig's empty-rig images in ``background/`` beside ``out``: captures taken with this
+    calibration carry a copy and the segmentation differences against them.
 
     ``capture_dir`` holds images/ and a rig.json whose plate targets are right (camera values
     there are the starting guess). Returns per camera the re-projection RMS (px), views and
@@ -90,4 +94,17 @@ def calibrate_rig(capture_dir: Path, out: Path, min_markers: int = 4) -> dict[st
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, rig)
-    return {"out": str(out), "cameras": report}
+    result: dict[str, Any] = {"out": str(out), "cameras": report}
+    if keep_background:
+        import shutil
+
+        bg = out.parent / "background"
+        tmp = out.parent / ".background.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        for v in cap.views:
+            shutil.copyfile(v.image_path, tmp / f"{v.name}.png")
+        shutil.rmtree(bg, ignore_errors=True)
+        tmp.rename(bg)
+        result["background"] = str(bg)
+    return result

@@ -1,5 +1,5 @@
 """One whole simulated capture, written as a capture folder (see ``docs/sim.md``):
-``images/``, ``rig.json``, ``colmap/``, ``capture.json`` and ``truth/``.
+``images/``, ``background/``, ``rig.json``, ``colmap/``, ``capture.json`` and ``truth/``.
 
 :func:`simulate_capture` does everything. The pieces are public so that a capture taken
 through the emulated devices (lights, turntable, trigger, cameras) writes the same folder:
@@ -22,7 +22,7 @@ import numpy as np
 from sim.degrade import Degradations, apply_sensor, exposure_gain, validate_cameras
 from sim.errors import ProductError, SimError
 from sim.products import Appearance, Product, from_archetype, from_mesh_file, random_product
-from sim.render import SimScene, build_scene, check_light_levels, view_noise_seed
+from sim.render import SimScene, background_noise_seed, build_scene, check_light_levels, view_noise_seed
 from sim.rig import Rig, View, rig_preset, write_colmap, write_rig_json
 
 #: Nominal exposure time of the rig's cameras, microseconds (scaled by exposure variation).
@@ -191,12 +191,29 @@ def _in_frame(scene: SimScene, view: View) -> bool:
     return bool(np.all(px >= -0.5) and np.all(px[:, 0] <= cam.width - 0.5) and np.all(px[:, 1] <= cam.height - 0.5))
 
 
+#: Sub-folder of a capture with the empty rig's view images (same names as ``images/``).
+BACKGROUND_DIR = "background"
+
+
+def write_background(out_dir: Path, scene: SimScene, views: Sequence[View], seed: int,
+                     light_levels: Sequence[float] | None = None) -> None:
+    """``background/``: every view of the empty rig, as the rig's calibration capture recorded
+    it (for captures taken through the emulated devices; :func:`simulate_capture` writes the
+    same images itself)."""
+    folder = Path(out_dir) / BACKGROUND_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    for v in views:
+        clean = scene.render_background(v.camera, v.turntable_deg, light_levels)
+        img = apply_sensor(clean, scene.degradations, background_noise_seed(seed, v.camera_index, v.turntable_index))
+        write_image(folder / f"{v.name}.png", img)
+
+
 def _prepare_out(out_dir: Path) -> Path:
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise SimError(f"capture folder {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    for sub in ("images", "truth", "colmap"):  # a previous capture's views would linger
+    for sub in ("images", "truth", "colmap", BACKGROUND_DIR):  # a previous capture's views would linger
         if (out / sub).is_dir():
             shutil.rmtree(out / sub)
     (out / "images").mkdir()
@@ -218,6 +235,7 @@ def simulate_capture(
     truth: bool = True,
     depth: bool = True,
     product_id: str | None = None,
+    background: bool = True,
 ) -> Path:
     """Capture ``product`` on ``rig`` and write the capture folder ``out_dir``; returns it.
 
@@ -232,6 +250,9 @@ def simulate_capture(
         ``matte``, ``low_texture`` (random when ``None``).
     light_levels : one 0..1 level per rig light channel (all on when ``None``).
     truth, depth : write ``truth/`` (and its depth maps).
+    background : write ``background/``: every view of the empty rig, as the rig's calibration
+        capture (the plate without a product, same cameras, turntable positions and lights)
+        recorded it; the segmentation differences each image against its view's background.
     """
     started = time.time()
     rig = rig_preset(rig) if isinstance(rig, str) else rig
@@ -241,6 +262,8 @@ def simulate_capture(
     scene = build_scene(prod, rig, seed, degradations, yaw_deg, offset_mm, appearance)
     views = capture_views(scene)
     out = _prepare_out(Path(out_dir))
+    if background:
+        (out / BACKGROUND_DIR).mkdir()
 
     def finish_image(view: View, clean: np.ndarray) -> None:
         # the same as scene.render_view(...) with this view's noise seed, split so that the
@@ -248,11 +271,17 @@ def simulate_capture(
         img = apply_sensor(clean, scene.degradations, view_noise_seed(seed, view.camera_index, view.turntable_index))
         write_image(out / view.image, img)
 
+    def finish_background(view: View, clean: np.ndarray) -> None:
+        img = apply_sensor(clean, scene.degradations, background_noise_seed(seed, view.camera_index, view.turntable_index))
+        write_image(out / BACKGROUND_DIR / f"{view.name}.png", img)
+
     # the renderer is single-threaded: the sensor model and file writing run beside it
     with ThreadPoolExecutor(max_workers=2) as pool:
         pending = []
         for v in views:
             pending.append(pool.submit(finish_image, v, scene.render_clean(v.camera, v.turntable_deg, levels)))
+            if background:
+                pending.append(pool.submit(finish_background, v, scene.render_background(v.camera, v.turntable_deg, levels)))
             if truth:
                 mask, dmap = scene.render_truth(v.camera, v.turntable_deg)
                 pending.append(pool.submit(_write_truth_view, out, v.name, mask, dmap, depth))

@@ -54,6 +54,13 @@ def view_noise_seed(capture_seed: int, camera_index: int, turntable_index: int) 
     return int(ss.generate_state(1, np.uint32)[0])
 
 
+def background_noise_seed(capture_seed: int, camera_index: int, turntable_index: int) -> int:
+    """The sensor-noise seed of one view of the empty rig written beside a capture (its own
+    noise: the background was taken at another time than the capture)."""
+    ss = np.random.SeedSequence([int(capture_seed) & 0xFFFFFFFF, int(camera_index), int(turntable_index), 0xBAC6])
+    return int(ss.generate_state(1, np.uint32)[0])
+
+
 # ---------------------------------------------------------------- renderers
 
 
@@ -487,37 +494,29 @@ class SimScene:
                 img = _plates[key] = _PlateImage(self.rig.plate, size)
         return img
 
-    def render_clean(self, camera_id: str, turntable_deg: float,
-                     light_levels: Sequence[float] | None = None) -> np.ndarray:
-        """(h, w, 3) uint8 RGB image before the sensor (no noise, blur or exposure change)."""
-        from pyrender.constants import RenderFlags
+    def _light_sums(self, levels: Sequence[float]) -> tuple[float, float]:
+        """(irradiance on the plate from the directional lights, backdrop level) at ``levels``."""
+        irradiance = 0.0  # on the plate (normal +Z), the sum over directional lights
+        backdrop = 0.0
+        for light in self.rig.lights:
+            level = levels[light.channel]
+            if light.type == "directional":
+                irradiance += level * light.max_intensity * max(float(light.pose[2, 2]), 0.0)
+            else:
+                backdrop += level * light.max_intensity
+        return irradiance, backdrop
 
-        cam = self.rig.camera(camera_id)
-        levels = self.light_levels(light_levels)
-        with _lock:
-            for attempt in (0, 1):
-                entry = self._scene()
-                ctx, scene, lights, cam_node, cull = entry
-                x0, y0, w, h = self._set_view(entry, cam, turntable_deg)
-                irradiance = 0.0  # on the plate (normal +Z), the sum over directional lights
-                backdrop = 0.0
-                for light, node in lights:
-                    level = levels[light.channel]
-                    if node is not None:
-                        node.light.intensity = level * light.max_intensity
-                        irradiance += node.light.intensity * max(float(light.pose[2, 2]), 0.0)
-                    else:
-                        backdrop += level * light.max_intensity
-                flags = RenderFlags.RGBA | (0 if cull else RenderFlags.SKIP_CULL_FACES)
-                try:
-                    rgba, _ = _render(ctx, scene, flags, 4)
-                    break
-                except _ContextLost:
-                    if attempt:
-                        raise RenderError("the OpenGL context was lost twice while rendering") from None
+    def _empty(self, camera_id: str, turntable_deg: float, levels: Sequence[float], calibrated: bool = False) -> np.ndarray:
+        """(h, w, 3) uint8 RGB: the plate and backdrop of a view, without the product (seen
+        from the camera's calibrated pose when ``calibrated``, else from its real one)."""
         import cv2
 
-        R, t = self.view_pose(camera_id, turntable_deg)
+        cam = self.rig.camera(camera_id)
+        irradiance, backdrop = self._light_sums(levels)
+        if calibrated:
+            R, t = cam.R @ rotz(turntable_deg), cam.t.copy()
+        else:
+            R, t = self.view_pose(camera_id, turntable_deg)
         albedo, cover = self._plate_image().warp(cam.K, R, t, cam.width, cam.height)
         # matte plate, shaded as pyrender shades a dielectric: (1 - 0.04) * albedo / pi * E
         gain = (0.96 / math.pi * irradiance) ** (1 / 2.2)
@@ -526,6 +525,38 @@ class SimScene:
         if max(back) > 0:
             inv_cover = cv2.merge([cv2.bitwise_not(cover)] * 3)
             under = cv2.add(under, cv2.multiply(inv_cover, (*back, 0.0), scale=1 / 255.0))
+        return under
+
+    def render_background(self, camera_id: str, turntable_deg: float,
+                          light_levels: Sequence[float] | None = None) -> np.ndarray:
+        """(h, w, 3) uint8 RGB image of the empty rig (plate and backdrop, no product) before
+        the sensor: what the camera saw from its calibrated pose when the rig was calibrated."""
+        return self._empty(camera_id, turntable_deg, self.light_levels(light_levels), calibrated=True)
+
+    def render_clean(self, camera_id: str, turntable_deg: float,
+                     light_levels: Sequence[float] | None = None) -> np.ndarray:
+        """(h, w, 3) uint8 RGB image before the sensor (no noise, blur or exposure change)."""
+        from pyrender.constants import RenderFlags
+        import cv2
+
+        cam = self.rig.camera(camera_id)
+        levels = self.light_levels(light_levels)
+        with _lock:
+            for attempt in (0, 1):
+                entry = self._scene()
+                ctx, scene, lights, cam_node, cull = entry
+                x0, y0, w, h = self._set_view(entry, cam, turntable_deg)
+                for light, node in lights:
+                    if node is not None:
+                        node.light.intensity = levels[light.channel] * light.max_intensity
+                flags = RenderFlags.RGBA | (0 if cull else RenderFlags.SKIP_CULL_FACES)
+                try:
+                    rgba, _ = _render(ctx, scene, flags, 4)
+                    break
+                except _ContextLost:
+                    if attempt:
+                        raise RenderError("the OpenGL context was lost twice while rendering") from None
+        under = self._empty(camera_id, turntable_deg, levels)
         # the product pass is premultiplied by its coverage
         roi = under[y0:y0 + h, x0:x0 + w]
         inv_alpha = cv2.merge([cv2.bitwise_not(np.ascontiguousarray(rgba[..., 3]))] * 3)

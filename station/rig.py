@@ -81,7 +81,7 @@ class SimRigBackend(RigBackend):
     def capture(self, out_dir: Path, sku: str, job_id: int):
         from drivers.rig import CapturePlan, Rig
         from sim.cameras import SimCamera
-        from sim.capture import capture_views, write_calibration, write_truth
+        from sim.capture import capture_views, write_background, write_calibration, write_truth
         from sim.render import build_scene
 
         seed = zlib.crc32(f"{sku}#{job_id}".encode()) & 0x7FFFFFFF
@@ -104,6 +104,7 @@ class SimRigBackend(RigBackend):
             for cam in cams:
                 cam.close()
         write_calibration(Path(out_dir), self.rig, views)
+        write_background(Path(out_dir), scene, views, seed, plan.light_levels)
         if self.settings.sim.truth:
             write_truth(Path(out_dir), scene, views, depth=False)
         return result
@@ -131,6 +132,25 @@ class SimRigBackend(RigBackend):
         self.emulated.close()
 
 
+def copy_background(src: Path, out_dir: Path) -> int:
+    """Copy the empty rig's images that `station rig calibrate` keeps beside rig.json into a
+    capture (``background/``, one per view name the capture has); returns how many. The
+    segmentation differences every image against them; without them it models the
+    background from the other views."""
+    import shutil
+
+    if not src.is_dir():
+        return 0
+    names = {p.name for p in (out_dir / "images").glob("*.png")}
+    n = 0
+    for p in src.glob("*.png"):
+        if p.name in names:
+            (out_dir / "background").mkdir(exist_ok=True)
+            shutil.copyfile(p, out_dir / "background" / p.name)
+            n += 1
+    return n
+
+
 class RealRigBackend(RigBackend):
     """The devices named in ``[rig]``, with the calibration of ``settings.calibration``."""
 
@@ -145,7 +165,9 @@ class RealRigBackend(RigBackend):
         self.rig = rig_from_config(settings.rig, self.plan)
 
     def capture(self, out_dir: Path, sku: str, job_id: int):
-        return self.rig.capture(out_dir, product=sku, sku=sku, rig_json=self.calibration)
+        result = self.rig.capture(out_dir, product=sku, sku=sku, rig_json=self.calibration)
+        copy_background(Path(self.settings.calibration).parent / "background", Path(out_dir))
+        return result
 
     def health(self) -> list[dict[str, Any]]:
         r = self.rig

@@ -1,4 +1,4 @@
-"""Reading a capture folder (images/, rig.json) into calibrated views.
+"""Reading a capture folder (images/, rig.json, optional background/) into calibrated views.
 
 Cameras follow OpenCV: x_cam = R X + t with X in the rig frame (mm), pixel centres at
 integer coordinates, distortion (k1, k2, p1, p2, k3).
@@ -14,6 +14,11 @@ import cv2
 import numpy as np
 
 from pipeline.errors import CaptureError, ImageError
+
+#: Sub-folder of a capture with the empty rig's images, one per view, named as the views
+#: (taken when the rig was calibrated: the plate without a product, same cameras, turntable
+#: positions and lights).
+BACKGROUND_DIR = "background"
 
 
 @dataclass
@@ -35,6 +40,8 @@ class View:
     """(3,) float, mm."""
     turntable_deg: float
     image_path: Path
+    background_path: Path | None = None
+    """The empty rig seen by this view (``background/<name>.png``), when the capture has one."""
 
     @property
     def center(self) -> np.ndarray:
@@ -74,6 +81,12 @@ class View:
     def read_image(self) -> np.ndarray:
         """The view's image as (h, w, 3) uint8 RGB; `ImageError` when empty, unreadable or mis-sized."""
         return read_rgb(self.image_path, (self.width, self.height))
+
+    def read_background(self) -> np.ndarray | None:
+        """The view's empty-rig image as (h, w, 3) uint8 RGB, or None when the capture has none."""
+        if self.background_path is None:
+            return None
+        return read_rgb(self.background_path, (self.width, self.height))
 
 
 def read_rgb(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
@@ -176,6 +189,7 @@ def load_capture(root: Path) -> Capture:
                 t=_mat(v["t"], (3,), f"view {name} t"),
                 turntable_deg=float(v.get("turntable_deg", 0.0)),
                 image_path=image,
+                background_path=(root / BACKGROUND_DIR / f"{name}.png") if (root / BACKGROUND_DIR / f"{name}.png").is_file() else None,
             )
         )
     plate = rig.get("plate") or {}

@@ -1,6 +1,18 @@
 """Separating the product from the backdrop and the plate in every view.
 
-Background model. The plate is a plane (z = 0) seen by every camera: a pixel of view A that
+Clean plate (default when the capture has ``background/``). Every image is differenced
+against its own view of the empty rig, taken when the rig was calibrated (`clean_plate_mask`):
+exposure matched per channel, colour difference against the sensor noise at half resolution,
+plus a smoother difference for faces that differ from the plate by only a few levels, kept
+by hysteresis; the boundary is then placed at full resolution where a pixel is half product,
+half background (`edge_matting`). Cameras that moved since calibration get their empty-rig
+image registered to the view first (plate targets' homography, `register_background`).
+On the simulated default rig: median IoU 0.99-0.996 against the truth masks, masks unbiased
+to about 0.1 px; about 20 ms per 1280x960 view. Known limit: a face with the plate's own
+colour and shading is invisible where it stands over the plate; the hull then loses it in
+those views.
+
+Background model (captures without ``background/``). The plate is a plane (z = 0) seen by every camera: a pixel of view A that
 shows the plate at point p must show the same colour as p in the other views taken at the
 same turntable position (the lights are fixed, so a shadow cast on p is the same in all of
 them), unless the product hides p from A. The median over other views of p's colour, warped
@@ -41,7 +53,11 @@ from pipeline.stage import StageConfig, option
 
 @dataclass
 class SegmentConfig(StageConfig):
-    """Settings of the background-model segmentation."""
+    """Settings of the segmentation."""
+
+    background: str = option("auto", "auto: difference every image against its view of the empty rig when the capture has background/ (clean plate), else model the background from the other views; clean_plate: require background/; model: always model it.", choices=("auto", "clean_plate", "model"))
+    noise_factor: float = option(7.0, "Clean plate: a pixel is product candidate where its smoothed colour difference exceeds the background's typical difference by this many robust standard deviations.", min=2.0, max=50.0)
+    strong_factor: float = option(3.0, "Clean plate: candidate regions must hold pixels this many times above the candidate threshold.", min=1.0, max=20.0)
 
     references: int = option(8, "Other views (same turntable position, other cameras) whose median forms each view's plate background.", min=1, max=24)
     threshold: float = option(4.5, "Colour difference (CIE Lab units, lightness weighted by `lightness_weight`) above which a pixel is product.", min=1.0, max=100.0)
@@ -250,6 +266,44 @@ def boundary_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray
     return ndimage.binary_fill_holes(out)
 
 
+def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, noise: float,
+                 band_px: int = 3) -> np.ndarray:
+    """Put the boundary of a coarse ``mask`` where a pixel is half product, half background,
+    with the background known exactly (clean plate).
+
+    Each pixel within ``band_px`` of the coarse boundary is modelled as ``a F + (1 - a) B``:
+    B the background at that pixel, F the colour of the nearest product pixel at least
+    ``band_px`` inside the mask (the nearest one, not a local mean, so that printed labels
+    and stripes give their own colour), ``a`` the projection of ``I - B`` on ``F - B``. The
+    pixel is product where ``a > 0.5``; where F and B differ by less than a few noise levels
+    the coarse decision stays.
+    """
+    m8 = mask.astype(np.uint8)
+    k = np.ones((3, 3), np.uint8)
+    inner = cv2.erode(m8, k, iterations=band_px)
+    if not inner.any():
+        inner = cv2.erode(m8, k, iterations=1)
+        if not inner.any():
+            return mask
+    band = (cv2.dilate(m8, k, iterations=band_px) > 0) & (inner == 0)
+    # Nearest inner pixel of every pixel: labels of the zero pixels of (1 - inner), scan order.
+    _, labels = cv2.distanceTransformWithLabels(1 - inner, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+    ys, xs = np.nonzero(inner == 1)  # scan order, as the labels count them
+    by, bx = np.nonzero(band)
+    lab = labels[by, bx] - 1
+    I = image.astype(np.float32)
+    F = cv2.GaussianBlur(I, (0, 0), 0.7)[ys[lab], xs[lab]]
+    B = background[by, bx]
+    FB = F - B
+    n2 = np.einsum("ij,ij->i", FB, FB)
+    good = n2 > (3.0 * noise) ** 2
+    a = np.einsum("ij,ij->i", I[by, bx] - B, FB) / np.maximum(n2, 1e-6)
+    out = mask.copy()
+    out[by[good], bx[good]] = a[good] > 0.5
+    out = _clean(out, 0.02)
+    return ndimage.binary_fill_holes(out)
+
+
 def _clean(mask: np.ndarray, min_fraction: float) -> np.ndarray:
     n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     if n <= 1:
@@ -259,12 +313,190 @@ def _clean(mask: np.ndarray, min_fraction: float) -> np.ndarray:
     return np.isin(lab, keep)
 
 
-def segment_capture(capture: Capture, cfg: SegmentConfig, images: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+LOW_CONTRAST_SIGMA = 2.0  # px at half resolution: the smoothing of the low-contrast difference
+
+
+def _exposure_gain(image: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """(3,) per-channel ratio of ``image`` to ``background`` over the pixels where the two
+    agree (the product covers a minority of the view): the exposure change since calibration."""
+    I = image[::10, ::10].reshape(-1, 3).astype(np.float32)
+    B = background[::10, ::10].reshape(-1, 3).astype(np.float32)
+    ok = np.all(B > 24, axis=1) & np.all(B < 250, axis=1) & np.all(I < 250, axis=1)
+    if ok.sum() < 100:
+        return np.ones(3, np.float32)
+    r = I[ok] / B[ok]
+    med = np.median(r, axis=0)
+    near = np.all(np.abs(r - med) < 0.1, axis=1)  # again, on the pixels near that first estimate
+    return (np.median(r[near], axis=0) if near.sum() > 100 else med).astype(np.float32)
+
+
+def clean_plate_difference(image: np.ndarray, background: np.ndarray, gain: np.ndarray | None = None,
+                           sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """((h, w) float32 colour difference in 8-bit levels (Euclidean over RGB, after a Gaussian
+    of ``sigma`` px against the sensor noise), (h, w, 3) float32 background at the image's
+    exposure) of a view against its empty-rig image."""
+    g = _exposure_gain(image, background) if gain is None else gain
+    bg = cv2.multiply(background.astype(np.float32), tuple(float(x) for x in g) + (0.0,))
+    D = cv2.subtract(image.astype(np.float32), bg)
+    if sigma > 0:
+        D = cv2.GaussianBlur(D, (0, 0), sigma)
+    d = cv2.sqrt(cv2.transform(cv2.multiply(D, D), np.ones((1, 3), np.float32)))
+    return d, bg
+
+
+def _noise_threshold(d: np.ndarray, factor: float) -> float:
+    """Difference level above which a pixel is a product candidate: the background's median
+    difference plus ``factor`` robust standard deviations (median absolute deviation)."""
+    sample = d[::4, ::4].ravel()
+    med = float(np.median(sample))
+    mad = 1.4826 * float(np.median(np.abs(sample - med)))
+    return max(med + factor * max(mad, 0.25), 3.0)
+
+
+def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConfig, tolerance_px: int = 0) -> np.ndarray:
+    """(h, w) bool product mask of one view from its empty-rig image.
+
+    Detection runs at half resolution: candidates are pixels whose smoothed colour
+    difference stands out of the sensor noise; a candidate region counts when it holds
+    pixels well above it (hysteresis) and is not a speck against the largest region. Then,
+    at full resolution in the product's box only, holes are filled and the boundary is put
+    where a pixel is half product, half background (`boundary_matting`).
+
+    tolerance_px : for a background that was registered to the image (not exactly aligned),
+        the difference is taken to the range of the background over this many half-resolution
+        pixels around each pixel, so that the outlines of the plate targets do not count.
+    """
+    h, w = image.shape[:2]
+    gain = _exposure_gain(image, background)
+    si = cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    sb = cv2.resize(background, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    bgs = cv2.multiply(sb.astype(np.float32), tuple(float(x) for x in gain) + (0.0,))
+    sf = si.astype(np.float32)
+    if tolerance_px > 0:
+        k = np.ones((2 * tolerance_px + 1, 2 * tolerance_px + 1), np.uint8)
+        hi, lo = cv2.dilate(bgs, k), cv2.erode(bgs, k)
+        D = np.where(sf > hi, sf - hi, np.where(sf < lo, sf - lo, 0.0)).astype(np.float32)
+    else:
+        D = cv2.subtract(sf, bgs)
+    ones = np.ones((1, 3), np.float32)
+
+    def norm(a: np.ndarray) -> np.ndarray:
+        return cv2.sqrt(cv2.transform(cv2.multiply(a, a), ones))
+
+    d = norm(cv2.GaussianBlur(D, (0, 0), 0.8))
+    t = _noise_threshold(d, cfg.noise_factor)
+    # A second, smoother difference finds faces that differ from the background by only a
+    # few levels (a grey side on a grey plate): its noise is several times lower.
+    # Pixels already candidates are left out of its average (normalised convolution), so that
+    # high-contrast edges do not bleed into it.
+    quiet = (d <= t).astype(np.float32)
+    den = cv2.GaussianBlur(quiet, (0, 0), LOW_CONTRAST_SIGMA)
+    D_low = cv2.GaussianBlur(D * quiet[..., None], (0, 0), LOW_CONTRAST_SIGMA) / np.maximum(den, 1e-3)[..., None]
+    d_low = norm(D_low)
+    t_low = max(_noise_threshold(d_low, cfg.noise_factor), 1.5)
+    cand = (d > t) | ((d_low > t_low) & (den > 0.5))
+    # (odd kernels only: OpenCV anchors an even kernel off centre, which shifts the result)
+    weak = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(weak, connectivity=8)
+    if n <= 1:
+        return np.zeros((h, w), bool)
+    strong = np.unique(lab[(d > cfg.strong_factor * t) & (lab > 0)])
+    if strong.size == 0:
+        return np.zeros((h, w), bool)
+    areas = stats[strong, cv2.CC_STAT_AREA]
+    keep = strong[areas >= max(8, cfg.min_area_fraction * areas.max())]
+    x0 = int(stats[keep, cv2.CC_STAT_LEFT].min())
+    y0 = int(stats[keep, cv2.CC_STAT_TOP].min())
+    x1 = int((stats[keep, cv2.CC_STAT_LEFT] + stats[keep, cv2.CC_STAT_WIDTH]).max())
+    y1 = int((stats[keep, cv2.CC_STAT_TOP] + stats[keep, cv2.CC_STAT_HEIGHT]).max())
+    # Full resolution in the product's box with a margin from here on.
+    pad = 12
+    y0, y1, x0, x1 = max(0, y0 - pad), min(h // 2, y1 + pad), max(0, x0 - pad), min(w // 2, x1 + pad)
+    sub = np.isin(lab[y0:y1, x0:x1], keep).astype(np.uint8)
+    sub = cv2.morphologyEx(sub, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    Y0, Y1, X0, X1 = 2 * y0, min(h, 2 * y1), 2 * x0, min(w, 2 * x1)
+    full = cv2.resize(sub, (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_NEAREST) > 0
+    full = ndimage.binary_fill_holes(full)
+    bg = cv2.multiply(background[Y0:Y1, X0:X1].astype(np.float32), tuple(float(x) for x in gain) + (0.0,))
+    full = edge_matting(image[Y0:Y1, X0:X1], full, bg, t)
+    out = np.zeros((h, w), bool)
+    out[Y0:Y1, X0:X1] = full
+    return out
+
+
+def register_background(image: np.ndarray, background: np.ndarray, dictionary: str | None) -> np.ndarray | None:
+    """``background`` warped onto ``image`` by the homography of the plate targets both show,
+    for a camera that moved since the rig was calibrated (a camera turned on its mount moves
+    the whole view by a homography). None when fewer than two targets are found in both."""
+    from pipeline.reconstruct.calibration import detect_targets
+
+    if not dictionary:
+        return None
+    a = detect_targets(image, dictionary)
+    b = detect_targets(background, dictionary)
+    common = sorted(set(a) & set(b))
+    if len(common) < 2:
+        return None
+    src = np.concatenate([b[i] for i in common]).astype(np.float32)
+    dst = np.concatenate([a[i] for i in common]).astype(np.float32)
+    H, inliers = cv2.findHomography(src, dst, cv2.RANSAC, 2.0)
+    if H is None or inliers.sum() < 8:
+        return None
+    h, w = image.shape[:2]
+    return cv2.warpPerspective(background, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def segment_clean_plate(capture: Capture, cfg: SegmentConfig, images: dict[str, np.ndarray],
+                        realign: frozenset[str] | set[str] = frozenset()) -> dict[str, np.ndarray]:
+    """Masks of every view of a capture that has its empty-rig images (``background/``).
+
+    realign : cameras whose empty-rig images no longer line up with their views (moved since
+        calibration): their backgrounds are registered to each image first
+        (`register_background`).
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(v: View) -> np.ndarray:
+        bg = v.read_background()
+        if v.camera in realign:
+            bg = register_background(images[v.name], bg, capture.aruco_dictionary)
+            if bg is None:  # cannot line it up: a mask from it would be the misregistration
+                return np.zeros((v.height, v.width), bool)
+            return clean_plate_mask(images[v.name], bg, cfg, tolerance_px=1)
+        return clean_plate_mask(images[v.name], bg, cfg)
+
+    # OpenCV releases the interpreter lock: the views run side by side.
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(zip((v.name for v in capture.views), pool.map(one, capture.views)))
+
+
+def uses_clean_plate(capture: Capture, cfg: SegmentConfig) -> bool:
+    """Whether `segment_capture` differences against the empty rig's images for ``capture``."""
+    return cfg.background != "model" and all(v.background_path is not None for v in capture.views)
+
+
+def segment_capture(capture: Capture, cfg: SegmentConfig, images: dict[str, np.ndarray] | None = None,
+                    realign: frozenset[str] | set[str] = frozenset()) -> dict[str, np.ndarray]:
     """Bool product mask for every view of ``capture`` (view name -> (h, w) bool).
+
+    realign : cameras that moved since calibration (their empty-rig images are registered
+        to the views first; clean-plate segmentation only).
 
     Raises `SegmentationError` when no view shows a product.
     """
     images = images if images is not None else {v.name: v.read_image() for v in capture.views}
+    if cfg.background == "clean_plate" and not uses_clean_plate(capture, cfg):
+        missing = [v.name for v in capture.views if v.background_path is None]
+        raise SegmentationError(
+            f"segmentation 'clean_plate' needs the empty rig's image of every view in {capture.root / 'background'}; "
+            f"missing for {len(missing)} view(s): {', '.join(missing[:6])}{' ...' if len(missing) > 6 else ''}")
+    if uses_clean_plate(capture, cfg):
+        masks = segment_clean_plate(capture, cfg, images, realign)
+        if not any(m.any() for m in masks.values()):
+            raise SegmentationError(
+                f"no product found in any of the {len(masks)} views of {capture.root}: every image matches "
+                "its view of the empty rig (is the plate empty?)")
+        return masks
     groups: dict[float, list[View]] = {}
     for v in capture.views:
         groups.setdefault(round(v.turntable_deg, 6), []).append(v)

@@ -43,6 +43,7 @@ def capture(
     missing_camera: List[str] = typer.Option([], "--missing-camera", help="Camera id that delivers no images; repeatable."),
     no_truth: bool = typer.Option(False, "--no-truth", help="Do not write truth/."),
     no_depth: bool = typer.Option(False, "--no-depth", help="Do not write truth/depth/ (the largest part of truth/)."),
+    no_background: bool = typer.Option(False, "--no-background", help="Do not write background/ (the empty rig's views; without them the segmentation models the background from the other views)."),
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """One simulated capture of a catalog product or any mesh file, deterministic for --seed."""
@@ -80,7 +81,7 @@ def capture(
         folder = simulate_capture(out, product, the_rig, seed, params=params or None, yaw_deg=yaw,
                                   offset_mm=tuple(off) if off else None, appearance=appearance, degradations=deg,
                                   light_levels=_floats(lights, "--lights") if lights is not None else None,
-                                  truth=not no_truth, depth=not no_depth)
+                                  truth=not no_truth, depth=not no_depth, background=not no_background)
         seconds = time.perf_counter() - t0
     except RenderError as exc:
         fail(str(exc), EXIT_FAILURE)

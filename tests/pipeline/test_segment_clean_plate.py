@@ -1,0 +1,170 @@
+"""Clean-plate segmentation: every image differenced against its view of the empty rig.
+
+Simulated captures on the CI rig (25 views, 640x480) with their truth masks: a grey box
+whose faces are within a few levels of the grey plate (the hard case), and a labelled
+bottle.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.errors import SegmentationError
+from pipeline.reconstruct import ReconstructConfig, SegmentConfig, load_capture, reconstruct, segment_capture
+
+capture = pytest.importorskip("sim.capture")
+from sim.degrade import Degradations  # noqa: E402
+from sim.products import Appearance  # noqa: E402
+
+# A grey within a few levels of the plate's (0.42, 0.42, 0.44), drawn by the simulator for
+# a random product: its faces over the plate differ from it by 3-5 levels only.
+PLATE_GREY = Appearance("low_texture", (0.3723, 0.3967, 0.3676), 0.46)
+
+
+@pytest.fixture(scope="module")
+def grey_box(tmp_path_factory):
+    root = tmp_path_factory.mktemp("grey_box")
+    return capture.simulate_capture(root, "020101", rig="ci", seed=5, yaw_deg=20.0, appearance=PLATE_GREY, depth=False)
+
+
+@pytest.fixture(scope="module")
+def bottle(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bottle")
+    return capture.simulate_capture(root, "040203", rig="ci", seed=6, appearance="label", depth=False)
+
+
+def _truth(cap_dir, name):
+    return cv2.imread(str(cap_dir / "truth" / "masks" / f"{name}.png"), 0) > 0
+
+
+def _scores(cap_dir, masks):
+    ious, shifts = [], []
+    for name, m in masks.items():
+        t = _truth(cap_dir, name)
+        ious.append((m & t).sum() / max((m | t).sum(), 1))
+        if m.any():
+            shifts.append(np.linalg.norm(np.mean(np.nonzero(m), axis=1) - np.mean(np.nonzero(t), axis=1)))
+    return np.array(ious), np.array(shifts)
+
+
+def test_background_is_the_empty_rig(bottle):
+    cap = load_capture(bottle)
+    assert all(v.background_path is not None for v in cap.views)
+    for v in cap.views[::6]:
+        img = v.read_image().astype(np.float32)
+        bg = v.read_background().astype(np.float32)
+        t = _truth(bottle, v.name)
+        near = cv2.dilate(t.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        diff = np.abs(img - bg).mean(axis=2)
+        # Only sensor noise (two draws, sigma about 3 levels) away from the product ...
+        assert diff[~near].mean() < 4.0, v.name
+        # ... and the product itself where it stands.
+        assert diff[t].mean() > 20.0, v.name
+
+
+@pytest.mark.parametrize("which", ["grey_box", "bottle"])
+def test_masks_match_the_truth(which, request):
+    cap_dir = request.getfixturevalue(which)
+    cap = load_capture(cap_dir)
+    masks = segment_capture(cap, SegmentConfig())
+    ious, shifts = _scores(cap_dir, masks)
+    # Measured: grey box median 0.987, worst 0.94 (faces over the plate lose a few rows
+    # where they differ from it by 3 levels); bottle median 0.99, worst 0.98.
+    assert np.median(ious) > 0.975 and ious.min() > 0.9, np.round(ious, 3)
+    if which == "bottle":
+        # Masks are not shifted against the truth (an even-sized morphology kernel once
+        # moved them by two pixels).
+        assert np.median(shifts) < 0.3, np.round(shifts, 2)
+
+
+def test_hull_of_a_grey_box_on_a_grey_plate(grey_box, tmp_path):
+    out = reconstruct(grey_box, tmp_path / "job")
+    assert out["results"]["segmentation"] == "clean_plate"
+    mesh = trimesh.load(tmp_path / "job" / "reconstruct" / "mesh.ply", force="mesh")
+    truth = trimesh.load(grey_box / "truth" / "mesh.ply", force="mesh")
+    import igl
+
+    pts, _ = trimesh.sample.sample_surface(truth, 20000, seed=0)
+    d = np.sqrt(igl.point_mesh_squared_distance(np.asarray(pts, float), np.asarray(mesh.vertices, float),
+                                                np.asarray(mesh.faces, np.int64))[0])
+    # 25 views at 640x480 only, and faces that differ from the plate by 3-5 levels: measured
+    # mean 1.37 mm, p95 4.85 (the default rig's 75 views at 1280x960: 0.47 / 1.34).
+    assert d.mean() < 1.7 and np.percentile(d, 95) < 5.5, (d.mean(), np.percentile(d, 95))
+    assert abs(mesh.volume / truth.volume - 1) < 0.06
+
+
+def test_exposure_change_since_calibration(bottle, tmp_path):
+    cap_dir = tmp_path / "cap"
+    shutil.copytree(bottle, cap_dir)
+    for p in (cap_dir / "images").iterdir():  # 12% brighter than when the rig was calibrated
+        img = cv2.imread(str(p)).astype(np.float32)
+        cv2.imwrite(str(p), np.clip(img * 1.12, 0, 255).astype(np.uint8))
+    masks = segment_capture(load_capture(cap_dir), SegmentConfig())
+    ious, _ = _scores(cap_dir, masks)
+    assert np.median(ious) > 0.97 and ious.min() > 0.9, np.round(ious, 3)
+
+
+def test_moved_camera_gets_its_background_lined_up(tmp_path):
+    cap_dir = capture.simulate_capture(tmp_path / "cap", "040203", rig="ci", seed=6, appearance="label", depth=False,
+                                       degradations=Degradations(off_calibration_deg=2.0, off_calibration_cameras=("c01",)))
+    out = reconstruct(cap_dir, tmp_path / "job", ReconstructConfig(voxel_mm=2.0))
+    assert out["results"]["calibration"]["moved"] == ["c01"]
+    names = [v.name for v in load_capture(cap_dir).views if v.camera == "c01"]
+    masks = {n: cv2.imread(str(tmp_path / "job" / "reconstruct" / "masks" / f"{n}.png"), 0) > 0 for n in names}
+    ious, _ = _scores(cap_dir, masks)
+    # Without lining the empty-rig image up, the moved view's mask is the misregistered
+    # plate targets and backdrop edge (IoU near 0.1).
+    assert ious.min() > 0.95, np.round(ious, 3)
+
+
+def test_clean_plate_required_but_missing(bottle, tmp_path):
+    cap_dir = tmp_path / "cap"
+    shutil.copytree(bottle, cap_dir)
+    removed = sorted((cap_dir / "background").iterdir())[0]
+    removed.unlink()
+    with pytest.raises(SegmentationError, match=f"background.*missing for 1 view.*{removed.stem}"):
+        segment_capture(load_capture(cap_dir), SegmentConfig(background="clean_plate"))
+    # 'auto' falls back to the background model of the other views and still finds it.
+    masks = segment_capture(load_capture(cap_dir), SegmentConfig())
+    ious, _ = _scores(cap_dir, masks)
+    assert np.median(ious) > 0.8
+
+
+def test_empty_plate_is_no_product(tmp_path):
+    cap_dir = capture.simulate_capture(tmp_path / "cap", "040203", rig="ci", seed=6, depth=False)
+    # The capture of an empty plate: its images are the empty rig again, with new sensor noise.
+    rng = np.random.default_rng(0)
+    for p in (cap_dir / "background").iterdir():
+        img = cv2.imread(str(p)).astype(np.float32)
+        cv2.imwrite(str(cap_dir / "images" / p.name), np.clip(img + rng.normal(0, 3.0, img.shape), 0, 255).astype(np.uint8))
+    with pytest.raises(SegmentationError, match="no product found in any of the 25 views.*empty rig"):
+        segment_capture(load_capture(cap_dir), SegmentConfig())
+    json.loads((cap_dir / "rig.json").read_text())  # the capture itself is untouched
+
+
+def test_calibration_keeps_the_empty_rig_for_later_captures(bottle, tmp_path):
+    from pipeline.calibrate import calibrate_rig
+    from station.rig import copy_background
+
+    # The calibration capture: the empty plate, every view.
+    calib = tmp_path / "calib"
+    shutil.copytree(bottle, calib, ignore=shutil.ignore_patterns("truth", "background"))
+    for p in (bottle / "background").iterdir():
+        shutil.copy(p, calib / "images" / p.name)
+    res = calibrate_rig(calib, tmp_path / "rig" / "rig.json")
+    kept = sorted((tmp_path / "rig" / "background").iterdir())
+    assert res["background"] == str(tmp_path / "rig" / "background") and len(kept) == 25
+    assert [p.name for p in kept] == sorted(p.name for p in (calib / "images").iterdir())
+    # A later capture without its own copy gets it from the calibration folder.
+    cap_dir = tmp_path / "cap"
+    shutil.copytree(bottle, cap_dir, ignore=shutil.ignore_patterns("background"))
+    assert copy_background(tmp_path / "rig" / "background", cap_dir) == 25
+    cap = load_capture(cap_dir)
+    assert all(v.background_path is not None for v in cap.views)
+    ious, _ = _scores(cap_dir, segment_capture(cap, SegmentConfig(background="clean_plate")))
+    assert np.median(ious) > 0.975
