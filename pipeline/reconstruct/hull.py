@@ -85,7 +85,17 @@ def bilinear(img: np.ndarray, uv: np.ndarray, outside: float) -> np.ndarray:
 
 
 def project32(view: View, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fast float32 projection of (3, n) rig-frame coordinates: ((n, 2) pixels, (n,) depth)."""
+    """Fast float32 projection of (n, 3) contiguous rig-frame points: ((n, 2) pixels, (n,) depth)."""
+    k1, k2, p1, p2, k3 = (float(c) for c in view.dist[:5])
+    if not (k1 or k2 or p1 or p2 or k3):
+        # One pass of OpenCV's affine transform gives (u w, v w, w) for every point.
+        P = (view.K @ np.column_stack([view.R, view.t])).astype(np.float32)
+        uvw = cv2.transform(X.reshape(-1, 1, 3), P).reshape(-1, 3)
+        z = np.ascontiguousarray(uvw[:, 2])
+        z[~(z > 1e-6)] = np.nan
+        uv = uvw[:, :2] / z[:, None]
+        return uv, z
+    X = np.ascontiguousarray(X.T)
     R = view.R.astype(np.float32)
     t = view.t.astype(np.float32)
     X0, X1, X2 = X[0], X[1], X[2]
@@ -97,12 +107,10 @@ def project32(view: View, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     iz = np.float32(1.0) / z
     x = xc * iz
     y = yc * iz
-    k1, k2, p1, p2, k3 = (float(c) for c in view.dist[:5])
-    if k1 or k2 or p1 or p2 or k3:
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        x, y = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-                y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    x, y = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+            y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
     K = view.K
     uv = np.empty((X.shape[1], 2), np.float32)
     uv[:, 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
@@ -134,7 +142,7 @@ class SilhouetteField:
         # Points already outside by more than the clamp are dropped from the working set.
         low = np.full((k, n), -clamp, np.float32)
         idx = np.flatnonzero(X[:, 2] > -clamp)
-        Xt = np.ascontiguousarray(X[idx].T)  # (3, m): contiguous coordinates are faster
+        Xt = np.ascontiguousarray(X[idx])  # (m, 3)
         La = np.full((k, idx.size), clamp, np.float32)
         for view, sd in zip(self.views, self.sdf_px):
             if idx.size == 0:
@@ -149,7 +157,7 @@ class SilhouetteField:
                 La[r] = lo
             keep = La[k - 1] > -clamp
             if keep.sum() < 0.9 * keep.size:
-                idx, Xt, La = idx[keep], np.ascontiguousarray(Xt[:, keep]), np.ascontiguousarray(La[:, keep])
+                idx, Xt, La = idx[keep], np.ascontiguousarray(Xt[keep]), np.ascontiguousarray(La[:, keep])
         low[:, idx] = La
         f = np.minimum(low[k - 1], X[:, 2])  # the plate: nothing below z = 0
         return np.maximum(np.minimum(f, clamp), -clamp)
