@@ -29,9 +29,13 @@ def detect_targets(image: np.ndarray, dictionary: str) -> dict[int, np.ndarray]:
 
 
 def check_calibration(
-    capture: Capture, images: dict[str, np.ndarray], tolerance_px: float = 3.0, min_markers: int = 2
+    capture: Capture, images: dict[str, np.ndarray], tolerance_px: float = 3.0, min_markers: int = 2,
+    views_per_camera: int = 2,
 ) -> dict[str, Any]:
     """Re-project the plate targets; per-camera median error and the cameras that moved.
+
+    A camera is checked in ``views_per_camera`` of its views (its first and last turntable
+    positions; 0: all of them): a camera moves, not a view.
 
     Returns ``{"cameras": {id: {"median_px", "views", "markers"}}, "moved": [ids], "checked": bool}``;
     ``checked`` is False when the capture has no targets to check against.
@@ -41,7 +45,17 @@ def check_calibration(
     known = {m["id"]: m["corners"] for m in capture.markers}
     per_cam: dict[str, list[float]] = {}
     counts: dict[str, int] = {}
+    by_cam: dict[str, list] = {}
     for v in capture.views:
+        by_cam.setdefault(v.camera, []).append(v)
+    checked = []
+    for vs in by_cam.values():
+        vs = sorted(vs, key=lambda v: v.turntable_deg)
+        if views_per_camera and len(vs) > views_per_camera:
+            idx = np.round(np.linspace(0, len(vs) - 1, views_per_camera)).astype(int)
+            vs = [vs[i] for i in idx]
+        checked += vs
+    for v in checked:
         found = detect_targets(images[v.name], capture.aruco_dictionary)
         errs = []
         for mid, uv in found.items():
