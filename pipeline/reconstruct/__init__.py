@@ -14,23 +14,28 @@ Calibrated mode carves the visual hull of the silhouettes as a signed distance f
 sunken lid, a bottle's concave base) and it is slightly too big where no view lies in the
 plane of a flat face (a shallow tent over the faces of a box between camera directions)
 and over flat tops (a roof whose height is the top's radius times the slope of the
-lowest line of sight). Plane clipping from triangulated features and SfM mode
-(``mode="sfm"``) are not built yet: ``mode="sfm"`` raises `ConfigError`.
+lowest line of sight). Plane clipping from triangulated features is not built yet.
+
+SfM mode (``mode="sfm"``, and automatically when the calibration check flags more than half
+of the cameras as moved, ``auto_sfm``) recovers the cameras from the images and the plate's
+coded targets (`pipeline.reconstruct.sfm`), then segments and carves with them; its report
+is ``results["sfm"]``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from pipeline.errors import ConfigError, ReconstructionError, SegmentationError
+from pipeline.errors import ReconstructionError, SegmentationError
 from pipeline.reconstruct.calibration import check_calibration
 from pipeline.reconstruct.capture import Capture, View, load_capture
 from pipeline.reconstruct.hull import FieldGrid, SilhouetteField, carve_field, mesh_field
-from pipeline.reconstruct.segment import SegmentConfig, segment_capture
+from pipeline.reconstruct.segment import SegmentConfig, segment_capture, uses_clean_plate
+from pipeline.reconstruct.sfm import SfmConfig, recover_views
 from pipeline.stage import StageConfig, open_stage, option
 
 __all__ = [
@@ -47,19 +52,31 @@ class ReconstructConfig(StageConfig):
     """Settings of the reconstruct stage."""
 
     mode: str = option("calibrated", "calibrated: carve with the rig calibration; sfm: recover the cameras by structure from motion.", choices=MODES)
-    voxel_mm: float = option(0.5, "Finest grid step of the distance-field carving, mm.", min=0.05, max=10.0)
+    voxel_mm: float = option(1.0, "Finest grid step of the distance-field carving, mm (marching cubes on the distance field places the surface to a fraction of it: 0.5 mm gains under 0.02 mm on the simulated rig at four times the cost).", min=0.05, max=10.0)
     coarse_mm: float = option(8.0, "Grid step of the first carving pass over the whole plate, mm.", min=0.5, max=50.0)
     max_height_mm: float = option(450.0, "Tallest product the carving looks for, mm above the plate.", min=10.0, max=2000.0)
-    tolerated_misses: int = option(1, "Views a point may fall outside of and still be carved in (0: the exact visual hull; 1-2 tolerate silhouettes that lost part of the product, at the cost of concavities only one view sees).", min=0, max=5)
+    tolerated_misses: int = option(-1, "Views a point may fall outside of and still be carved in (0: the exact visual hull; 1-2 tolerate silhouettes that lost part of the product, at the cost of concavities only one view sees; -1: 0 with clean-plate masks, 1 with modelled backgrounds).", min=-1, max=5)
     keep_largest: bool = option(True, "Keep only the largest connected piece of the hull (a product is one piece).")
     check_calibration: bool = option(True, "Re-project the plate targets and flag cameras that moved.")
     calibration_tolerance_px: float = option(3.0, "Median target re-projection error above which a camera counts as moved, px.", min=0.1, max=100.0)
     exclude_moved_cameras: bool = option(True, "Leave out of the carving the views of cameras the calibration check flags as moved.")
     segment: SegmentConfig = field(default_factory=SegmentConfig, metadata={"help": "Segmentation settings."})
+    auto_sfm: bool = option(True, "Switch to mode sfm when the calibration check flags more than half of the cameras as moved.")
+    sfm: SfmConfig = field(default_factory=SfmConfig, metadata={"help": "Structure-from-motion settings (mode sfm)."})
 
     def validate(self) -> None:
         super().validate()
         self.segment.validate()
+        self.sfm.validate()
+
+
+def read_images(views: list[View]) -> dict[str, np.ndarray]:
+    """Every view's image (view name -> (h, w, 3) uint8 RGB), decoded two at a time (PNG
+    decoding releases the interpreter lock)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(zip((v.name for v in views), pool.map(View.read_image, views)))
 
 
 def _write_mask(path: Path, mask: np.ndarray) -> None:
@@ -71,7 +88,8 @@ def reconstruct_from_masks(
     views: list[View], masks: list[np.ndarray], plate_diameter: float, cfg: ReconstructConfig
 ) -> tuple["trimesh.Trimesh", FieldGrid]:  # noqa: F821
     """Carve and mesh the visual hull of calibrated silhouettes (no files written)."""
-    field_ = SilhouetteField.from_masks(views, masks, misses=cfg.tolerated_misses)
+    misses = cfg.tolerated_misses if cfg.tolerated_misses >= 0 else 0
+    field_ = SilhouetteField.from_masks(views, masks, misses=misses)
     r = plate_diameter / 2
     bounds = (np.array([-r, -r, 0.0]), np.array([r, r, cfg.max_height_mm]))
     grid = carve_field(field_, bounds, cfg.voxel_mm, cfg.coarse_mm)
@@ -89,13 +107,12 @@ def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | No
     carve nothing; the job folder is left as it was.
     """
     cfg = config or ReconstructConfig()
-    if cfg.mode == "sfm":
-        raise ConfigError("reconstruct mode 'sfm' is not available in this version; use mode 'calibrated'")
+    mode = cfg.mode
     capture_dir = Path(capture_dir)
     with open_stage(job_dir, STAGE, inputs={"capture": str(capture_dir.resolve())}, config=cfg) as st:
         with st.timed("load"):
             cap = load_capture(capture_dir)
-            images = {v.name: v.read_image() for v in cap.views}
+            images = read_images(cap.views)
         views = list(cap.views)
         if cfg.check_calibration:
             with st.timed("calibration_check"):
@@ -104,12 +121,26 @@ def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | No
             for cid in calib["moved"]:
                 st.warn(f"camera {cid} moved: its plate targets re-project {calib['cameras'][cid]['median_px']} px "
                         f"(median) from where rig.json puts them, tolerance {cfg.calibration_tolerance_px} px; recalibrate the rig")
-            if calib["moved"] and cfg.exclude_moved_cameras:
+            n_cams = len({v.camera for v in cap.views})
+            if mode == "calibrated" and cfg.auto_sfm and len(calib["moved"]) > n_cams / 2:
+                mode = "sfm"
+                st.warn(f"{len(calib['moved'])} of {n_cams} cameras moved since calibration: cameras recovered by structure from motion (mode sfm)")
+            if calib["moved"] and cfg.exclude_moved_cameras and mode == "calibrated":
                 views = [v for v in views if v.camera not in calib["moved"]]
                 if not views:
                     raise ReconstructionError("every camera moved since calibration: no view left to carve with")
+        if mode == "sfm":
+            # The cameras from the images themselves: segmentation and carving use them.
+            with st.timed("sfm"):
+                views, st.results["sfm"] = recover_views(cap, images, None, cfg.sfm)
+            cap = replace(cap, views=views)
+            for name in st.results["sfm"]["unplaced"]:
+                st.warn(f"view {name} left out: structure from motion and the plate targets could not place its camera")
         with st.timed("segment"):
-            masks = segment_capture(cap, cfg.segment, images)
+            # Cameras that moved, or every camera when the calibration is not used: their
+            # empty-rig images are lined up with the views before differencing.
+            realign = set(st.results.get("calibration", {}).get("moved", [])) if mode == "calibrated" else {v.camera for v in cap.views}
+            masks = segment_capture(cap, cfg.segment, images, realign)
         (st.dir / "masks").mkdir()
         for name, m in masks.items():
             _write_mask(st.dir / "masks" / f"{name}.png", m)
@@ -119,8 +150,11 @@ def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | No
         used = [v for v in views if masks[v.name].any()]
         if len(used) < 3:
             raise SegmentationError(f"the product was found in only {len(used)} view(s) of {capture_dir}, at least 3 are needed")
+        clean = uses_clean_plate(cap, cfg.segment)
+        st.results["segmentation"] = "clean_plate" if clean else "modelled_background"
+        carve_cfg = cfg if cfg.tolerated_misses >= 0 else replace(cfg, tolerated_misses=0 if clean else 1)
         with st.timed("carve_mesh"):
-            mesh, grid = reconstruct_from_masks(used, [masks[v.name] for v in used], cap.plate_diameter, cfg)
+            mesh, grid = reconstruct_from_masks(used, [masks[v.name] for v in used], cap.plate_diameter, carve_cfg)
         mesh.export(st.dir / "mesh.ply")
         st.outputs.update({"mesh": "mesh.ply", "masks": "masks"})
         lo, hi = mesh.bounds
@@ -130,5 +164,5 @@ def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | No
             "bounds_mm": [lo.tolist(), hi.tolist()], "voxel_mm": grid.spacing, "field_evaluations": grid.evaluated,
         }
         st.results["views_used"] = [v.name for v in used]
-        st.results["mode"] = cfg.mode
+        st.results["mode"] = mode
     return {"dir": str(Path(job_dir) / STAGE), "warnings": st.warnings, "results": st.results, "timings_s": st.timings}
