@@ -176,6 +176,16 @@ def _split_smooth(profile: np.ndarray, corner_deg: float = 35.0) -> list[np.ndar
     return [profile[a : b + 1] for a, b in zip(cuts, cuts[1:]) if b > a]
 
 
+def _simple_section(profile: np.ndarray) -> bool:
+    """Whether a (radius, z) profile closed along the axis is a simple polygon."""
+    from shapely.geometry import Polygon
+
+    p = np.asarray(profile, dtype=float)
+    ring = np.vstack([[0.0, p[0, 1]], p, [0.0, p[-1, 1]]])
+    poly = Polygon(ring)
+    return bool(poly.is_valid and poly.area > 0 and p[-1, 1] > p[0, 1])
+
+
 @dataclass
 class Revolved:
     """A profile of (radius, z) points, bottom to top, revolved about the Z axis.
@@ -196,8 +206,11 @@ class Revolved:
             raise BuildError("revolve profile has non-finite points")
         if np.any(p[:, 0] <= 0):
             raise BuildError("revolve profile radii must be positive (the axis is added by the revolve)")
-        if np.any(np.diff(p[:, 1]) < -1e-9):
-            raise BuildError("revolve profile z must not decrease from bottom to top")
+        if np.any(np.diff(p[:, 1]) < -1e-9) and not _simple_section(p):
+            # z may fall back only where the section stays one simple polygon (a recessed lid
+            # inside a rim, say): the profile must not cross itself or the axis
+            raise BuildError("revolve profile z must not decrease from bottom to top, unless the profile "
+                             "(closed along the axis) is a simple polygon, e.g. a lid recessed inside a rim")
         keep = np.r_[True, np.any(np.abs(np.diff(p, axis=0)) > MERGE_TOL, axis=1)]
         if self.smooth is not None:
             if len(self.smooth) != len(p) - 1:

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Mapping
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
 from catalog.params import Bound, Param, View
 from catalog.sections import Ellipse
@@ -25,19 +24,63 @@ def P(name, lo, hi, default, view, doc="", lo_b=None, hi_b=None, unit="mm") -> P
     return Param(name, float(lo), float(hi), float(default), view, doc, unit, lo_b, hi_b)
 
 
+def pchip_at(x, y, xq) -> np.ndarray:
+    """``scipy.interpolate.PchipInterpolator(x, y)(xq)`` for one curve, without the cost of
+    building the interpolator (the measurement's fit builds models hundreds of times): the same
+    knot slopes (Fritsch-Butland weighted harmonic means, scipy's one-sided end rule) and the
+    same cubic Hermite pieces. ``x`` strictly increasing (ValueError otherwise)."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if x.ndim != 1 or x.shape != y.shape or len(x) < 2:
+        raise ValueError(f"PCHIP needs matching 1-D knots and values, at least 2; got {x.shape} and {y.shape}")
+    h = np.diff(x)
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and np.all(h > 0)):
+        raise ValueError("`x` must be strictly increasing and finite")
+    m = np.diff(y) / h
+    d = np.empty_like(y)
+    if len(x) == 2:
+        d[:] = m[0]
+    else:
+        w1 = 2 * h[1:] + h[:-1]
+        w2 = h[1:] + 2 * h[:-1]
+        same = (np.sign(m[1:]) == np.sign(m[:-1])) & (m[1:] != 0) & (m[:-1] != 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hm = (w1 + w2) / (w1 / m[:-1] + w2 / m[1:])
+        d[1:-1] = np.where(same, hm, 0.0)
+
+        def edge(h0, h1, m0, m1):
+            e = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
+            if np.sign(e) != np.sign(m0):
+                return 0.0
+            if np.sign(m0) != np.sign(m1) and abs(e) > 3 * abs(m0):
+                return 3 * m0
+            return e
+
+        d[0] = edge(h[0], h[1], m[0], m[1])
+        d[-1] = edge(h[-1], h[-2], m[-1], m[-2])
+    xq = np.asarray(xq, float)
+    k = np.clip(np.searchsorted(x, xq, side="right") - 1, 0, len(x) - 2)
+    hk = h[k]
+    t = (xq - x[k]) / hk
+    t2, t3 = t * t, t * t * t
+    return ((2 * t3 - 3 * t2 + 1) * y[k] + (t3 - 2 * t2 + t) * hk * d[k]
+            + (-2 * t3 + 3 * t2) * y[k + 1] + (t3 - t2) * hk * d[k + 1])
+
+
 def smooth_body(zs, halves_a, halves_b, section=Ellipse) -> list[Run]:
     """Smooth wall through stations (z, a, b), shape-preserving (PCHIP: no section is wider
     than the widest measured one). One loft per interval between stations, each through
     evenly spaced sections of that interval's cubic: a single loft through unevenly spaced
     sections overshoots them."""
     zs = np.asarray(zs, float)
-    fa = PchipInterpolator(zs, halves_a)
-    fb = PchipInterpolator(zs, halves_b)
+    z_all = np.concatenate([np.linspace(z0, z1, SMOOTH_PER_INTERVAL + 1) for z0, z1 in zip(zs, zs[1:])])
+    a_all, b_all = pchip_at(zs, halves_a, z_all), pchip_at(zs, halves_b, z_all)
     runs = []
-    for z0, z1 in zip(zs, zs[1:]):
-        z_s = np.linspace(z0, z1, SMOOTH_PER_INTERVAL + 1)
-        a_s, b_s = fa(z_s), fb(z_s)
-        runs.append(Run("smooth", [(float(z), section(float(a), float(b))) for z, a, b in zip(z_s, a_s, b_s)]))
+    n = SMOOTH_PER_INTERVAL + 1
+    for i in range(len(zs) - 1):
+        sl = slice(i * n, (i + 1) * n)
+        runs.append(Run("smooth", [(float(z), section(float(a), float(b)))
+                                   for z, a, b in zip(z_all[sl], a_all[sl], b_all[sl])]))
     return runs
 
 

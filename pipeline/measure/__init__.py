@@ -11,14 +11,21 @@ read at those heights (`pipeline.measure.families`); refinement by least squares
 archetype's parameters against the model's own silhouettes, residual reported
 (`pipeline.measure.fit`); section-shape parameters (squareness, corner radius) fitted to the
 top outline. Rotational products (families 04 and 05 with circular top views) also get their
-(radius, z) profile points straight from the silhouettes, for `catalog.revolve`.
+(radius, z) profile points straight from the silhouettes, for `catalog.revolve`; where the top
+shows a rolled rim (a band standing out from the wall and falling again at the crest, as a
+can's seam), the lid is modeled recessed inside it, as deep as the rim band is tall: the
+silhouettes cannot see into a rim (`top_rim`, `recessed_lid`; ``recessed_lid=False`` turns it
+off). The stations of a smooth (PCHIP) body that the derivative analysis cannot place are
+searched on the profiles themselves (`pipeline.measure.families.smooth_station_search`).
 
 Outputs under ``job/measure/``:
   ``measurements.json``  archetype, rotational, parameters (name -> value), and per parameter
                          its view, the curve feature it came from, the first (derivative
                          analysis) and refined values, its uncertainty, its range and whether it
                          is in range and meets the catalog's constraints; the refinement's
-                         residual; ``needs_review`` and its reasons; the revolve ``profile``;
+                         residual; ``needs_review`` and its reasons; the revolve ``profile``
+                         and, where the top has one, its ``rim`` (wall, crest and lid radii,
+                         lid depth, mm);
   ``stage.json``.
 
 A value out of its range is reported (``needs_review``), never clamped here. Empty views and a
@@ -42,7 +49,7 @@ from pipeline.measure.silhouette import Profile, View, load_views, product_blob,
 from pipeline.stage import StageConfig, open_stage, option, write_json
 
 __all__ = ["MeasureConfig", "measure_views", "measure", "MeasureError", "EmptyViewError", "CutOffError",
-           "UnmeasurableError", "revolve_profile"]
+           "UnmeasurableError", "revolve_profile", "top_rim", "recessed_lid"]
 
 STAGE = "measure"
 TOP_ANGLES = np.linspace(0, 2 * np.pi, 180, endpoint=False)
@@ -58,6 +65,9 @@ class MeasureConfig(StageConfig):
     max_uncertainty_mm: float = option(2.0, "Parameter uncertainty (mm) above which it needs review.", min=0.0)
     profile_tolerance_mm: float = option(0.05, "Largest distance of the revolve profile's polyline from the measured points, mm.", min=0.001, max=5.0)
     profile_max_points: int = option(40, "Most points of the revolve profile.", min=4, max=400)
+    recessed_lid: bool = option(True, "Model a rotational product's lid recessed inside a rim that its top shows (as deep as the rim band is tall).")
+    rim_min_mm: float = option(0.4, "Least radius by which a rim stands out from the wall below it, mm.", min=0.05, max=10.0)
+    rim_max_mm: float = option(10.0, "Tallest rim band at the top, mm.", min=1.0, max=50.0)
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
 
 
@@ -124,6 +134,60 @@ def revolve_profile(F: Profile, S: Profile | None, tol: float = 0.05, max_points
     c[0, 1], c[-1, 1] = 0.0, F.height
     keep = np.r_[True, np.diff(c[:, 1]) > 1e-6]  # z must rise
     return c[keep]
+
+
+def top_rim(F: Profile, S: Profile | None, cfg: "MeasureConfig") -> dict[str, float] | None:
+    """A rolled rim round the top of a rotational product (a can's double seam): a band at the
+    top whose radius stands out from the wall below it by at least ``rim_min_mm`` and falls
+    again at the very top (the rim's rounded crest). The silhouettes cannot see inside the
+    rim; a rim stands round a lid recessed into it, modeled as deep as the rim band is tall
+    (where the end panel meets the seam's inner wall). None where the top has no rim."""
+    r = F.half.copy()
+    if S is not None:
+        r = 0.5 * (r + S.at(F.z))
+    z = F.z - F.z_bottom
+    H = F.height
+    band_max = min(cfg.rim_max_mm, 0.15 * H)
+    below = (z > H - 2.5 * band_max) & (z < H - band_max)
+    top = z > H - band_max
+    if below.sum() < 5 or top.sum() < 5:
+        return None
+    wall = float(np.median(r[below]))
+    rt, zt = r[top], z[top]
+    k = int(np.argmax(rt))
+    crest = float(rt[k])
+    if crest - wall < cfg.rim_min_mm:
+        return None
+    # the crest must fall again before the top edge (a flared or widening top does not)
+    end = rt[zt > zt[k]]
+    if end.size < 2 or crest - float(np.min(end[:-1])) < 0.25 * cfg.rim_min_mm:
+        return None
+    out = np.flatnonzero(r[:np.flatnonzero(top)[0] + k] <= wall + 0.5 * (crest - wall))
+    z0 = float(z[out[-1]]) if out.size else H - band_max
+    depth = H - z0
+    if depth < 1.0 or depth >= band_max:
+        return None
+    inner = wall - (crest - wall)
+    if inner <= 0.2 * wall:
+        return None
+    return {"wall_radius_mm": wall, "crest_radius_mm": crest, "inner_radius_mm": inner, "depth_mm": depth}
+
+
+def recessed_lid(profile: np.ndarray, rim: dict[str, float]) -> np.ndarray:
+    """The revolve profile with its top end turned into a lid recessed inside ``rim``: from the
+    top edge in to the rim's inner radius, down by the rim's depth, then the lid to the axis."""
+    p = np.asarray(profile, float)
+    H = float(p[-1, 1])
+    ri = rim["inner_radius_mm"]
+    # the top rows of the silhouette close in over the rim's crest: the profile ends at the
+    # last point outside the lid's radius, taken up to the top edge
+    k = np.flatnonzero(p[:, 0] > ri + 0.1)
+    if ri <= 0.2 or k.size == 0 or H - rim["depth_mm"] <= p[0, 1]:
+        return p
+    p = p[: k[-1] + 1]
+    if p[-1, 1] < H - 1e-6:
+        p = np.vstack([p, [[p[-1, 0], H]]])
+    return np.vstack([p, [[ri, H], [ri, H - rim["depth_mm"]]]])
 
 
 def _check_ranges(arch, params: dict[str, float]) -> dict[str, str]:
@@ -234,9 +298,10 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
             ch = sorted(z for z, _ in sorted(ch, key=lambda t: -t[1])[: len(zn)])
             if len(ch) == len(zn):
                 starts.append(("strongest slope changes", ch))
-            # and from the best of a coarse grid of station heights (sizes read there)
+            # and from the best of a coarse grid of station heights (sizes read there); a
+            # smooth body's stations are searched on the profiles instead (below)
             best, best_c = None, np.inf
-            for combo in itertools.combinations(np.linspace(6.0, bt - 6.0, 14), len(zn)):
+            for combo in ([] if arch.family == "05" else itertools.combinations(np.linspace(6.0, bt - 6.0, 14), len(zn))):
                 trial = dict(fit.params)
                 for k, z in zip(zn, combo):
                     trial[k] = float(z)
@@ -247,6 +312,14 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                     best, best_c = list(combo), c
             if best is not None:
                 starts.append(("the best of a coarse grid of stations", best))
+            if arch.family == "05":
+                # the body is a PCHIP through its stations: search the station heights on the
+                # profiles themselves (no model built), then refine from there
+                from pipeline.measure.families import smooth_station_search
+
+                zs_, _ = smooth_station_search(F, S, bt, len(zn))
+                if len(zs_) == len(zn):
+                    starts.append(("the station heights that best interpolate the profiles", zs_))
             alts = []
             for how, zs in starts:
                 alt = dict(fit.params)
@@ -257,6 +330,17 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                 if rotational:
                     alt = arch.circular(alt)
                 alts.append((cost(alt), how, alt))
+                if how.startswith("the station heights"):
+                    # and the end profiles read on the silhouettes too (the first fit may have
+                    # left them far off with the stations)
+                    last = len(zn) + 1
+                    alt = dict(alt)
+                    for j, z in ((0, 0.3), (last, min(bt, fit.params["height"] - 0.3))):
+                        alt[f"width_{j}"] = 2 * float(F.at(z))
+                        alt[f"depth_{j}"] = 2 * float(S.at(z))
+                    if rotational:
+                        alt = arch.circular(alt)
+                    alts.append((cost(alt), how + " (end profiles read there)", alt))
             alts.sort(key=lambda t: t[0])
             for _, how, alt in alts[:2]:  # refine from the two most promising starts
                 fit2 = refine(arch, alt, free, F, S, rotational, cfg.max_nfev)
@@ -264,6 +348,9 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                     fit = fit2
                     for k in zn:
                         ini.trace[k]["feature"] = ini.trace[k]["feature"].split("; refined from")[0] + f"; refined from {how}"
+    if 0.08 < fit.rms_mm < 1.0 and arch.family == "05" and any(k.startswith("z_") for k in free):
+        # (a fit worse than 1 mm RMS is not a misplaced station: the archetype does not fit)
+        fit = _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini)
     params = dict(fit.params)
     top_fit = {}
     for name in top_names:
@@ -328,9 +415,61 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
         "timings_s": {"profiles": round(t1 - t0, 4), "fit": round(t2 - t1, 4)},
     }
     if rotational:
-        doc["profile"] = revolve_profile(F, S, cfg.profile_tolerance_mm, cfg.profile_max_points).round(4).tolist()
+        prof = revolve_profile(F, S, cfg.profile_tolerance_mm, cfg.profile_max_points)
+        rim = top_rim(F, S, cfg) if cfg.recessed_lid else None
+        if rim is not None and arch.family in ("04", "05"):
+            prof = recessed_lid(prof, rim)
+            doc["rim"] = {k: round(v, 3) for k, v in rim.items()}
+            doc["warnings"].append(f"a rim stands {rim['crest_radius_mm'] - rim['wall_radius_mm']:.2f} mm proud round the top: "
+                                   f"the lid is modeled recessed {rim['depth_mm']:.1f} mm inside it (the views cannot see into the rim)")
+        doc["profile"] = prof.round(4).tolist()
     doc["_profiles"] = (F, S)
     return doc
+
+
+def _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini):
+    """Last resort for a smooth body that still fits poorly: the apical part's height and the
+    body's stations placed together (the stations are searched on the profiles below each
+    candidate height of the apical part), refined from the best; kept where it fits better."""
+    from catalog.families._common import top_total
+    from catalog.families.bottles import CURVED_TOPS
+    from pipeline.measure.families import smooth_station_search
+
+    top = CURVED_TOPS[int(arch.code[4:6])]
+    name = {"dome": "dome_height", "cone": "cone_height", "neck_cap": "shoulder_height"}.get(top)
+    if name is None:
+        return fit
+    zn = sorted((k for k in free if k.startswith("z_")), key=lambda k: int(k[2:]))
+    H = fit.params["height"]
+    rest = top_total(top, fit.params) - fit.params[name]
+    best, best_c = None, cost(fit.params)
+    for c in np.linspace(4.0, max(4.5, 0.35 * H), 12):
+        p = dict(fit.params)
+        p[name] = float(c)
+        bt = H - rest - c
+        zs, _ = smooth_station_search(F, S, bt, len(zn), n_grid=12)
+        if len(zs) != len(zn):
+            continue
+        for k, z in zip(zn, zs):
+            p[k] = float(z)
+        for j, z in [(int(k[2:]), z) for k, z in zip(zn, zs)] + [(0, 0.3), (len(zn) + 1, bt)]:
+            p[f"width_{j}"] = 2 * float(F.at(min(z, H - 0.3)))
+            p[f"depth_{j}"] = 2 * float(S.at(min(z, H - 0.3)))
+        if rotational:
+            p = arch.circular(p)
+        v = cost(p)
+        if v < best_c:
+            best, best_c = p, v
+    if best is None:
+        return fit
+    fit2 = refine(arch, best, free, F, S, rotational, cfg.max_nfev)
+    if fit2.rms_mm >= fit.rms_mm:
+        return fit
+    for k in zn + [name]:
+        if k in ini.trace:
+            ini.trace[k]["feature"] = ini.trace[k]["feature"].split("; refined from")[0] + \
+                "; refined from the apical height and stations placed together"
+    return fit2
 
 
 def _step(code: str) -> int:

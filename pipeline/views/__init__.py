@@ -109,25 +109,31 @@ def render_ortho(mesh: trimesh.Trimesh, name: str, mm_per_px: float = 0.2, margi
     return OrthoView(name, np.isfinite(depth), depth, origin_mm, look, right, down, mm_per_px)
 
 
-def colour_orthophoto(ov: OrthoView, pose: np.ndarray, capture_views: list, images: dict[str, np.ndarray]) -> np.ndarray:
+def best_capture_view(ov: OrthoView, pose: np.ndarray, capture_views: list, centre_rig: np.ndarray):
+    """The capture view that looks most nearly along this view's direction at the product."""
+    look_rig = pose[:3, :3] @ ov.look
+    best, score = None, -np.inf
+    for cv_ in capture_views:
+        d = centre_rig - cv_.center
+        d = d / np.linalg.norm(d)
+        s = float(d @ look_rig)
+        if s > score:
+            best, score = cv_, s
+    return best
+
+
+def colour_orthophoto(ov: OrthoView, pose: np.ndarray, capture_views: list, images) -> np.ndarray:
     """(h, w, 3) uint8 RGB: each visible surface point coloured from the capture view that
-    looks most nearly along this view's direction (white where empty)."""
+    looks most nearly along this view's direction (white where empty). ``images`` maps a
+    capture view's name to its RGB image (a dict, or a callable reading it on demand)."""
     P, ij = ov.points()
     out = np.full(ov.silhouette.shape + (3,), 255, np.uint8)
     if len(P) == 0 or not capture_views:
         return out
     X = P @ pose[:3, :3].T + pose[:3, 3]
-    look_rig = pose[:3, :3] @ ov.look
-    centre = X.mean(axis=0)
-    best, score = None, -np.inf
-    for cv_ in capture_views:
-        d = centre - cv_.center
-        d /= np.linalg.norm(d)
-        s = float(d @ look_rig)
-        if s > score:
-            best, score = cv_, s
+    best = best_capture_view(ov, pose, capture_views, X.mean(axis=0))
     uv, _ = best.project(X)
-    img = images[best.name]
+    img = images(best) if callable(images) else images[best.name]
     n = len(uv)
     cols = 4096
     rows = -(-n // cols)
@@ -139,6 +145,17 @@ def colour_orthophoto(ov: OrthoView, pose: np.ndarray, capture_views: list, imag
     return out
 
 
+def _one_blas_thread():
+    """Products of (n, 3) point arrays with 3 x 3 matrices: many BLAS threads only contend."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(1, user_api="blas")
+
+
 def make_views(job_dir: Path, config: ViewsConfig | None = None, capture_dir: Path | None = None) -> dict[str, Any]:
     """Run the views stage on ``job_dir`` (which holds a finished ``reconstruct``); writes ``job_dir/views``."""
     cfg = config or ViewsConfig()
@@ -148,11 +165,18 @@ def make_views(job_dir: Path, config: ViewsConfig | None = None, capture_dir: Pa
     if not mesh_path.is_file():
         raise StageInputError(f"{mesh_path} is missing: the reconstruct stage did not write its mesh")
     capture_dir = Path(capture_dir) if capture_dir is not None else Path(rec["inputs"]["capture"])
-    with open_stage(job_dir, STAGE, inputs={"mesh": str(mesh_path), "capture": str(capture_dir)}, config=cfg) as st:
+    with open_stage(job_dir, STAGE, inputs={"mesh": str(mesh_path), "capture": str(capture_dir)}, config=cfg) as st, \
+            _one_blas_thread():
         mesh_rig = trimesh.load(mesh_path, force="mesh", process=False)
+        if len(mesh_rig.faces) == 0:
+            raise StageInputError(f"{mesh_path} holds no triangles: the reconstruction is empty (nothing on the plate?)")
         with st.timed("orient"):
-            pose = product_pose(mesh_rig)
-        mesh = mesh_rig.copy()
+            try:
+                pose = product_pose(mesh_rig)
+            except ValueError as exc:
+                raise StageInputError(f"{mesh_path}: cannot stand the reconstruction on the plate ({exc}); "
+                                      "expected a product with a footprint of at least a few square millimetres") from exc
+        mesh = mesh_rig  # moved into the product frame in place (the rig-frame copy is not needed again)
         mesh.apply_transform(np.linalg.inv(pose))
         mesh.export(st.dir / "mesh.ply")
         cap_views, images = [], {}
@@ -160,11 +184,15 @@ def make_views(job_dir: Path, config: ViewsConfig | None = None, capture_dir: Pa
             from pipeline.reconstruct.capture import load_capture
 
             try:
-                cap = load_capture(capture_dir)
-                cap_views = cap.views
-                images = {v.name: v.read_image() for v in cap_views}
+                cap_views = load_capture(capture_dir).views
             except Exception as exc:  # colour is for the dashboard: a missing capture only warns
                 st.warn(f"no colour orthophotos: cannot read the capture {capture_dir}: {exc}")
+
+        def image(view):
+            """A capture image, read on first use (each orthophoto takes one of them)."""
+            if view.name not in images:
+                images[view.name] = view.read_image()
+            return images[view.name]
         entries = {}
         with st.timed("render"):
             for name in VIEW_AXES:
@@ -175,8 +203,13 @@ def make_views(job_dir: Path, config: ViewsConfig | None = None, capture_dir: Pa
                 e["silhouette"] = sil
                 if cap_views:
                     col = f"color_{name}.png"
-                    cv2.imwrite(str(st.dir / col), cv2.cvtColor(colour_orthophoto(ov, pose, cap_views, images), cv2.COLOR_RGB2BGR))
-                    e["color"] = col
+                    try:
+                        rgb = colour_orthophoto(ov, pose, cap_views, image)
+                    except Exception as exc:  # an unreadable image: the dashboard lacks one photo
+                        st.warn(f"no colour orthophoto of the '{name}' view: {exc}")
+                    else:
+                        cv2.imwrite(str(st.dir / col), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                        e["color"] = col
                 entries[name] = e
         lo, hi = mesh.bounds
         doc = {"version": 1, "frame": "product", "units": "mm", "mm_per_px": cfg.mm_per_px,

@@ -2,8 +2,8 @@
 
 Vertical axis: the plate normal (rig +Z; the rig frame's plate top is z = 0). Yaw: the
 principal axes of the footprint (the product's outline seen from above), long axis along
-product X so the front view shows the width; for a footprint with no dominant axis (a
-square, a circle) the sides of its minimum-area rectangle. Sign: the third moment of the
+product X so the front view shows the width; for a rectangular footprint (a box) or one with
+no dominant axis (a square, a circle) the sides of its minimum-area rectangle. Sign: the third moment of the
 surface along each horizontal axis picks which of the two opposite faces is the front, so
 the same product at any angle on the plate gets the same front view. Origin: the centre of
 the footprint's box in those axes, on the plate.
@@ -18,6 +18,9 @@ from pipeline.views.raster import coverage
 
 FOOTPRINT_MM_PER_PX = 0.25
 ISOTROPY = 1.08  # footprint eigenvalue ratio below which the principal axes are unreliable
+#: Share of its minimum-area rectangle above which a footprint is a rectangle (a box): its sides
+#: give the axes (a box's principal axes tilt with its lid, print or bulges; its sides do not).
+RECTANGULAR_FILL = 0.92
 
 
 def footprint(mesh: trimesh.Trimesh, mm_per_px: float = FOOTPRINT_MM_PER_PX) -> tuple[np.ndarray, np.ndarray]:
@@ -39,12 +42,13 @@ def product_pose(mesh_rig: trimesh.Trimesh) -> np.ndarray:
     c = P.mean(axis=0)
     cov = np.cov((P - c).T)
     evals, evecs = np.linalg.eigh(cov)
-    if evals[1] > ISOTROPY * max(evals[0], 1e-9):
+    cnts, _ = cv2.findContours(fp.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    pts = np.vstack([cc.reshape(-1, 2) for cc in cnts]).astype(np.float32)
+    (_, _), (rw, rh), ang = cv2.minAreaRect(pts)
+    fill = float(fp.sum()) / max(rw * rh, 1.0)
+    if evals[1] > ISOTROPY * max(evals[0], 1e-9) and fill < RECTANGULAR_FILL:
         ax = evecs[:, 1]
-    else:
-        cnts, _ = cv2.findContours(fp.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        pts = np.vstack([cc.reshape(-1, 2) for cc in cnts]).astype(np.float32)
-        (_, _), (rw, rh), ang = cv2.minAreaRect(pts)
+    else:  # a rectangular footprint (a box) or one with no dominant axis: the rectangle's sides
         a = np.radians(ang)
         ax = np.array([np.cos(a), np.sin(a)])
         if rh > rw:

@@ -1,12 +1,20 @@
-"""A small vectorised triangle rasteriser with a depth buffer (numpy only).
+"""A triangle rasteriser with a depth buffer (orthographic or already projected vertices).
 
 A pixel (i, j) is covered by a triangle when its centre (x = j, y = i) lies inside the
-triangle's projection; the nearest covering triangle wins. Depth is interpolated linearly
-in image space (exact for orthographic projection).
+triangle's projection; the nearest covering triangle wins (the first one on a tie). Depth is
+interpolated linearly in image space (exact for orthographic projection).
+
+The kernel is compiled with numba (a dependency of the CAD kernel; compiled once, cached
+beside this file); without numba a vectorised numpy version with the same rule runs instead.
 """
 from __future__ import annotations
 
 import numpy as np
+
+try:  # pragma: no branch
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
 
 
 def rasterize(
@@ -20,12 +28,75 @@ def rasterize(
     shape : (h, w) of the image.
     Returns (depth image (h, w) float64, inf where empty; face index image (h, w) int64, -1 where empty).
     """
+    h, w = (int(shape[0]), int(shape[1]))
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    if faces.size == 0:
+        return np.full((h, w), np.inf), np.full((h, w), -1, np.int64)
+    xy = np.ascontiguousarray(xy, np.float64)
+    depth = np.ascontiguousarray(depth, np.float64)
+    if _kernel is not None:
+        zbuf = np.full((h, w), np.inf)
+        fid = np.full((h, w), -1, np.int64)
+        _kernel(xy, depth, np.ascontiguousarray(faces), zbuf, fid)
+        return zbuf, fid
+    return _rasterize_numpy(xy, depth, faces, (h, w))
+
+
+def coverage(xy: np.ndarray, faces: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(h, w) bool: pixels whose centre lies inside any projected triangle."""
+    _, fid = rasterize(xy, np.zeros(len(xy)), faces, shape)
+    return fid >= 0
+
+
+# ------------------------------------------------------------------ compiled kernel
+
+def _raster_loop(xy, tz, faces, zbuf, fid):  # pragma: no cover (compiled)
+    h, w = zbuf.shape
+    for f in range(faces.shape[0]):
+        i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        ax, ay = xy[i0, 0], xy[i0, 1]
+        bx, by = xy[i1, 0], xy[i1, 1]
+        cx, cy = xy[i2, 0], xy[i2, 1]
+        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if abs(area) <= 1e-12:
+            continue
+        x0 = max(int(np.ceil(min(ax, bx, cx))), 0)
+        x1 = min(int(np.floor(max(ax, bx, cx))), w - 1)
+        y0 = max(int(np.ceil(min(ay, by, cy))), 0)
+        y1 = min(int(np.floor(max(ay, by, cy))), h - 1)
+        if x1 < x0 or y1 < y0:
+            continue
+        za, zb, zc = tz[i0], tz[i1], tz[i2]
+        for py in range(y0, y1 + 1):
+            for px in range(x0, x1 + 1):
+                w0 = ((cx - bx) * (py - by) - (cy - by) * (px - bx)) / area
+                w1 = ((ax - cx) * (py - cy) - (ay - cy) * (px - cx)) / area
+                w2 = 1.0 - w0 - w1
+                if w0 >= -1e-9 and w1 >= -1e-9 and w2 >= -1e-9:
+                    z = w0 * za + w1 * zb + w2 * zc
+                    if z < zbuf[py, px]:
+                        zbuf[py, px] = z
+                        fid[py, px] = f
+
+
+def _compile():
+    if numba is None:  # pragma: no cover
+        return None
+    try:
+        return numba.njit(cache=True, nogil=True)(_raster_loop)
+    except RuntimeError:  # no writable cache folder: compile in memory on first use
+        return numba.njit(nogil=True)(_raster_loop)
+
+
+_kernel = _compile()
+
+
+# ------------------------------------------------------------------ numpy fallback
+
+def _rasterize_numpy(xy, depth, faces, shape):
     h, w = shape
     zbuf = np.full(h * w, np.inf)
     fid = np.full(h * w, -1, np.int64)
-    faces = np.asarray(faces, np.int64)
-    if faces.size == 0:
-        return zbuf.reshape(h, w), fid.reshape(h, w)
     tri = xy[faces]  # (m, 3, 2)
     tz = depth[faces]  # (m, 3)
     x0 = np.ceil(tri[:, :, 0].min(axis=1)).astype(np.int64)
@@ -100,7 +171,7 @@ def _raster_batch(sel, size, tri, tz, area, x0, y0, x1, y1, w, zbuf, fid) -> Non
     inside = inb & (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
     if not inside.any():
         return
-    z = t_z = tz[sel]
+    t_z = tz[sel]
     zz = w0 * t_z[:, 0, None, None] + w1 * t_z[:, 1, None, None] + w2 * t_z[:, 2, None, None]
     k, iy, ix = np.nonzero(inside)
     pix = py[k, iy, ix] * w + px[k, iy, ix]
@@ -115,10 +186,3 @@ def _raster_batch(sel, size, tri, tz, area, x0, y0, x1, y1, w, zbuf, fid) -> Non
     better = zval < zbuf[pix]
     zbuf[pix[better]] = zval[better]
     fid[pix[better]] = face[better]
-    del z
-
-
-def coverage(xy: np.ndarray, faces: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(h, w) bool: pixels whose centre lies inside any projected triangle."""
-    _, fid = rasterize(xy, np.zeros(len(xy)), faces, shape)
-    return fid >= 0

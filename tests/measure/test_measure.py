@@ -180,3 +180,68 @@ def test_every_archetype_default_glb_is_light(tmp_path):
     lods = lod_meshes(catalog.build("050302").mesh, (2000, 500))
     assert len(lods[2000].faces) <= 2000 and len(lods[500].faces) <= 500
     assert lods[500].is_watertight
+
+
+def test_top_view_missing_needs_review_with_the_reason(job_factory):
+    job, truth, _ = job_factory("040101", {**catalog.get("040101").defaults(), "squareness": 3.6})
+    v = load_views(job / "views")
+    doc = measure({k: v[k] for k in ("front", "right")}, "040101")
+    assert doc["needs_review"]
+    assert any("squareness is measured on the top view, which is missing" in r for r in doc["review_reasons"])
+    # the front and side parameters are still measured
+    assert abs(doc["parameters"]["height"] - truth["height"]) < 0.3
+
+
+def test_out_of_range_measurement_is_built_at_the_nearest_valid_value(tmp_path):
+    box = trimesh.creation.box((400, 100, 150))
+    box.apply_translation([0, 0, 75])
+    write_views(box, tmp_path / "views")
+    doc = measure(load_views(tmp_path / "views"), "020101")
+    model, notes = model_from_measurements(doc)
+    assert any(n.startswith("width = 400") and "built with 320" in n for n in notes), notes
+    assert abs(model.mesh.extents[0] - 320) < 1e-6 and model.mesh.is_watertight
+
+
+def _can(rim: bool) -> trimesh.Trimesh:
+    """A can: straight wall, and where ``rim`` a rolled rim 0.8 mm proud round a lid recessed
+    4 mm inside it."""
+    z = np.linspace(0, 96, 13)
+    prof = np.column_stack([np.full(13, 33.0), z])
+    if rim:
+        prof = np.vstack([prof, [[33.8, 97.5], [33.8, 98.8], [33.2, 100.0], [32.2, 100.0], [32.2, 96.0]]])
+    else:
+        prof = np.vstack([prof, [[33.0, 100.0]]])
+    return catalog.revolve(prof).mesh
+
+
+@pytest.mark.parametrize("rim", [True, False])
+def test_rotational_lid_recessed_inside_a_rim(tmp_path, rim):
+    mesh = _can(rim)
+    write_views(mesh, tmp_path / "views")
+    doc = measure(load_views(tmp_path / "views"), "040101", rotational=True)
+    assert doc["rotational"]
+    assert ("rim" in doc) == rim, doc.get("rim")
+    model = model_from_measurements(doc)[0].mesh
+    assert model.is_watertight
+    _, st = deviation(mesh, model)
+    assert st["median_mm"] < 0.3 and st["mean_mm"] < 0.5, st
+    if rim:
+        assert abs(doc["rim"]["crest_radius_mm"] - 33.8) < 0.2
+        assert 1.5 < doc["rim"]["depth_mm"] < 5.0
+        assert any("recessed" in w for w in doc["warnings"])
+        # the lid lies inside the rim, below its top: the model's top centre is open to the lid
+        lid = model.ray.intersects_location([[0, 0, 150.0]], [[0, 0, -1.0]])[0]
+        assert lid[:, 2].max() < 100.0 - 1.5
+
+
+def test_stations_of_a_smooth_body_are_found_on_the_profiles(job_factory):
+    # five profiles, the middle ones barely apart in width: the turning points of the profiles
+    # do not place the stations; the search over station heights on the profiles does
+    p = {"height": 237.88, "width_0": 108.13, "depth_0": 26.73, "width_1": 91.64, "depth_1": 23.31,
+         "width_2": 89.11, "depth_2": 18.34, "width_3": 74.66, "depth_3": 24.29, "width_4": 66.41,
+         "depth_4": 17.84, "z_1": 42.32, "z_2": 92.19, "z_3": 118.8}
+    job, truth, _ = job_factory("050301", p)
+    doc = measure(load_views(job / "views"), "050301")
+    e = _errors(doc, truth)
+    assert e.max() < 1.0, {k: (doc["parameters"][k], truth[k]) for k in truth}
+    assert doc["refinement"]["rms_mm"] < 0.1

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from pipeline.reconstruct import ReconstructConfig, load_capture, reconstruct_from_masks
-from pipeline.views import VIEW_AXES, make_views, render_ortho
+from pipeline.views import VIEW_AXES, ViewsConfig, make_views, render_ortho
 from pipeline.views.orient import product_pose
 from pipeline.views.raster import coverage, rasterize
 from tests.pipeline import synth
@@ -126,3 +126,85 @@ def test_views_stage_writes_metric_views(job):
     # Pixel origin: the bottom row of the front view lies on z = 0.
     z_bottom = e["origin_mm"][2] + rows[-1] * 0.2 * e["down"][2]
     assert abs(z_bottom) < 0.5
+
+
+# ------------------------------------------------------------------ simulated rig, truth masks
+
+@pytest.fixture(scope="module")
+def sim_views(tmp_path_factory):
+    """A curved bottle captured on the ``ci`` rig at yaw 0 and at another yaw; each
+    reconstructed from its truth masks (the exact visual hull) and taken through the views
+    stage. {yaw: (job folder, truth mesh in the rig frame)}."""
+    from pipeline.stage import open_stage
+    from sim.capture import simulate_capture
+
+    out = {}
+    for yaw in (0.0, 137.0):
+        root = tmp_path_factory.mktemp(f"sim_y{int(yaw)}")
+        cap = simulate_capture(root / "capture", "050101", rig="ci", seed=3, yaw_deg=yaw, offset_mm=(6.0, -4.0),
+                               depth=False)
+        cap_ = load_capture(cap)
+        masks = [cv2.imread(str(cap / "truth" / "masks" / f"{v.name}.png"), 0) > 0 for v in cap_.views]
+        rec, _ = reconstruct_from_masks(cap_.views, masks, cap_.plate_diameter,
+                                        ReconstructConfig(voxel_mm=0.5, tolerated_misses=0))
+        job = root / "job"
+        with open_stage(job, "reconstruct", inputs={"capture": str(cap)}, config=ReconstructConfig()) as st:
+            rec.export(st.dir / "mesh.ply")
+            st.outputs["mesh"] = "mesh.ply"
+        make_views(job)
+        out[yaw] = (job, trimesh.load(cap / "truth" / "mesh.ply", force="mesh"))
+    return out
+
+
+def _sil(job, name):
+    doc = json.loads((job / "views" / "views.json").read_text())
+    e = doc["views"][name]
+    return cv2.imread(str(job / "views" / e["silhouette"]), 0) > 0, e, np.array(doc["pose_in_rig"])
+
+
+def test_views_of_the_exact_hull_match_the_truth_silhouettes(sim_views):
+    job, truth_rig = sim_views[0.0]
+    for name in VIEW_AXES:
+        sil, e, pose = _sil(job, name)
+        truth = truth_rig.copy()
+        truth.apply_transform(np.linalg.inv(pose))
+        ref = render_ortho(truth, name, e["mm_per_px"], origin_mm=np.array(e["origin_mm"]), size=sil.shape).silhouette
+        # front and rear: the hull of 25 views is within a pixel of the product; the sides and
+        # the top carry the hull's tents between the cameras' rays (the reconstruction's, not
+        # the views')
+        tol = 0.99 if name in ("front", "rear") else 0.98
+        assert iou(sil, ref) > tol, (name, iou(sil, ref))
+        assert boundary_error_px(sil, ref) <= 1.0, (name, boundary_error_px(sil, ref))
+        assert boundary_error_px(ref, sil) <= 1.0, name
+        assert (job / "views" / e["color"]).is_file()
+
+
+def test_sim_product_at_another_yaw_gives_the_same_front_view(sim_views):
+    (j0, _), (j1, _) = sim_views[0.0], sim_views[137.0]
+    for name in ("front", "right", "top"):
+        a, ea, _ = _sil(j0, name)
+        b, eb, _ = _sil(j1, name)
+        # the same pixel grid: put b on a's grid by its origin (whole pixels)
+        d = np.round((np.array(eb["origin_mm"]) - np.array(ea["origin_mm"])) / ea["mm_per_px"]).astype(int)
+        right, down = np.array(ea["right"]), np.array(ea["down"])
+        dc, dr = int(d @ right), int(d @ down)
+        bb = np.zeros_like(a)
+        h, w = b.shape
+        r0, c0 = max(dr, 0), max(dc, 0)
+        r1, c1 = min(dr + h, a.shape[0]), min(dc + w, a.shape[1])
+        bb[r0:r1, c0:c1] = b[r0 - dr:r1 - dr, c0 - dc:c1 - dc]
+        assert iou(a, bb) > 0.98, (name, iou(a, bb))
+
+
+def test_views_of_an_empty_reconstruction_raise_a_clear_error(tmp_path):
+    from pipeline.errors import StageInputError
+    from pipeline.stage import open_stage
+
+    job = tmp_path / "job"
+    with open_stage(job, "reconstruct", inputs={"capture": str(tmp_path / "capture")}, config=ReconstructConfig()) as st:
+        # a sliver: two triangles standing on edge, no footprint to stand on
+        trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 0, 1], [1, 0, 1]], [[0, 1, 2], [1, 3, 2]]).export(st.dir / "mesh.ply")
+        st.outputs["mesh"] = "mesh.ply"
+    with pytest.raises(StageInputError, match="footprint"):
+        make_views(job, ViewsConfig(color=False))
+    assert not (job / "views").exists()
