@@ -83,12 +83,20 @@ class Archetype:
         values.update(overrides or {})
         return self.validate(values, rotational)
 
-    def sample(self, rng: np.random.Generator, rotational: bool = False) -> dict[str, float]:
-        """A random valid parameter set (uniform in the ranges that the constraints leave)."""
-        values = self.schema.sample(rng)
-        if rotational:
+    def sample(self, rng: np.random.Generator, rotational: bool = False, tries: int = 2000) -> dict[str, float]:
+        """A random valid parameter set (uniform in the ranges that the constraints leave)
+        that passes the schema's sampling predicate (`ParamSchema.accept`: the archetype's
+        distinguishing features are visible); with `rotational`, the predicate must also hold
+        for the circular sections."""
+        for _ in range(tries):
+            values = self.schema.sample(rng)
+            if not rotational:
+                return values
             values = self.validate(values, rotational=True)
-        return values
+            if self.schema.accepts(values):
+                return values
+        raise ParameterError(f"archetype {self.code}: no random rotational parameter set in {tries} draws passes "
+                             f"the sampling predicate")
 
     def build(self, params: Mapping[str, float] | None = None, rotational: bool = False):
         """Build the model from a full parameter set (None: the defaults)."""

@@ -69,11 +69,39 @@ def _fmt(x: float) -> str:
     return f"{x:.6g}"
 
 
+# Random sampling draws products whose features are visible: a sampling predicate
+# (`ParamSchema.accept`) asks every feature that tells an archetype from its neighbours in the
+# catalog (a slope change between profiles, a taper, a bend, a dome, a rounded edge) to move
+# the outline by at least this much (mm, or this share of the product's largest size when
+# that is more). Validation of given parameters does not use it.
+MIN_VISIBLE_MM = 3.0
+MIN_VISIBLE_SHARE = 0.02
+
+
+def visible_mm(largest_mm: float) -> float:
+    """Least size of a distinguishing feature of a randomly sampled product whose largest
+    size is `largest_mm`: max(MIN_VISIBLE_MM, MIN_VISIBLE_SHARE x largest_mm)."""
+    return max(MIN_VISIBLE_MM, MIN_VISIBLE_SHARE * float(largest_mm))
+
+
+@dataclass(frozen=True)
+class Accept:
+    """A sampling predicate: `fn(params) -> bool`, with a description for docs and messages."""
+
+    fn: Callable[[Mapping[str, float]], bool]
+    text: str
+
+
 @dataclass(frozen=True)
 class ParamSchema:
-    """An ordered list of parameters: validation, defaults and random sampling."""
+    """An ordered list of parameters: validation, defaults and random sampling.
+
+    `accept` (optional) is the sampling predicate: `sample` draws again until it holds, so
+    that random products show the features of their archetype (it never rejects parameters
+    given to `validate`)."""
 
     params: Sequence[Param] = field(default_factory=tuple)
+    accept: Optional[Accept] = None
 
     def names(self) -> list[str]:
         return [p.name for p in self.params]
@@ -136,10 +164,23 @@ class ParamSchema:
                     )
         return out
 
-    def sample(self, rng: np.random.Generator, tries: int = 1000) -> dict[str, float]:
+    def accepts(self, values: Mapping[str, float]) -> bool:
+        """Whether a parameter set passes the sampling predicate (True without one)."""
+        return self.accept is None or bool(self.accept.fn(values))
+
+    def sample(self, rng: np.random.Generator, tries: int = 1000, accept_tries: int = 2000) -> dict[str, float]:
         """A random valid parameter set: each parameter uniform within its static range
         intersected with its dependent bounds, drawn in declaration order (drawn again when
-        early draws leave a later parameter no room)."""
+        early draws leave a later parameter no room), and drawn again until the sampling
+        predicate `accept` holds (at most `accept_tries` sets)."""
+        for _ in range(accept_tries):
+            values = self._sample_valid(rng, tries)
+            if self.accepts(values):
+                return values
+        raise ParameterError(f"no random parameter set in {accept_tries} draws passes the sampling predicate "
+                             f"({self.accept.text if self.accept else ''})")
+
+    def _sample_valid(self, rng: np.random.Generator, tries: int) -> dict[str, float]:
         for _ in range(tries - 1):
             try:
                 return self._sample_once(rng)

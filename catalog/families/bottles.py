@@ -8,8 +8,11 @@ from __future__ import annotations
 
 from typing import Mapping
 
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+
 from catalog.archetype import Archetype
-from catalog.params import Bound, ParamSchema
+from catalog.params import Accept, Bound, ParamSchema, visible_mm
 from catalog.sections import SuperEllipse
 from catalog.shape import Run, Stack
 from catalog.families._common import (
@@ -130,6 +133,59 @@ def _circular(n: int, linear: bool):
     return circular
 
 
+# Sampling predicate (random products only): the first-level and second-level features must
+# show in the outline, as the paper's derivative analysis of the silhouettes sees them.
+MIN_STATION_SHARE = 0.08  # least height between neighbouring profiles, share of the body height
+
+
+def profile_deviations(p: Mapping[str, float], n: int, top: str, linear: bool) -> list[float]:
+    """How far each profile that defines the body lies from the body the other profiles make,
+    mm (the larger of half-width and half-depth): for 2 profiles the taper between them; for
+    more, each intermediate profile against the straight line between its neighbours (linear)
+    or the smooth curve through all the others (curved). Empty for 1 profile."""
+    zs, w, d = _stations(p, n, top)
+    if n == 1:
+        return []
+    zs = np.asarray(zs, float)
+    a, b = np.asarray(w, float) / 2, np.asarray(d, float) / 2
+    if n == 2:
+        return [float(max(abs(a[1] - a[0]), abs(b[1] - b[0])))]
+    out = []
+    for k in range(1, n - 1):
+        if linear:
+            t = (zs[k] - zs[k - 1]) / (zs[k + 1] - zs[k - 1])
+            ea, eb = a[k - 1] + t * (a[k + 1] - a[k - 1]), b[k - 1] + t * (b[k + 1] - b[k - 1])
+        else:
+            rest = [j for j in range(n) if j != k]
+            ea = float(PchipInterpolator(zs[rest], a[rest])(zs[k]))
+            eb = float(PchipInterpolator(zs[rest], b[rest])(zs[k]))
+        out.append(float(max(abs(a[k] - ea), abs(b[k] - eb))))
+    return out
+
+
+def _visible(n: int, top: str, linear: bool):
+    def accept(p: Mapping[str, float]) -> bool:
+        w, d, h = _overall(n, top)(p)
+        v = visible_mm(max(w, d, h))
+        zs, ws, ds = _stations(p, n, top)
+        if n > 2 and min(np.diff(zs)) < MIN_STATION_SHARE * zs[-1]:
+            return False
+        if any(x < v for x in profile_deviations(p, n, top, linear)):
+            return False
+        inner = min(ws[-1], ds[-1])
+        if top == "dome":
+            return p["dome_height"] >= v
+        if top == "cone":
+            return p["cone_height"] >= v and (inner - p["tip_diameter"]) / 2 >= v
+        if top == "neck_cap":
+            return (ws[-1] - max(p["neck_diameter"], p["cap_diameter"])) / 2 >= v
+        return True
+
+    return Accept(accept, f"every profile moves the outline by at least max({visible_mm(0):g} mm, 2% of the largest "
+                          f"size) against the body the others make, profiles at least {MIN_STATION_SHARE:g} of the "
+                          f"body height apart, the apical part as visible")
+
+
 def _archetype(family: str, first: int, second: int, n: int, top: str, linear: bool) -> Archetype:
     code = f"{family}{first:02d}{second:02d}"
     params = [P("height", 60, 320, 190, F, "overall height, base to the top of the apical part")]
@@ -150,7 +206,7 @@ def _archetype(family: str, first: int, second: int, n: int, top: str, linear: b
         code=code,
         name=f"{kind} bottle, {n} profile{'s' if n > 1 else ''}, {TOP_NAMES[top]}",
         description=f"{first_desc}; {TOP_NAMES[top]}.",
-        schema=ParamSchema(tuple(params)),
+        schema=ParamSchema(tuple(params), accept=_visible(n, top, linear)),
         make=_make(n, top, linear),
         overall=_overall(n, top),
         first_level=first_desc,

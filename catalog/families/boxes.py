@@ -9,7 +9,7 @@ from typing import Mapping
 import numpy as np
 
 from catalog.archetype import Archetype
-from catalog.params import Bound, ParamSchema
+from catalog.params import Accept, Bound, ParamSchema, visible_mm
 from catalog.sections import BulgedRect, Rect, RoundedRect
 from catalog.shape import ExtrudedProfile, Run, Stack
 from catalog.families._common import F, S, T, P
@@ -81,6 +81,21 @@ def _bulged_overall(p):
     return p["width"] + 2 * p["bulge_side"], p["depth"] + 2 * p["bulge_front"], p["height"]
 
 
+# Sampling predicates (random products only): the lid or edge that names the archetype must
+# show, by at least `visible_mm` of the box's largest size.
+def _v(p) -> float:
+    return visible_mm(max(_bulged_overall(p)) if "bulge_side" in p else max(_whd(p)))
+
+
+ROUNDED_VISIBLE = Accept(lambda p: p["corner_radius"] >= max(_v(p), 0.15 * min(p["width"], p["depth"])),
+                         "corner radius at least the visible size and 0.15 of the smaller side")
+TAPER_VISIBLE = Accept(lambda p: p["lid_height"] >= _v(p) and min(p["width"] - p["lid_top_width"],
+                                                                  p["depth"] - p["lid_top_depth"]) / 2 >= _v(p),
+                       "lid at least the visible size high and narrower by it on every side")
+ARCH_VISIBLE = Accept(lambda p: p["lid_height"] >= _v(p), "arch rising by at least the visible size")
+BULGE_VISIBLE = Accept(lambda p: max(p["bulge_front"], p["bulge_side"]) >= max(2.0, _v(p) / 2),
+                       "faces bowing out by at least half the visible size (2 mm at least)")
+
 ARCHETYPES = [
     Archetype("020101", "sharp box", "rectangular profile extruded; flat top, sharp edges.",
               ParamSchema(tuple(_base())), _sharp, _whd,
@@ -89,7 +104,7 @@ ARCHETYPES = [
               ParamSchema(tuple(_base() + [
                   P("corner_radius", 1, 60, 8, T, "radius of the vertical edges (top view)",
                     hi_b=Bound(lambda p: min(p["width"], p["depth"]) / 2 - 1, "less than half the smaller side, minus 1 mm")),
-              ])), _rounded, _whd,
+              ]), accept=ROUNDED_VISIBLE), _rounded, _whd,
               first_level="one rounded-rectangle profile extruded", second_level="flat top, rounded vertical edges"),
     Archetype("020103", "box with tapered lid", "rectangular body with a lid that tapers to a smaller flat top.",
               ParamSchema(tuple(_base() + [
@@ -99,13 +114,13 @@ ARCHETYPES = [
                     hi_b=Bound(lambda p: p["width"] - 4, "narrower than the box by at least 4 mm")),
                   P("lid_top_depth", 4, 216, 36, S, "depth of the lid's flat top",
                     hi_b=Bound(lambda p: p["depth"] - 4, "shallower than the box by at least 4 mm")),
-              ])), _tapered, _whd,
+              ]), accept=TAPER_VISIBLE), _tapered, _whd,
               first_level="one rectangular profile extruded", second_level="tapered lid"),
     Archetype("020104", "box with arched lid", "rectangular body with a lid arched across its width.",
               ParamSchema(tuple(_base() + [
                   P("lid_height", 3, 120, 20, F, "rise of the arch over the side walls",
                     hi_b=Bound(lambda p: min(0.45 * p["height"], p["width"] / 2), "at most 0.45 of the height and half the width")),
-              ])), _arched, _whd,
+              ]), accept=ARCH_VISIBLE), _arched, _whd,
               first_level="one rectangular profile extruded", second_level="arched lid"),
     Archetype("020201", "box with bulging faces",
               "carton whose faces bow outward between its edges, most at mid-height; flat top and bottom.",
@@ -114,6 +129,6 @@ ARCHETYPES = [
                     hi_b=Bound(lambda p: 0.12 * p["depth"], "at most 0.12 of the depth")),
                   P("bulge_side", 0, 12, 1.5, F, "how far the side faces bow out at their middle (X)",
                     hi_b=Bound(lambda p: 0.12 * p["depth"], "at most 0.12 of the depth")),
-              ])), _bulged, _bulged_overall,
+              ]), accept=BULGE_VISIBLE), _bulged, _bulged_overall,
               first_level="rectangular profiles joined by a smooth loft, bulging faces", second_level="flat top"),
 ]

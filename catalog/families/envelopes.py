@@ -7,7 +7,7 @@ from typing import Mapping
 import numpy as np
 
 from catalog.archetype import Archetype
-from catalog.params import Bound, ParamSchema
+from catalog.params import Accept, Bound, ParamSchema, visible_mm
 from catalog.sections import Ellipse
 from catalog.shape import Run, Stack
 from catalog.families._common import F, S, P
@@ -52,11 +52,16 @@ def _overall(p: Mapping[str, float]):
     return p["width"], max(p["depth"], p["seal_thickness"]), p["height"]
 
 
+# Sampling predicate (random products only): the filled body stands out from the seals, so the
+# side view shows the lens (pillow) or the gusset (stand-up).
+FILLED_VISIBLE = Accept(lambda p: (p["depth"] - p["seal_thickness"]) / 2 >= visible_mm(max(_overall(p))),
+                        "body thicker than the seal by at least the visible size on each side")
+
 ARCHETYPES = [
     Archetype("010101", "flat pillow pouch", "film pouch sealed at top and bottom, filled to a lens-shaped section.",
-              ParamSchema(tuple(_params(False))), _make(False), _overall,
+              ParamSchema(tuple(_params(False)), accept=FILLED_VISIBLE), _make(False), _overall,
               first_level="one film body between seals", second_level="flat seal on top"),
     Archetype("010102", "stand-up pouch", "film pouch standing on a gusseted elliptical base, sealed flat on top.",
-              ParamSchema(tuple(_params(True))), _make(True), _overall,
+              ParamSchema(tuple(_params(True)), accept=FILLED_VISIBLE), _make(True), _overall,
               first_level="one film body on a gusseted base", second_level="flat seal on top, gusseted base"),
 ]

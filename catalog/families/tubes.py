@@ -7,7 +7,7 @@ from typing import Mapping
 import numpy as np
 
 from catalog.archetype import Archetype
-from catalog.params import Bound, ParamSchema
+from catalog.params import Accept, Bound, ParamSchema, visible_mm
 from catalog.sections import Ellipse
 from catalog.shape import Run, Stack
 from catalog.families._common import F, S, P
@@ -81,6 +81,11 @@ def _overall(flip: bool):
     return overall
 
 
+# Sampling predicate (random products only): the flip-top cap is visibly oval (the round screw
+# cap needs none: the crimp, at least as wide as the body, is what both tubes share).
+OVAL_VISIBLE = Accept(lambda p: (p["cap_width"] - p["cap_depth"]) / 2 >= visible_mm(max(_overall(True)(p))),
+                      "cap narrower in depth than in width by at least the visible size on each side")
+
 ARCHETYPES = [
     Archetype("030101", "squeeze tube, round screw cap",
               "tube standing on a round screw cap; conical shoulder; round body flattening into a crimp seal.",
@@ -88,6 +93,6 @@ ARCHETYPES = [
               first_level="round body flattening into a crimp", second_level="round screw cap"),
     Archetype("030102", "squeeze tube, oval flip-top cap",
               "tube standing on an oval flip-top cap; conical shoulder; round body flattening into a crimp seal.",
-              ParamSchema(tuple(_params(True))), _make(True), _overall(True),
+              ParamSchema(tuple(_params(True)), accept=OVAL_VISIBLE), _make(True), _overall(True),
               first_level="round body flattening into a crimp", second_level="oval flip-top cap"),
 ]
