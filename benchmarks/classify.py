@@ -26,12 +26,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipeline.classify import Cascade, ClassifyConfig, classify_silhouettes, read_silhouettes  # noqa: E402
 
 
+MODELS: dict = {}  # ClassifyConfig overrides (--models)
+
+
 def latency(n: int, seed: int, work: Path) -> dict:
     import catalog
     from pipeline.views import VIEW_AXES, render_ortho
 
     rng = np.random.default_rng(seed)
-    cas = Cascade.load()
+    cas = Cascade.load(Path(MODELS["models_dir"])) if MODELS else Cascade.load()
     arts = catalog.archetypes()
     times = []
     for i in range(n):
@@ -59,7 +62,7 @@ def real_scans_direct(root: Path) -> dict:
     rows = []
     for it in man["items"]:
         mesh = trimesh.load(root / it["file"], force="mesh")
-        r = classify_silhouettes(dataset.render_silhouettes(mesh), ClassifyConfig())
+        r = classify_silhouettes(dataset.render_silhouettes(mesh), ClassifyConfig(**MODELS))
         fam = r.archetype[:2] if r.archetype else None
         rows.append({"file": it["file"], "archetype": r.archetype, "catalogable": r.catalogable,
                      "rotational": r.rotational, "confidence": r.confidence,
@@ -92,7 +95,7 @@ def real_scans(root: Path, work: Path, rig: str, voxel_mm: float = 2.0, mm_per_p
             reconstruct(job / "capture", job, ReconstructConfig(voxel_mm=voxel_mm))
             make_views(job, ViewsConfig(color=False, mm_per_px=mm_per_px))
             print(f"  {name}: captured, reconstructed and projected in {time.time() - t0:.0f} s", flush=True)
-        r = classify_silhouettes(read_silhouettes(job / "views"), ClassifyConfig())
+        r = classify_silhouettes(read_silhouettes(job / "views"), ClassifyConfig(**MODELS))
         fam = r.archetype[:2] if r.archetype else None
         rows.append({"file": it["file"], "expected_catalogable": it["catalogable"], "expected_family": it["family"],
                      "expected_rotational": it["rotational"], "catalogable": r.catalogable, "archetype": r.archetype,
@@ -119,8 +122,11 @@ def main() -> None:
     ap.add_argument("--cached-only", action="store_true", help="only the scans whose views are already under --work")
     ap.add_argument("--direct-only", action="store_true", help="real scans only rendered directly, not through the rig")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--models", type=Path, help="classifier models folder (default: the shipped models)")
     ap.add_argument("--docs", type=Path, help="write DOCS/classifier/benchmark.md")
     a = ap.parse_args()
+    if a.models:
+        MODELS["models_dir"] = str(a.models)
     out = {"latency": latency(a.products, a.seed, a.work)}
     print(f"cascade latency: median {out['latency']['median_ms']} ms, p90 {out['latency']['p90_ms']} ms "
           f"per product, CPU time median {out['latency']['cpu_median_ms']} ms ({a.products} products, "

@@ -5,9 +5,12 @@ and those a real station meets (small tilts of the product on the plate, slight
 perspective, noisy reconstruction edges).
 
 Views are rendered as the views stage renders a perfect reconstruction: the product is
-placed by the same `product_pose` (footprint principal axes, long axis along X) and drawn
-by the same orthographic rasteriser. Products are split 70/20/10 into train / validation /
-test by product (all the images of one product fall in one split).
+placed by the same `product_pose` (footprint principal axes, long axis along X) and drawn on
+the same orthographic pixel grid (with OpenCV's polygon fill, `fill_silhouette`; the profile
+curves of the second input branch come from the covered share of each pixel). Random
+products follow the catalog's sampling predicate (their distinguishing features visible).
+Products are split 70/20/10 into train / validation / test by product (all the images of
+one product fall in one split).
 """
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ from trimesh.transformations import rotation_matrix
 
 from pipeline.classify import labels, preprocess, shapes
 
-RENDER_PX = 160  # pixels along the product's largest extent when rendering
+RENDER_PX = 256  # pixels along the product's largest extent when rendering
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.7, 0.2, 0.1)
 ROTATIONAL_SHARE = 0.3  # share of family 04/05 products built with circular sections
@@ -101,15 +104,49 @@ def tilt(mesh: trimesh.Trimesh, rng: np.random.Generator, max_deg: float) -> tri
     return m
 
 
+SUPERSAMPLE = 3  # silhouettes are filled at this many pixels per pixel, then reduced by area
+FILL_THRESHOLD = 0.6  # covered share of a pixel from which it is in the silhouette
+POSE_FOOTPRINT_MM = 40.0  # footprint size at which the product pose is found (scale-free but for the origin)
+
+
+def fill_silhouette(mesh: trimesh.Trimesh, name: str, mm_per_px: float, margin_mm: float,
+                    coverage: bool = False) -> np.ndarray:
+    """(h, w) bool orthographic silhouette of view `name` on the pixel grid of
+    `pipeline.views.render_ortho` (pixel centres inside a projected triangle), drawn with
+    OpenCV's polygon fill: triangles filled at `SUPERSAMPLE` x the resolution, reduced by
+    area and thresholded at `FILL_THRESHOLD` (above one half: a fill covers every sub-pixel
+    its edges touch). About ten times faster than the depth-buffer rasteriser and within a
+    tenth of a pixel of it along the outline (measured: 30-40 pixels differ along an outline
+    of 870). With `coverage`, the (h, w) float32 covered share of every pixel instead."""
+    from pipeline.views import VIEW_AXES
+
+    _, right, down = (np.asarray(a, float) for a in VIEW_AXES[name])
+    V = np.asarray(mesh.vertices, float)
+    u, v = V @ right, V @ down
+    u0 = np.floor((u.min() - margin_mm) / mm_per_px) * mm_per_px
+    v0 = np.floor((v.min() - margin_mm) / mm_per_px) * mm_per_px
+    w = int(np.ceil((u.max() + margin_mm - u0) / mm_per_px)) + 1
+    h = int(np.ceil((v.max() + margin_mm - v0) / mm_per_px)) + 1
+    K, shift = SUPERSAMPLE, 4
+    xy = np.stack([(u - u0) / mm_per_px, (v - v0) / mm_per_px], 1) * K + (K - 1) / 2
+    tri = np.round(xy * (1 << shift)).astype(np.int32)[np.asarray(mesh.faces)]
+    img = np.zeros((h * K, w * K), np.uint8)
+    for t in tri:
+        cv2.fillConvexPoly(img, t, 1, lineType=cv2.LINE_8, shift=shift)
+    cov = cv2.resize(img.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    return cov if coverage else cov >= FILL_THRESHOLD
+
+
 def render_silhouettes(mesh: trimesh.Trimesh, names: Iterable[str] = ("front", "right", "top", "bottom"),
-                       px: int = RENDER_PX) -> dict[str, np.ndarray]:
-    """Orthographic silhouettes of a plate-frame mesh as the views stage makes them."""
-    from pipeline.views import render_ortho
+                       px: int = RENDER_PX, coverage: bool = False) -> dict[str, np.ndarray]:
+    """Orthographic silhouettes of a plate-frame mesh as the views stage makes them (same
+    product frame, same pixel grid; drawn by `fill_silhouette`); with `coverage`, the covered
+    share of every pixel (float) instead."""
     from pipeline.views.orient import product_pose
 
     # the pose is scale-free but for the origin: find it on a mesh scaled to a small
     # footprint (the footprint raster is the costly part), then scale the origin back
-    k = 80.0 / max(float(max(mesh.extents[:2])), 1e-6)
+    k = POSE_FOOTPRINT_MM / max(float(max(mesh.extents[:2])), 1e-6)
     small = mesh.copy()
     small.apply_scale(k)
     pose = product_pose(small)
@@ -117,7 +154,7 @@ def render_silhouettes(mesh: trimesh.Trimesh, names: Iterable[str] = ("front", "
     m = mesh.copy()
     m.apply_transform(np.linalg.inv(pose))
     mm_per_px = float(max(m.extents)) / px
-    return {n: render_ortho(m, n, mm_per_px, margin_mm=2 * mm_per_px).silhouette for n in names}
+    return {n: fill_silhouette(m, n, mm_per_px, 2 * mm_per_px, coverage) for n in names}
 
 
 def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, upright_first: bool = True) -> list[dict]:
@@ -128,8 +165,11 @@ def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, 
     out = []
     for v in range(variants):
         m = mesh if (v == 0 and upright_first) else tilt(mesh, rng, max_tilt_deg)
-        cans, feats = preprocess.product_inputs(render_silhouettes(m))
-        out.append({"canvases": cans, "features": feats})
+        cov = render_silhouettes(m, coverage=True)
+        cans, feats = preprocess.product_inputs({n: c >= FILL_THRESHOLD for n, c in cov.items()})
+        # profile curves from the covered shares: sub-pixel widths, as the views stage's 0.2 mm/px
+        # silhouettes give them
+        out.append({"canvases": cans, "features": feats, "profiles": preprocess.profile_curves(cov)})
     return out
 
 
@@ -162,6 +202,29 @@ def augment(canvas: np.ndarray, rng: np.random.Generator, rot_deg: float = 6.0, 
     return out
 
 
+def augment_profiles(prof: np.ndarray, rng: np.random.Generator, scale: float = 0.03, smooth: float = 0.004,
+                     white: float = 0.0008) -> np.ndarray:
+    """Profile curves (`preprocess.profile_curves`) as a rougher reconstruction would give them:
+    each view's widths scaled by up to `scale`, rounded to a random pixel grid (binary views of
+    120 to 600 pixels), plus smooth noise and white noise (fractions of the largest extent); the
+    slopes and their changes recomputed from the noisy widths."""
+    out = prof.copy()
+    nv = len(preprocess.PROFILE_VIEWS)
+    n = prof.shape[1]
+    for v in range(nv):
+        w = prof[v] * (1 + rng.uniform(-scale, scale))
+        # widths counted on a pixel grid of 120 to 600 pixels along the largest extent (binary views)
+        res = rng.uniform(120, 600)
+        w = np.round(w * res) / res
+        lf = cv2.resize(rng.normal(0, 1, (1, 1 + n // 16)).astype(np.float32).reshape(-1, 1), (1, n),
+                        interpolation=cv2.INTER_CUBIC).ravel()
+        w = w + (smooth * rng.uniform(0, 1) * lf + rng.normal(0, white, n)).astype(np.float32) * (prof[v] > 0)
+        out[v] = np.maximum(w, 0)
+        out[nv + v], out[2 * nv + v] = preprocess.slope_channels(out[v])
+        out[3 * nv + v] = prof[3 * nv + v] + rng.normal(0, white, n).astype(np.float32) * (prof[v] > 0)
+    return out
+
+
 def _render_args(args: tuple) -> list[dict]:
     return render_product(*args)
 
@@ -171,6 +234,9 @@ def _render_args(args: tuple) -> list[dict]:
 def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, variants: int = 2,
              workers: int = 1, log=print, upright_first: bool = True) -> Path:
     """Render the dataset into ``out_dir/dataset.npz`` (+ ``dataset.json``); returns the npz path."""
+    import time
+
+    t0 = time.time()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     specs = plan(seed, per_first_level, negatives)
@@ -191,21 +257,24 @@ def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, var
             if log and (i + 1) % 100 == 0:
                 log(f"rendered {i + 1}/{len(specs)} products")
     names = ("front", "right", "top", "bottom")
-    X, F, prod = [], [], []
+    X, F, Pr, prod = [], [], [], []
     for s, rs in zip(specs, rendered):
         for r in rs:
             X.append(np.stack([r["canvases"][n] for n in names]))
             F.append(r["features"])
+            Pr.append(r["profiles"])
             prod.append(s.index)
     path = out_dir / "dataset.npz"
     np.savez_compressed(
-        path, images=np.asarray(X, np.uint8), features=np.asarray(F, np.float32), product=np.asarray(prod, np.int32),
+        path, images=np.asarray(X, np.uint8), features=np.asarray(F, np.float32),
+        profiles=np.asarray(Pr, np.float32), product=np.asarray(prod, np.int32),
         code=np.array([s.code or "" for s in specs]), kind=np.array([s.kind for s in specs]),
         split=np.array([split[s.index] for s in specs]), views=np.array(names))
     (out_dir / "dataset.json").write_text(json.dumps({
         "seed": seed, "per_first_level": per_first_level, "negatives": negatives, "variants": variants,
         "products": len(specs), "images": len(X), "upright_first": upright_first, "canvas": preprocess.CANVAS,
-        "splits": {k: sum(1 for v in split.values() if v == k) for k in SPLITS}}, indent=2))
+        "splits": {k: sum(1 for v in split.values() if v == k) for k in SPLITS},
+        "render_seconds": round(time.time() - t0, 1)}, indent=2))
     return path
 
 

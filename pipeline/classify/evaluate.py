@@ -18,7 +18,8 @@ NOT_CAT = "not cat."
 
 def evaluate(cascade: Cascade, data_path: Path, variant: int = 1, seed: int = 12345) -> dict[str, Any]:
     """Run the cascade on every product of a dataset (its `variant`-th rendering, tilted when
-    1, with one fixed random augmentation: rotation, perspective, noisy edges)."""
+    1, with one fixed random augmentation: rotation, perspective, noisy edges; profile curves
+    scaled and noisy)."""
     data = dataset.load(data_path)
     rng = np.random.default_rng(seed)
     prod = data["product"]
@@ -33,8 +34,10 @@ def evaluate(cascade: Cascade, data_path: Path, variant: int = 1, seed: int = 12
             cans[v] = c if c.any() else data["images"][i, k]
         feats = preprocess.symmetry_features(cans)
         img = np.stack([preprocess.to_input(cans[v], cascade.size) for v in cascade.views])[None]
+        prof = preprocess.condition_profiles(dataset.augment_profiles(data["profiles"][i], rng)[None]) \
+            if cascade.profile else None
         t0 = time.perf_counter()
-        lo = cascade.logits_batch(img, feats[None])
+        lo = cascade.logits_batch(img, feats[None], prof)
         t_net += time.perf_counter() - t0
         res = cascade.decide({k: v[0] for k, v in lo.items()}, cans, feats)
         truth = str(data["code"][p]) or None
@@ -129,6 +132,36 @@ def write_confusions(rows: list[dict[str, Any]], out_dir: Path) -> dict[str, str
     return figs
 
 
+# Measured while choosing the inputs (see the report's "Design measurements").
+DEVIATION_ROWS = [
+    "| 0402 | 7.1 | 16% | 33% | 10.0 | 0% |",
+    "| 0403 | 5.4 | 24% | 46% | 7.4 | 0% |",
+    "| 0404 | 4.5 | 30% | 58% | 7.1 | 0% |",
+    "| 0405 | 3.1 | 48% | 76% | 5.6 | 0% |",
+    "| 0501 | 5.9 | 22% | 42% | 8.1 | 0% |",
+    "| 0502 | 5.2 | 27% | 48% | 7.3 | 0% |",
+    "| 0503 | 4.0 | 34% | 61% | 6.8 | 0% |",
+]
+DRAWS_REJECTED = ("010101 12%, 010102 10%, 020102 41%, 020103 24%, 020104 4%, 020201 32%, 030102 25%, 040102 6%, "
+                  "0402xx 21-26%, 0403xx 38-43%, 0404xx 50-60%, 0405xx 78-80%, 0501xx 34-48%, 0502xx 50-64%, "
+                  "0503xx 72-81%")
+OPTION_ROWS = [
+    "image branch alone (64 x 64 silhouettes, no predicate; the previous model): 24.2% on the whole cascade",
+    "image branch + profile branch, slopes linear, 2,450 training images, 10 epochs (9 min): 47.3% "
+    "(six-digit code 56.3%)",
+    "profile branch alone, slopes linear, 1,800 products of 04/05, 20 epochs: 64%; its errors were mostly "
+    "0402 taken for 0401, though a taper of 2% of the height parts the two classes with no overlap",
+    "profile branch alone, slopes compressed as asinh(20 x slope), 1,800 products: 80% (20 epochs)",
+    "the same with 5,400 products: 86% after 8 epochs (more products help most; the remaining errors are "
+    "4 against 5 profiles, and linear against curved at the same count)",
+    "both branches, 3,430 training images, 20 epochs (14 min), slopes from the exact covered shares of the "
+    "training renders and not smoothed: held-out 70.0% (code 75.8%, catalogable 99.6%), but through the rig "
+    "catalogable right for only 9/16 real scans and the macro family for 5/12: the steps of the 0.5 mm/px "
+    "binary views of a 2 mm voxel reconstruction read as slope changes the training curves never had. Hence "
+    "the Gaussian smoothing before the slopes and the rounding of widths to random pixel grids in training",
+]
+
+
 def _pct(t: tuple | list | None) -> str:
     if not t or t[2] is None:
         return "-"
@@ -139,6 +172,7 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
                  fig_dir_rel: str, extra: dict[str, Any] | None = None) -> None:
     """``classifier.md``: the dataset, the network, per-stage accuracy and the confusion matrices."""
     tr = manifest["training"]
+    prof = manifest.get("profile")
     m = heldout["metrics"]
     lines = [
         "# The classifier cascade",
@@ -157,13 +191,32 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
         "",
         f"- {manifest['architecture']}; {manifest['parameters']:,} parameters; input {len(manifest['views'])} x "
         f"{manifest['input']} x {manifest['input']} (views {', '.join(manifest['views'])}) plus "
-        f"{manifest['n_features']} symmetry features joined before the heads.",
+        f"{manifest['n_features']} symmetry features"
+        + (f" and {prof['channels']} profile curves of {prof['samples']} samples (views {', '.join(prof['views'])})"
+           if prof else "") + " joined before the heads.",
+        *([
+            "- The profile branch is the paper's derivative analysis (section 3.4) made learnable: for the front",
+            "  and right silhouettes, the width of every row from the base to the top, resampled by area to "
+            f"{prof['samples']}",
+            f"  heights (sub-pixel, the same at any view resolution), 1-D median filter of {prof['median']} samples, "
+            "divided by the",
+            "  product's largest extent, smoothed by a Gaussian of 2 samples (the steps of a pixel grid or of a",
+            f"  voxel reconstruction are not slope changes); their slopes over +-{prof['slope_step']} samples and "
+            "the changes of",
+            "  those slopes, both as asinh(20 x value) (a taper of a few mm and a 60-degree shoulder both stay in",
+            "  a range the network reads well); and each row's centre offset. A",
+            "  MobileNet-style 1-D CNN (depthwise-separable convolutions, stride 2 four times, pooled by mean and max",
+            "  over the height and by mean over each quarter of it)",
+            "  reads them. The 64-pixel image branch alone cannot count profiles: at that size a slope change of",
+            "  a few mm is under a pixel, while the curves keep it.",
+        ] if prof else []),
         "- One shared backbone with one head per stage instead of one network per stage: one forward pass per",
         "  product for the whole cascade, a third of the training cost of three networks on this machine's two",
         "  cores. Separate networks per stage were not trained and compared.",
-        f"- Trained with plain PyTorch on CPU ({tr['epochs_run']} epochs, batch {tr['batch']}, AdamW, warm-up and cosine decay from lr "
-        f"{tr['lr']}), {tr['seconds'] / 60:.1f} min; exported to ONNX (`{manifest['model']}`, "
-        f"{next(iter(manifest['files'].values()))['bytes'] / 1e6:.1f} MB), run with onnxruntime.",
+        f"- Trained with plain PyTorch on CPU, one thread ({tr['epochs_run']} epochs, batch {tr['batch']}, AdamW, "
+        f"warm-up and cosine decay from lr {tr['lr']}), {tr['seconds'] / 60:.1f} min; exported to ONNX "
+        f"(`{manifest['model']}`, {next(iter(manifest['files'].values()))['bytes'] / 1e6:.1f} MB), run with "
+        "onnxruntime.",
         f"- Temperatures (fitted on the validation split): "
         + ", ".join(f"{h} {s['temperature']}" for h, s in manifest["stages"].items()) + ".",
         "",
@@ -172,14 +225,26 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
         f"- Data seed {tr['data_seed']}: {tr['products']} products ({tr['per_first_level']} per first-level class, "
         f"archetypes uniform within it, 30% of families 04/05 with circular sections; {tr['negatives']} not "
         f"catalogable: blobs, jugs with handles, cans with spouts, trigger sprayers, figurines, animals, tool-like "
-        f"L shapes), {tr['variants']} renderings each (upright and tilted by up to 3 degrees at a random yaw),"
+        f"L shapes), {tr['variants']} renderings each (tilted by up to 3 degrees at a random yaw),"
         f" {tr['images']} images.",
         f"- Split by product 70/20/10: {tr['split_products']} products; {tr['split_images']} images.",
+        "- Random products are drawn with the catalog's sampling predicate (`ParamSchema.accept`, drawn again",
+        "  until it holds): every feature that tells an archetype from its catalog neighbours moves the outline",
+        "  by at least max(3 mm, 2% of the product's largest size): each intermediate profile of a linear",
+        "  bottle against the straight line between its neighbours, of a curved bottle against the smooth curve",
+        "  through the others, the taper of a 2-profile bottle; profiles at least 8% of the body height apart;",
+        "  domes, cones, shoulders, rounded edges, tapered and arched lids, oval caps and bulging faces as",
+        "  much. Without it a fifth to a half of the random 04/05 products had a profile within 3 mm of the",
+        "  body the others make, a product of another first-level class in all but its label.",
         "- Views are rendered like the views stage renders a perfect reconstruction (same `product_pose`, same",
-        "  orthographic rasteriser), then standardised as in the paper's Figure 6: black-and-white silhouettes,",
-        "  black padding (the product's largest extent is 1/1.3 of the canvas, one scale for all views of a",
-        "  product), 1:1, resize. Online augmentation every epoch: in-plane rotation up to 6 degrees, slight",
-        "  perspective (corners moved by up to 3%), noisy edges (blur, random threshold, smooth noise, specks).",
+        "  pixel grid; 256 pixels along the largest extent, triangles filled with OpenCV at 3x and reduced by",
+        "  area, within a tenth of a pixel of the views stage's rasteriser), then standardised as in the paper's",
+        "  Figure 6: black-and-white silhouettes, black padding (the product's largest extent is 1/1.3 of the",
+        "  canvas, one scale for all views of a product), 1:1, resize. Online augmentation every epoch:",
+        "  in-plane rotation up to 6 degrees, slight perspective (corners moved by up to 3%), noisy edges (blur,",
+        "  random threshold, smooth noise, specks); profile curves scaled by up to 3% per view, their widths",
+        "  rounded to a random pixel grid of 120 to 600 pixels (binary views of any resolution), with smooth",
+        "  and white noise.",
         "- Not done: rendering every training product through the whole simulated rig and the reconstruction",
         "  (visual-hull artefacts are only imitated by the edge noise); it is too slow for now.",
         "",
@@ -214,20 +279,50 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
     ]
     for name, f in figs.items():
         lines += [f"![{name}]({fig_dir_rel}/{f})", ""]
+    lines += ["## Design measurements", "",
+              "How far a random product's profiles stand out, before and after the sampling predicate: the",
+              "smallest distance (mm, larger of half-width and half-depth) of a defining profile from the body the",
+              "other profiles make (`catalog.families.bottles.profile_deviations`), 100 random products per class:",
+              "",
+              "| first level | median, no predicate | under 3 mm | under 5 mm | median, predicate | under 3 mm |",
+              "| --- | --- | --- | --- | --- | --- |",
+              *DEVIATION_ROWS,
+              "",
+              "Share of unconstrained random draws the predicate rejects, per archetype: " + DRAWS_REJECTED + ".",
+              "",
+              "Input options, measured on the held-out seed (first level of families 04/05, 8 classes):",
+              "",
+              *[f"- {t}" for t in OPTION_ROWS],
+              "",
+              "Rendering the training set: 0.31 s per product before on an idle core (the views stage's numpy",
+              "rasteriser, and the product pose found on a 320-pixel footprint); now (OpenCV polygon fill, 160-pixel",
+              "footprint, 256 instead of 160 pixels per view) 5,605 products took 8.5 min with 2 processes, 0.18 s",
+              "of one process per product, under a load of about 10 on the two cores; the catalog mesh build is",
+              "0.01 to 0.02 s of it.",
+              ""]
     lines += ["## Latency and real scans", "",
               f"`benchmarks/classify.py --docs docs` measures the whole cascade per product and classifies the real",
               f"scans of `validation/real-scans` through the simulated rig; it writes [{fig_dir_rel}/benchmark.md]"
               f"({fig_dir_rel}/benchmark.md).", ""]
+    cmd = (f"station train --out /tmp/train --per-class {tr['per_first_level']} --negatives {tr['negatives']} "
+           f"--epochs {tr['epochs']}" + (f" --time-limit {tr['time_limit_s']:.0f}" if tr.get("time_limit_s") else "")
+           + ("" if prof else " --no-profiles") + " --docs docs --install")
     lines += ["## Reproducing", "",
               "    pip install -e '.[train]'      # torch 2.13 (CPU build) and onnx",
-              "    station train --out /tmp/train --time-limit 600 --docs docs --install   # the shipped run",
+              f"    {cmd}   # the shipped run",
               "",
               "renders both sets, trains, evaluates the exported ONNX model on the held-out set with onnxruntime,",
               "writes this page and its plots, and copies `cascade.onnx` and `MANIFEST.json` into",
               "`pipeline/classify/models` (the station refuses a model whose sha256 differs from the manifest's).",
               f"Recorded run: training {tr['seconds'] / 60:.1f} min"
               + (f" (limited to {tr['time_limit_s'] / 60:.0f} min of training)" if tr.get("time_limit_s") else "")
-              + " on two shared CPU cores.", "",
+              + (f", {tr['run_seconds'] / 60:.1f} min for the whole run (data sets rendered by "
+                 f"{tr.get('workers', 2)} processes in {tr['data_seconds'] / 60:.1f} min, training on one thread, "
+                 "export)" if tr.get("run_seconds") and not tr.get("data_reused") else "")
+              + (f"; the data sets (same seeds and sizes) were rendered by an earlier run of this command "
+                 f"({tr['data_seconds'] / 60:.1f} min with {tr.get('workers', 2)} processes), so the whole command "
+                 f"takes about {(tr['run_seconds'] + tr['data_seconds']) / 60:.0f} min" if tr.get("data_reused") else "")
+              + " on this machine's two CPU cores, shared with other work.", "",
               "## Known limits", "",
               "- The training images are orthographic renderings of the exact meshes with imitated reconstruction",
               "  noise, not the visual hulls of simulated captures; the real-scan check goes through the rig.",
@@ -235,6 +330,13 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "  the operator sees one; the model stage revolves the measured profile for such products.",
               "- The not-catalogable class is only as wide as the shape generators (blobs, handles, spouts,",
               "  sprayers, figurines, animals, tools); an unseen kind of asymmetric product may pass stage 1.",
+              "- Below the targets of the issue: first level of families 04/05 (98.5%) and six-digit code (95%) on",
+              "  the held-out set; the errors left are 4 against 5 profiles and linear against curved bottles at",
+              "  the same count. The profile branch alone improved with every added product (see above): more",
+              "  products and more epochs are the next step, and so are training curves from the rig's visual hulls",
+              "  (the real scans through the rig read worse than the same meshes rendered directly).",
+              "- With `--time-limit`, the learning-rate schedule follows the wall clock: a rerun on a busier or",
+              "  idler machine runs a different number of epochs (the manifest records `epochs_run`).",
               ""]
     if extra:
         for title, body in extra.items():

@@ -11,6 +11,13 @@ views, the mirror overlap (IoU) of the silhouette with itself about its vertical
 through the centroid and about its principal axis, the tilt of the principal axis, the
 eigenvalue ratio and the centroid's offset from the box centre; for the top and bottom
 views the overlap with the circle of equal area (the rotational test).
+
+Profile curves (the second input branch): the front and right silhouettes' widths row by
+row, base to top, resampled to `PROFILE_SAMPLES` heights by area (sub-pixel, the same at any
+view resolution), smoothed by a 1-D median filter (paper, section 3.4), divided by the
+product's largest view extent; with their slopes over a few samples (the derivative analysis
+of section 3.4: slope changes are where the profiles stand) and the offset of each row's
+centre from the view's centre (asymmetry). A small 1-D CNN reads them beside the image CNN.
 """
 from __future__ import annotations
 
@@ -22,6 +29,13 @@ INPUT = 96
 PAD = 1.3
 VIEW_NAMES = ("front", "rear", "left", "right", "top", "bottom")
 N_FEATURES = 17
+PROFILE_SAMPLES = 128
+PROFILE_VIEWS = ("front", "right")
+PROFILE_CHANNELS = 8  # width, slope, slope change and centre offset, of the front and of the right view
+PROFILE_MEDIAN = 3    # samples of the median filter
+SLOPE_STEP = 3        # samples each side of the slope estimate
+SLOPE_GAIN = 20.0     # slopes (width per unit of relative height) enter as asinh(SLOPE_GAIN x slope)
+PROFILE_SMOOTH = 2.0  # samples (Gaussian sigma) the network's widths are smoothed by before their slopes
 
 
 def _bbox(sil: np.ndarray) -> tuple[int, int, int, int]:
@@ -108,6 +122,68 @@ def symmetry_features(cans: dict[str, np.ndarray]) -> np.ndarray:
     f.append(circle_iou(cans["top"] > 0))
     f.append(_mirror_iou(cans["top"] > 0, _pca(cans["top"] > 0)[0], np.array([1.0, 0.0])))
     return np.asarray(f, np.float32)
+
+
+def _resample(v: np.ndarray, n: int) -> np.ndarray:
+    """(n,) float32: `v` resampled by area (downsampling) or linearly (upsampling)."""
+    v = np.asarray(v, np.float32).reshape(-1, 1)
+    interp = cv2.INTER_AREA if len(v) >= n else cv2.INTER_LINEAR
+    return cv2.resize(v, (1, n), interpolation=interp).ravel()
+
+
+def profile_curves(sils: dict[str, np.ndarray], n: int = PROFILE_SAMPLES) -> np.ndarray:
+    """(PROFILE_CHANNELS, n) float32 profile curves of the front and right silhouettes (bool, or
+    the covered share of each pixel), base to top (see the module docstring)."""
+    from scipy.ndimage import median_filter
+
+    boxes = {v: _bbox(sils[v]) for v in PROFILE_VIEWS}
+    scale = float(max(max(b[1] - b[0], b[3] - b[2]) for b in boxes.values()))
+    widths, centres = [], []
+    for v in PROFILE_VIEWS:
+        y0, y1, x0, x1 = boxes[v]
+        crop = np.asarray(sils[v][y0:y1, x0:x1][::-1], np.float32)  # base first
+        cnt = crop.sum(axis=1)
+        cols = np.arange(crop.shape[1], dtype=np.float32) - (crop.shape[1] - 1) / 2
+        mom = crop @ cols
+        w = _resample(cnt, n)
+        c = _resample(mom, n) / np.maximum(w, 1e-3)
+        w = median_filter(w, PROFILE_MEDIAN, mode="nearest") / scale
+        c = median_filter(np.where(w > 0, c, 0.0), PROFILE_MEDIAN, mode="nearest") / scale
+        widths.append(w)
+        centres.append(c)
+    ds = [slope_channels(w) for w in widths]
+    return np.stack(widths + [d[0] for d in ds] + [d[1] for d in ds] + centres).astype(np.float32)
+
+
+def condition_profiles(prof: np.ndarray) -> np.ndarray:
+    """The network's view of `profile_curves` (or a batch of them): widths smoothed by a Gaussian of
+    PROFILE_SMOOTH samples (the steps of a pixel grid or of a voxel reconstruction are not slope
+    changes), slopes and slope changes recomputed from the smoothed widths."""
+    from scipy.ndimage import gaussian_filter1d
+
+    p = np.array(prof, np.float32, copy=True)
+    flat = p.reshape(-1, *p.shape[-2:])
+    nv = len(PROFILE_VIEWS)
+    for q in flat:
+        for v in range(nv):
+            q[v] = gaussian_filter1d(q[v], PROFILE_SMOOTH, mode="nearest")
+            q[nv + v], q[2 * nv + v] = slope_channels(q[v])
+    return flat.reshape(p.shape)
+
+
+def _diff(w: np.ndarray) -> np.ndarray:
+    """Derivative of a curve sampled at len(w) heights over +-SLOPE_STEP samples, per unit of relative height."""
+    k = SLOPE_STEP
+    pad = np.pad(np.asarray(w, np.float32), k, mode="edge")
+    return ((pad[2 * k:] - pad[:-2 * k]) / (2 * k) * len(w)).astype(np.float32)
+
+
+def slope_channels(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(slope, change of slope) of a width curve, each compressed as asinh(SLOPE_GAIN x value): a
+    taper of a few mm and a shoulder of 60 degrees both stay in a range a network reads well."""
+    d1 = _diff(w)
+    d2 = _diff(d1) / len(w) * 8  # change of slope over about 8 samples
+    return (np.arcsinh(SLOPE_GAIN * d1).astype(np.float32), np.arcsinh(SLOPE_GAIN * d2).astype(np.float32))
 
 
 def product_inputs(sils: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:

@@ -3,6 +3,8 @@
     cascade = Cascade.load()                   # pipeline/classify/models, checksums verified
     result = cascade.classify(silhouettes)     # {'front': bool array, 'right': ..., 'top': ..., 'bottom': ...}
 
+The network reads the standardised silhouettes, the PCA symmetry measures and (models whose
+manifest has a ``profile`` entry) the silhouettes' profile curves (`preprocess.profile_curves`).
 Stages (paper, section 3.3): (1) catalogable or not, from the silhouettes and the PCA
 symmetry measures; (2) macro family and first-level features; (3) second-level features,
 among the codes the catalog holds under the chosen first level. Products whose top and
@@ -101,6 +103,12 @@ class Cascade:
         self.views = tuple(manifest["views"])
         self.stages = manifest["stages"]
         self.codes = tuple(manifest["codes"])
+        self.profile = manifest.get("profile")
+        if self.profile and (int(self.profile["channels"]), int(self.profile["samples"])) != (
+                preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES):
+            raise ModelError(f"{self.dir / MANIFEST} expects profile curves of {self.profile['channels']} x "
+                             f"{self.profile['samples']}, this station computes {preprocess.PROFILE_CHANNELS} x "
+                             f"{preprocess.PROFILE_SAMPLES}: train the model again")
         so = ort.SessionOptions()
         so.intra_op_num_threads = 1  # one small network per product: threads only wait on each other
         so.inter_op_num_threads = 1
@@ -112,7 +120,9 @@ class Cascade:
         return cls(Path(models_dir), load_manifest(models_dir, verify=True), **kw)
 
     # -- raw network ---------------------------------------------------------------------
-    def inputs(self, sils: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    def inputs(self, sils: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+        """(image (1, views, size, size), features (1, F), profile curves (1, C, L) or None when the
+        model has no profile branch, canvases) of one product's silhouettes."""
         missing = [v for v in self.views if v not in sils]
         if missing:
             from pipeline.classify.errors import ViewsInputError
@@ -126,10 +136,16 @@ class Cascade:
                 raise ViewsInputError(f"the {v} silhouette is empty: no product in that view")
         cans, feats = preprocess.product_inputs(sils)
         img = np.stack([preprocess.to_input(cans[v], self.size) for v in self.views])[None].astype(np.float32)
-        return img, feats[None].astype(np.float32), cans
+        prof = preprocess.condition_profiles(preprocess.profile_curves(sils)[None]) if self.profile else None
+        return img, feats[None].astype(np.float32), prof, cans
 
-    def logits_batch(self, images: np.ndarray, feats: np.ndarray) -> dict[str, np.ndarray]:
-        out = self.session.run(self.outputs, {"image": images.astype(np.float32), "features": feats.astype(np.float32)})
+    def logits_batch(self, images: np.ndarray, feats: np.ndarray, profiles: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        feeds = {"image": images.astype(np.float32), "features": feats.astype(np.float32)}
+        if self.profile:
+            if profiles is None:
+                raise ValueError("this model reads the profile curves as well: pass `profiles`")
+            feeds["profiles"] = np.asarray(profiles, np.float32)
+        out = self.session.run(self.outputs, feeds)
         return dict(zip(self.outputs, out))
 
     # -- the cascade ---------------------------------------------------------------------
@@ -187,6 +203,6 @@ class Cascade:
                               candidates, probs, fdict)
 
     def classify(self, sils: dict[str, np.ndarray]) -> Classification:
-        img, feats, cans = self.inputs(sils)
-        lo = self.logits_batch(img, feats)
+        img, feats, prof, cans = self.inputs(sils)
+        lo = self.logits_batch(img, feats, prof)
         return self.decide({k: v[0] for k, v in lo.items()}, cans, feats)

@@ -1,8 +1,9 @@
 """Training of the classifier cascade (needs the ``train`` extra: torch).
 
 One MobileNetV3-small backbone over the front, side, top and bottom silhouettes (4 channels)
-with the PCA symmetry measures joined before three stage heads (catalogable; macro family
-and first level; second level). Training is multi-task: the family and second-level heads
+and a 1-D CNN over the front and side silhouettes' profile curves (widths, slopes and slope
+changes along the height: where the profiles stand), with the PCA symmetry measures joined
+before three stage heads (catalogable; macro family and first level; second level). Training is multi-task: the family and second-level heads
 learn from catalog products only. After training, one temperature per head is fitted on
 the validation split (Guo et al., 2017) and the network is exported to ONNX.
 """
@@ -46,22 +47,38 @@ def targets(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {"catalogable": y_cat, "first_level": y_fl, "second_level": y_sl}
 
 
-def make_batch(images: np.ndarray, rng: np.random.Generator | None, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 4, size, size) float32 inputs and (n, F) symmetry features, augmented when `rng` is given."""
+IMAGE_AUGMENT_SHARE = 0.5
+"""Share of training images augmented in each epoch (the others as rendered, with their stored
+symmetry features): image augmentation is most of an epoch's time on one core, and the profile
+curves, always augmented, carry the first- and second-level features."""
+
+
+def make_batch(images: np.ndarray, rng: np.random.Generator | None, size: int,
+               profiles: np.ndarray | None = None, features: np.ndarray | None = None,
+               augment_share: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(n, 4, size, size) float32 inputs, (n, F) symmetry features and (n, C, L) profile curves
+    (None without `profiles`), augmented when `rng` is given (the images with probability
+    `augment_share` each when their stored `features` are given)."""
     X = np.empty((len(images), len(VIEWS), size, size), np.float32)
     F = np.empty((len(images), preprocess.N_FEATURES), np.float32)
+    P = None
+    if profiles is not None:
+        P = np.stack([dataset.augment_profiles(p, rng) for p in profiles]) if rng is not None else \
+            np.asarray(profiles, np.float32).copy()
+        P = preprocess.condition_profiles(P)
     for i, im in enumerate(images):
+        aug = rng is not None and (features is None or rng.random() < augment_share)
         cans = {}
         for k, v in enumerate(VIEWS):
             c = im[k]
-            if rng is not None:
+            if aug:
                 c = dataset.augment(c, rng)
                 if not c.any():
                     c = im[k]
             cans[v] = c
             X[i, k] = preprocess.to_input(c, size)
-        F[i] = preprocess.symmetry_features(cans)
-    return X, F
+        F[i] = preprocess.symmetry_features(cans) if aug or features is None else features[i]
+    return X, F, P
 
 
 def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
@@ -82,7 +99,7 @@ def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
 
 def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size: int = 64, width: float = 0.5,
           batch: int = 48, lr: float = 3e-3, log: Callable[[str], None] = print,
-          time_limit_s: float | None = None) -> dict[str, Any]:
+          time_limit_s: float | None = None, profiles: bool = True) -> dict[str, Any]:
     """Train on ``data_path`` (from `dataset.generate`); write ``model.onnx`` and ``MANIFEST.json``
     into ``out_dir``; returns the manifest."""
     torch = _torch()
@@ -97,7 +114,12 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
     split = data["split"][data["product"]]
     Y = targets(data)
     classes = {h: labels.stage_classes(h) for h in HEADS}
-    model = MobileNetV3Small(len(VIEWS), tuple(len(classes[h]) for h in HEADS), preprocess.N_FEATURES, width=width)
+    prof_shape = (preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES) if profiles else None
+    if profiles and "profiles" not in data:
+        raise ValueError(f"{data_path} has no profile curves: render it again (or train without profiles)")
+    PR = data["profiles"] if profiles else None
+    model = MobileNetV3Small(len(VIEWS), tuple(len(classes[h]) for h in HEADS), preprocess.N_FEATURES, width=width,
+                             profile=prof_shape)
     tr = np.flatnonzero(split == "train")
     va = np.flatnonzero(split == "val")
     te = np.flatnonzero(split == "test")
@@ -110,7 +132,10 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
               "second_level": nn.CrossEntropyLoss(ignore_index=-1, label_smoothing=0.02)}
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr) / batch))
-    Xva, Fva = make_batch(data["images"][va], np.random.default_rng(seed + 1), size)
+    def sub(a, idx):
+        return None if a is None else a[idx]
+
+    Xva, Fva, Pva = make_batch(data["images"][va], np.random.default_rng(seed + 1), size, sub(PR, va))
     best, best_state, history = -1.0, None, []
     t_start = time.time()
     step = 0
@@ -139,8 +164,9 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
             idx = order[b:b + batch]
             if len(idx) < 2:  # batch norm needs two samples
                 continue
-            X, F = make_batch(data["images"][idx], rng, size)
-            out = model(torch.from_numpy(X), torch.from_numpy(F))
+            X, F, P = make_batch(data["images"][idx], rng, size, sub(PR, idx), data["features"][idx],
+                                 IMAGE_AUGMENT_SHARE)
+            out = model(torch.from_numpy(X), torch.from_numpy(F), None if P is None else torch.from_numpy(P))
             loss = 0.0
             for h, o in zip(HEADS, out):
                 y = torch.from_numpy(Y[h][idx])
@@ -152,7 +178,7 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
             step += 1
             tot += float(loss.detach()) * len(idx)
             seen += len(idx)
-        acc = evaluate_logits(predict(model, Xva, Fva), {h: Y[h][va] for h in HEADS})
+        acc = evaluate_logits(predict(model, Xva, Fva, Pva), {h: Y[h][va] for h in HEADS})
         vals = [v for v in acc.values() if v is not None]
         score = float(np.mean(vals)) if vals else 0.0
         history.append({"epoch": ep + 1, "loss": round(tot / max(seen, 1), 4), "val": acc,
@@ -167,26 +193,30 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
             break
     model.load_state_dict(best_state)
     model.eval()
-    lv = predict(model, Xva, Fva)
+    lv = predict(model, Xva, Fva, Pva)
     temps = {}
     for h in HEADS:
         m = Y[h][va] >= 0
         temps[h] = fit_temperature(lv[h][m], Y[h][va][m]) if m.any() else 1.0
-    Xte, Fte = make_batch(data["images"][te], np.random.default_rng(seed + 2), size)
+    Xte, Fte, Pte = make_batch(data["images"][te], np.random.default_rng(seed + 2), size, sub(PR, te))
     acc_val = evaluate_logits(lv, {h: Y[h][va] for h in HEADS})
-    acc_test = evaluate_logits(predict(model, Xte, Fte), {h: Y[h][te] for h in HEADS})
+    acc_test = evaluate_logits(predict(model, Xte, Fte, Pte), {h: Y[h][te] for h in HEADS})
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     onnx_path = out_dir / "cascade.onnx"
-    export_onnx(model, onnx_path, size)
+    export_onnx(model, onnx_path, size, prof_shape)
     n_params = int(sum(p.numel() for p in model.parameters()))
     manifest = {
         "format": 1,
         "model": onnx_path.name,
-        "architecture": f"MobileNetV3-small, width {width}, shared backbone, 3 stage heads",
+        "architecture": f"MobileNetV3-small, width {width}, shared backbone"
+                        + (", 1-D CNN branch over the profile curves" if profiles else "") + ", 3 stage heads",
         "parameters": n_params,
         "input": size, "canvas": preprocess.CANVAS, "pad": preprocess.PAD, "views": list(VIEWS),
         "n_features": preprocess.N_FEATURES,
+        **({"profile": {"views": list(preprocess.PROFILE_VIEWS), "channels": prof_shape[0], "samples": prof_shape[1],
+                        "median": preprocess.PROFILE_MEDIAN, "slope_step": preprocess.SLOPE_STEP}}
+           if profiles else {}),
         "codes": list(labels.all_codes()),
         "training": {"data_seed": meta["seed"], "torch_seed": seed, "epochs_run": len(history), "epochs": epochs,
                      "batch": batch, "lr": lr, "time_limit_s": time_limit_s, "steps": step, "products": meta["products"], "images": meta["images"],
@@ -201,13 +231,14 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
     return manifest
 
 
-def predict(model, X: np.ndarray, F: np.ndarray, batch: int = 128) -> dict[str, np.ndarray]:
+def predict(model, X: np.ndarray, F: np.ndarray, P: np.ndarray | None = None, batch: int = 128) -> dict[str, np.ndarray]:
     torch = _torch()
     model.eval()
     outs: dict[str, list[np.ndarray]] = {h: [] for h in HEADS}
     with torch.no_grad():
         for b in range(0, len(X), batch):
-            o = model(torch.from_numpy(X[b:b + batch]), torch.from_numpy(F[b:b + batch]))
+            o = model(torch.from_numpy(X[b:b + batch]), torch.from_numpy(F[b:b + batch]),
+                      None if P is None else torch.from_numpy(P[b:b + batch]))
             for h, t in zip(HEADS, o):
                 outs[h].append(t.numpy())
     model.train()
@@ -222,13 +253,17 @@ def evaluate_logits(logits: dict[str, np.ndarray], y: dict[str, np.ndarray]) -> 
     return acc
 
 
-def export_onnx(model, path: Path, size: int) -> None:
+def export_onnx(model, path: Path, size: int, profile: tuple[int, int] | None = None) -> None:
+    """ONNX with inputs ``image``, ``features`` (and ``profiles`` when `profile` = (C, L)), one output per stage."""
     torch = _torch()
     model.eval()
-    x = torch.zeros(1, len(VIEWS), size, size)
-    f = torch.zeros(1, preprocess.N_FEATURES)
-    torch.onnx.export(model, (x, f), str(path), input_names=["image", "features"], output_names=list(HEADS),
-                      dynamic_axes={"image": {0: "n"}, "features": {0: "n"}, **{h: {0: "n"} for h in HEADS}},
+    x = torch.zeros(2, len(VIEWS), size, size)
+    f = torch.zeros(2, preprocess.N_FEATURES)
+    args, names = (x, f), ["image", "features"]
+    if profile:
+        args, names = (x, f, torch.zeros(2, *profile)), names + ["profiles"]
+    torch.onnx.export(model, args, str(path), input_names=names, output_names=list(HEADS),
+                      dynamic_axes={**{n: {0: "n"} for n in names}, **{h: {0: "n"} for h in HEADS}},
                       opset_version=17, dynamo=False)
 
 
@@ -236,7 +271,8 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
                  heldout_seed: int = 20261214, heldout_per_first_level: int = 50, heldout_negatives: int = 105,
                  epochs: int = 40, size: int = 64, width: float = 0.5, workers: int = 2,
                  time_limit_s: float | None = None, docs_dir: Path | None = None, install_dir: Path | None = None,
-                 log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None) -> dict[str, Any]:
+                 log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None,
+                 profiles: bool = True) -> dict[str, Any]:
     """The whole of `station train`: training set, training, held-out evaluation with the
     exported ONNX model (onnxruntime), confusion matrices and ``classifier.md``."""
     if heldout_seed == seed:
@@ -254,9 +290,17 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
         dataset.generate(held_npz.parent, heldout_seed, heldout_per_first_level, heldout_negatives, 1,
                          workers=workers, log=log, upright_first=False)
     t_data = time.time() - t0
+    reused = [json.loads((p.parent / "dataset.json").read_text()).get("render_seconds") for p in (train_npz, held_npz)]
     models = out / "models"
-    manifest = train(train_npz, models, epochs=epochs, size=size, width=width, log=log, time_limit_s=time_limit_s)
+    manifest = train(train_npz, models, epochs=epochs, size=size, width=width, log=log, time_limit_s=time_limit_s,
+                     profiles=profiles)
     manifest["training"]["data_seconds"] = round(t_data, 1)
+    manifest["training"]["workers"] = workers
+    if t_data < 1 and all(r is not None for r in reused):  # both sets found rendered: record what rendering took
+        manifest["training"]["data_reused"] = True
+        manifest["training"]["data_seconds"] = round(float(sum(reused)), 1)
+    (models / "MANIFEST.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    manifest["training"]["run_seconds"] = round(time.time() - t0, 1)  # data, training, export (not the evaluation)
     (models / "MANIFEST.json").write_text(json.dumps(manifest, indent=2) + "\n")
     res = finish(out, heldout_seed, docs_dir, install_dir, log, extra_report)
     log(f"done in {(time.time() - t0) / 60:.1f} min: held-out {res['metrics']}")

@@ -24,6 +24,8 @@ def train(
     size: int = typer.Option(64, "--size", min=32, max=224, help="Network input side, pixels."),
     width: float = typer.Option(0.5, "--width", min=0.25, max=1.5, help="MobileNetV3 width multiplier."),
     workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the data sets."),
+    profiles: bool = typer.Option(True, "--profiles/--no-profiles", help="Second input branch: a 1-D CNN over the "
+                                  "front and right silhouettes' profile curves (widths, slopes, centres)."),
     time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Stop training after this many seconds "
                                                "(the learning-rate schedule follows the limit)."),
     docs: Optional[Path] = typer.Option(None, "--docs", help="Folder for classifier.md and its plots (default OUT/docs)."),
@@ -44,7 +46,7 @@ def train(
     man = run_training(out, seed=seed, per_first_level=per_class, negatives=negatives,
                        variants=variants, heldout_seed=heldout_seed, heldout_per_first_level=heldout_per_class,
                        heldout_negatives=max(3, round(heldout_per_class * 2.1)), epochs=epochs, size=size,
-                       width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs,
+                       width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs, profiles=profiles,
                        install_dir=MODELS_DIR if install else None,
                        log=(lambda m: None) if json_out else typer.echo)
     if json_out:

@@ -93,12 +93,13 @@ def test_needs_review_below_threshold(fresh_products):
 
 def test_onnx_outputs_match_the_manifest(cascade, fresh_products):
     (_, a), (_, b) = fresh_products[3], fresh_products[-1]
-    ia, fa, _ = cascade.inputs(a)
-    ib, fb, _ = cascade.inputs(b)
+    ia, fa, pa, _ = cascade.inputs(a)
+    ib, fb, pb, _ = cascade.inputs(b)
     assert ia.shape == (1, len(cascade.views), cascade.size, cascade.size) and ia.dtype == np.float32
     assert fa.shape == (1, preprocess.N_FEATURES)
-    one = cascade.logits_batch(ia, fa)
-    both = cascade.logits_batch(np.concatenate([ia, ib]), np.concatenate([fa, fb]))
+    assert pa.shape == (1, preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES)
+    one = cascade.logits_batch(ia, fa, pa)
+    both = cascade.logits_batch(np.concatenate([ia, ib]), np.concatenate([fa, fb]), np.concatenate([pa, pb]))
     for h in labels.STAGES:
         assert one[h].shape == (1, len(cascade.stages[h]["classes"]))
         np.testing.assert_allclose(both[h][0], one[h][0], atol=1e-4)

@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 
 
 def test_small_training_run_exports_a_matching_onnx(tmp_path):
-    from pipeline.classify import dataset, train
+    from pipeline.classify import dataset, preprocess, train
     from pipeline.classify.runtime import Cascade, ModelChecksumError
 
     npz = dataset.generate(tmp_path / "data", seed=3, per_first_level=1, negatives=7, variants=1, log=None)
@@ -22,19 +22,24 @@ def test_small_training_run_exports_a_matching_onnx(tmp_path):
 
     from pipeline.classify.net import MobileNetV3Small
 
-    net = MobileNetV3Small(4, (2, 11, 4), 17, width=0.25).eval()
-    train.export_onnx(net, tmp_path / "check.onnx", 32)
+    shape = (preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES)
+    net = MobileNetV3Small(4, (2, 11, 4), 17, width=0.25, profile=shape).eval()
+    train.export_onnx(net, tmp_path / "check.onnx", 32, shape)
     sess = ort.InferenceSession(str(tmp_path / "check.onnx"), providers=["CPUExecutionProvider"])
     x = np.random.default_rng(0).random((3, 4, 32, 32), dtype=np.float32)
     f = np.random.default_rng(1).random((3, 17), dtype=np.float32)
+    pr = np.random.default_rng(2).random((3,) + shape, dtype=np.float32)
     with torch.no_grad():
-        ref = [t.numpy() for t in net(torch.from_numpy(x), torch.from_numpy(f))]
-    got = sess.run(None, {"image": x, "features": f})
+        ref = [t.numpy() for t in net(torch.from_numpy(x), torch.from_numpy(f), torch.from_numpy(pr))]
+    got = sess.run(None, {"image": x, "features": f, "profiles": pr})
     for r, g in zip(ref, got):
         np.testing.assert_allclose(g, r, atol=1e-5)
     d = dataset.load(npz)
-    X, F = train.make_batch(d["images"][:4], None, 32)
-    lo = cas.logits_batch(X, F)
+    assert d["profiles"].shape == (len(d["images"]),) + shape
+    X, F, P = train.make_batch(d["images"][:4], None, 32, d["profiles"][:4])
+    # no augmentation without a generator: the stored curves as the network reads them
+    np.testing.assert_allclose(P, preprocess.condition_profiles(d["profiles"][:4]), atol=1e-6)
+    lo = cas.logits_batch(X, F, P)
     assert set(lo) == set(train.HEADS) and lo["first_level"].shape == (4, len(man["stages"]["first_level"]["classes"]))
     assert all(np.isfinite(v).all() for v in lo.values())
     # a tampered manifest checksum is refused
