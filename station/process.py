@@ -27,6 +27,25 @@ def link_capture(capture_dir: Path, job_dir: Path) -> None:
     os.symlink(capture_dir.resolve(), dest, target_is_directory=True)
 
 
+def preload_cad_kernel() -> None:
+    """Import the CAD kernel (cadquery, OCP: a few seconds) in a background thread, so that the
+    model stage does not wait for it after reconstruction (which spends most of its time in
+    OpenCV and numpy, outside the interpreter lock)."""
+    import sys
+    import threading
+
+    if "cadquery" in sys.modules:
+        return
+
+    def load() -> None:
+        try:
+            import cadquery  # noqa: F401
+        except Exception:  # the model stage reports it when it needs it
+            pass
+
+    threading.Thread(target=load, name="preload-cadquery", daemon=True).start()
+
+
 def process_capture(capture_dir: Path, job_dir: Path, mode: str = "calibrated", archetype: str | None = None,
                     on_stage: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run reconstruct .. validate on ``capture_dir`` into ``job_dir``; return report.json.
@@ -56,6 +75,8 @@ def process_capture(capture_dir: Path, job_dir: Path, mode: str = "calibrated", 
         write_json(job_dir / "overrides.json", {"archetype": archetype})
     settings = SimpleNamespace(pipeline={"reconstruct": {"mode": mode}})
     stages = [s for s in STAGES if s.name != "capture"]
+    if not finished(job_dir, "model"):
+        preload_cad_kernel()
     for st in stages:
         if finished(job_dir, st.name):
             continue

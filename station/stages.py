@@ -113,11 +113,19 @@ def measure_stage(job_dir: Path, settings: Any) -> None:
     """Measures the classified archetype (or the operator's, from ``overrides.json``)."""
     from pipeline.measure import MeasureConfig, measure_views
 
-    code = overrides(job_dir).get("archetype") or _results(job_dir, "classify").get("archetype")
+    given = overrides(job_dir).get("archetype")
+    cls = _results(job_dir, "classify")
+    code = given or cls.get("archetype")
     if not code:
         skip_stage(job_dir, "measure", "the product is not catalogable", catalogable=False)
         return
-    measure_views(job_dir, code, _config(MeasureConfig, settings, "measure"))
+    candidates = None
+    if not given:
+        # The classifier's candidates are measured too and the best fit is kept: on views
+        # reconstructed through the rig its first choice is often a near miss.
+        candidates = [c for c in _read(Path(job_dir) / "classify" / "classification.json").get("candidates") or []
+                      if c.get("archetype")]
+    measure_views(job_dir, code, _config(MeasureConfig, settings, "measure"), candidates=candidates)
 
 
 def model_stage(job_dir: Path, settings: Any) -> None:

@@ -48,7 +48,7 @@ from pipeline.measure.fit import _rows, profile_residual, refine, refine_top
 from pipeline.measure.silhouette import Profile, View, load_views, product_blob, top_radial, vertical_profile
 from pipeline.stage import StageConfig, open_stage, option, write_json
 
-__all__ = ["MeasureConfig", "measure_views", "measure", "MeasureError", "EmptyViewError", "CutOffError",
+__all__ = ["MeasureConfig", "measure_views", "measure", "choose_candidate", "MeasureError", "EmptyViewError", "CutOffError",
            "UnmeasurableError", "revolve_profile", "top_rim", "recessed_lid"]
 
 STAGE = "measure"
@@ -69,6 +69,9 @@ class MeasureConfig(StageConfig):
     rim_min_mm: float = option(0.4, "Least radius by which a rim stands out from the wall below it, mm.", min=0.05, max=10.0)
     rim_max_mm: float = option(10.0, "Tallest rim band at the top, mm.", min=1.0, max=50.0)
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
+    verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
+    simpler_tolerance: float = option(0.15, "A candidate with fewer parameters is preferred while its residual is within this fraction (plus `simpler_margin_mm`) of the best one.", min=0.0, max=5.0)
+    simpler_margin_mm: float = option(0.03, "Absolute part of the tolerance for preferring a simpler candidate, mm.", min=0.0, max=5.0)
 
 
 def _archetype(code: str):
@@ -478,19 +481,75 @@ def _step(code: str) -> int:
     return step_px(code)
 
 
+def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
+    """Index of the candidate archetype to keep, from each candidate's measurement.
+
+    ``fits``: per candidate ``{"archetype", "p" (classifier probability), "rms_mm" (refinement
+    residual), "parameters" (count)}``, or ``{"error": ...}`` when it could not be measured.
+    The candidate whose model fits the silhouettes best wins; a candidate with fewer
+    parameters wins over it while its residual is within ``simpler_tolerance`` (plus
+    ``simpler_margin_mm``) of the best (a five-profile bottle can imitate a three-profile one);
+    equal residuals go to the classifier's more probable candidate.
+    """
+    ok = [i for i, f in enumerate(fits) if "rms_mm" in f]
+    if not ok:
+        return 0
+    best = min(ok, key=lambda i: (fits[i]["rms_mm"], -fits[i].get("p", 0.0)))
+    limit = fits[best]["rms_mm"] * (1 + cfg.simpler_tolerance) + cfg.simpler_margin_mm
+    near = [i for i in ok if fits[i]["rms_mm"] <= limit]
+    return min(near, key=lambda i: (fits[i]["parameters"], fits[i]["rms_mm"], -fits[i].get("p", 0.0)))
+
+
 def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
-                  rotational: bool | None = None) -> dict[str, Any]:
+                  rotational: bool | None = None, candidates: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """Run the measurement stage on ``job_dir/views`` for archetype ``code``; writes
     ``job_dir/measure/measurements.json`` and ``stage.json``. ``rotational`` None decides from
-    the top view. Returns the measurements document."""
+    the top view. ``candidates`` (the classifier's ``{"archetype", "p"}`` list) are measured
+    too when ``verify_candidates`` is on, and the best fitting one is kept
+    (`choose_candidate`); the comparison is in ``results["candidates"]``. Returns the
+    measurements document."""
     cfg = config or MeasureConfig()
     job_dir = Path(job_dir)
     views_dir = job_dir / "views"
-    with open_stage(job_dir, STAGE, inputs={"views": str(views_dir), "archetype": code, "rotational": rotational},
+    codes = [code]
+    probs = {code: 1.0}
+    if candidates and cfg.verify_candidates:
+        for c in candidates:
+            if c.get("archetype") and c["archetype"] not in codes:
+                codes.append(c["archetype"])
+        probs = {c["archetype"]: float(c.get("p", 0.0)) for c in candidates if c.get("archetype")}
+        probs.setdefault(code, 1.0)
+    with open_stage(job_dir, STAGE, inputs={"views": str(views_dir), "archetype": code, "rotational": rotational,
+                                            "candidates": codes if len(codes) > 1 else None},
                     config=cfg) as st:
         views = load_views(views_dir)
         with st.timed("measure"):
-            doc = measure(views, code, cfg, rotational)
+            docs, fits = [], []
+            for c in codes:
+                try:
+                    d = measure(views, c, cfg, rotational)
+                except MeasureError as exc:
+                    if len(codes) == 1:
+                        raise
+                    docs.append(None)
+                    fits.append({"archetype": c, "p": probs.get(c, 0.0), "error": str(exc)})
+                    continue
+                docs.append(d)
+                fits.append({"archetype": c, "p": probs.get(c, 0.0), "rms_mm": d["refinement"]["rms_mm"],
+                             "parameters": len(d["parameters"])})
+            if all(d is None for d in docs):
+                raise MeasureError("none of the candidate archetypes could be measured: "
+                                   + "; ".join(f"{f['archetype']}: {f['error']}" for f in fits))
+            k = choose_candidate(fits, cfg)
+            doc = docs[k]
+        if len(codes) > 1:
+            st.results["candidates"] = fits
+            st.results["chosen"] = fits[k]["archetype"]
+            if k != 0:
+                st.warn(f"archetype {fits[k]['archetype']} fits the silhouettes better than the classifier's "
+                        f"{code} ({fits[k]['rms_mm']:.3f} against "
+                        + (f"{fits[0]['rms_mm']:.3f} mm RMS)" if "rms_mm" in fits[0] else "unmeasurable)"))
+            code = fits[k]["archetype"]
         doc.pop("_profiles", None)
         write_json(st.dir / "measurements.json", doc)
         st.outputs["measurements"] = "measurements.json"

@@ -245,3 +245,35 @@ def test_stations_of_a_smooth_body_are_found_on_the_profiles(job_factory):
     e = _errors(doc, truth)
     assert e.max() < 1.0, {k: (doc["parameters"][k], truth[k]) for k in truth}
     assert doc["refinement"]["rms_mm"] < 0.1
+
+
+def test_candidates_are_measured_and_the_best_fit_kept(job_factory):
+    from pipeline.measure import measure_views
+
+    # A three-profile linear bottle that the classifier took for a curved one (first choice)
+    # or a four-profile one: its own archetype fits, the wrong family does not, and the
+    # four-profile bottle fits no better than the simpler true one.
+    job, truth, _ = job_factory("040301", seed=3)
+    cands = [{"archetype": "050101", "p": 0.4}, {"archetype": "040401", "p": 0.3}, {"archetype": "040301", "p": 0.2}]
+    doc = measure_views(job, "050101", candidates=cands)
+    assert doc["archetype"] == "040301", doc["archetype"]
+    st = json.loads((job / "measure" / "stage.json").read_text())["results"]
+    assert st["chosen"] == "040301" and st["archetype"] == "040301"
+    fits = {f["archetype"]: f for f in st["candidates"]}
+    assert fits["040301"]["rms_mm"] < 0.2 < fits["050101"]["rms_mm"]
+    assert any("fits the silhouettes better" in w for w in json.loads((job / "measure" / "stage.json").read_text())["warnings"])
+    assert abs(doc["parameters"]["height"] - truth["height"]) < 0.5
+
+
+def test_choose_candidate_prefers_the_simpler_of_equal_fits():
+    from pipeline.measure import MeasureConfig
+    from pipeline.measure import choose_candidate
+
+    cfg = MeasureConfig()
+    fits = [{"archetype": "040401", "p": 0.5, "rms_mm": 0.10, "parameters": 14},
+            {"archetype": "040301", "p": 0.3, "rms_mm": 0.11, "parameters": 11},
+            {"archetype": "050101", "p": 0.2, "rms_mm": 0.9, "parameters": 9}]
+    assert choose_candidate(fits, cfg) == 1
+    fits[1]["rms_mm"] = 0.4  # clearly worse: the better fit wins despite more parameters
+    assert choose_candidate(fits, cfg) == 0
+    assert choose_candidate([{"archetype": "x", "error": "cut off"}, fits[2]], cfg) == 1
