@@ -18,8 +18,8 @@ and the stage recovers the cameras by structure from motion; it also reports
   centre mm         mean / max distance of the recovered camera centres from the real ones.
 With ``--truth-masks`` it carves the truth masks with the recovered cameras (SfM accuracy
 alone, no segmentation); "ideal" is always the truth masks carved with the real cameras.
-Moved cameras make the capture's empty-rig images (background/) stale, so the stage
-segments with modelled backgrounds in this mode.
+Moved cameras make the capture's empty-rig images (background/) stale: in this mode the stage
+registers each one to its view by the plate targets' homography before differencing.
 """
 from __future__ import annotations
 
