@@ -11,7 +11,8 @@ among the codes the catalog holds under the chosen first level. Products whose t
 bottom silhouettes are circles take the rotational path: families 04/05 only, modeled by
 revolving the measured profile. Confidences are softmax probabilities after temperature
 scaling (fitted on the validation split); a product whose confidence at any stage falls
-below the threshold is flagged ``needs_review`` with its three most likely candidates.
+below the threshold is flagged ``needs_review``; every result lists the most likely candidates
+(``candidates``, three by default, five in the classify stage) for the measurement to verify.
 """
 from __future__ import annotations
 
@@ -92,9 +93,10 @@ class Cascade:
     """The shipped classifier (an ONNX model with one output per stage) and its manifest."""
 
     def __init__(self, models_dir: Path, manifest: dict[str, Any], threshold: float = 0.8,
-                 rotational_iou: float = 0.95):
+                 rotational_iou: float = 0.95, candidates: int = 3):
         import onnxruntime as ort
 
+        self.n_candidates = candidates
         self.dir = Path(models_dir)
         self.manifest = manifest
         self.threshold = threshold
@@ -180,7 +182,7 @@ class Cascade:
                 if m[j]:
                     joint.append((p_yes * p_fl[i] * q[j], fl + s))
         joint.sort(key=lambda t: -t[0])
-        candidates = [{"archetype": c, "catalogable": c is not None, "p": round(float(p), 4)} for p, c in joint[:3]]
+        candidates = [{"archetype": c, "catalogable": c is not None, "p": round(float(p), 4)} for p, c in joint[:self.n_candidates]]
         catalogable = p_yes >= 0.5
         conf = {"catalogable": round(max(p_yes, 1 - p_yes), 4)}
         code = fl = None

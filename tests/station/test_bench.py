@@ -1,4 +1,4 @@
-"""`station bench`, small and real: one synthetic product and one real scan on the CI rig."""
+"""`station bench`, small and real: two synthetic products and two real scans on the CI rig."""
 from __future__ import annotations
 
 import json
@@ -11,10 +11,12 @@ import pytest
 from station.bench import BenchConfig, BenchError, run_bench, summarize
 
 SCANS = Path(__file__).resolve().parents[3] / "shared" / "validation" / "real-scans"
+REAL = ("YcbTomatoSoupCan.ply", "YcbCrackerBox.ply")
 # Regression guard for the whole chain at 320x240 on 25 views. Loose: segmentation of the
 # simulated images still loses product pixels (see the reconstruct stage's notes); tighten
 # as the pipeline improves.
 MAX_MEAN_DEVIATION_MM = 25.0
+MAX_SYNTHETIC_MEAN_MM = 25.0
 
 
 @pytest.fixture(scope="module")
@@ -25,10 +27,11 @@ def bench(tmp_path_factory):
     real = root / "real"
     real.mkdir()
     manifest = json.loads((SCANS / "manifest.json").read_text())
-    manifest["items"] = [i for i in manifest["items"] if i["file"] == "YcbTomatoSoupCan.ply"]
+    manifest["items"] = [i for i in manifest["items"] if i["file"] in REAL]
     (real / "manifest.json").write_text(json.dumps(manifest))
-    shutil.copy(SCANS / "YcbTomatoSoupCan.ply", real)
-    cfg = BenchConfig(out=root / "out", synthetic=1, seed=0, real=real, rig="ci", width=320, height=240,
+    for f in REAL:
+        shutil.copy(SCANS / f, real)
+    cfg = BenchConfig(out=root / "out", synthetic=2, seed=0, real=real, rig="ci", width=320, height=240,
                       given_code=True)
     return run_bench(cfg, log=lambda s: None), root / "out"
 
@@ -37,7 +40,7 @@ def test_bench_runs_and_reports(bench):
     doc, out = bench
     assert (out / "bench.md").read_text().startswith("# Benchmark")
     assert json.loads((out / "bench.json").read_text()) == doc
-    assert [e["source"] for e in doc["products"]] == ["synthetic", "real"]
+    assert [e["source"] for e in doc["products"]] == ["synthetic", "synthetic", "real", "real"]
     for e in doc["products"]:
         assert e["ok"], e.get("error")
         assert e["timings_s"]["total"] > 0
@@ -46,10 +49,13 @@ def test_bench_runs_and_reports(bench):
             assert all(np.isfinite(v) for v in e["deviation_mm"].values())
             assert e["deviation_mm"]["mean"] < MAX_MEAN_DEVIATION_MM, e
             assert e["mesh"]["triangles"] and e["mesh"]["reference_triangles"]
-    syn = doc["products"][0]
-    assert syn["catalogable"] and "deviation_mm" in syn
-    assert syn["archetype"] == syn["expected"]["archetype"] and syn["code_ok"]
-    assert set(syn["param_abs_err_mm"]) <= set(syn["expected"]["parameters"])
+    for syn in doc["products"][:2]:
+        assert syn["catalogable"] and "deviation_mm" in syn
+        assert syn["archetype"] == syn["expected"]["archetype"] and syn["code_ok"]
+        assert set(syn["param_abs_err_mm"]) <= set(syn["expected"]["parameters"])
+        assert syn["deviation_mm"]["mean"] < MAX_SYNTHETIC_MEAN_MM, syn
+    real = {e["product"].split("/")[-1]: e for e in doc["products"][2:]}
+    assert all(e["catalogable"] for e in real.values()), real
 
 
 def test_bench_summary_is_recomputable_from_the_job_folders(bench):
