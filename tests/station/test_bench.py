@@ -12,11 +12,12 @@ from station.bench import BenchConfig, BenchError, run_bench, summarize
 
 SCANS = Path(__file__).resolve().parents[3] / "shared" / "validation" / "real-scans"
 REAL = ("YcbTomatoSoupCan.ply", "YcbCrackerBox.ply")
-# Regression guard for the whole chain at 320x240 on 25 views. Loose: segmentation of the
-# simulated images still loses product pixels (see the reconstruct stage's notes); tighten
-# as the pipeline improves.
-MAX_MEAN_DEVIATION_MM = 25.0
-MAX_SYNTHETIC_MEAN_MM = 25.0
+# Regression guards for the whole chain at 320x240 on 25 views (about 0.8 px per mm).
+# Measured: synthetic products with their code given 0.33 and 0.35 mm mean deviation; the
+# real scans through the classifier 1.98 mm (soup can) and 4.3 mm (cracker box, taken for a
+# linear bottle at this resolution).
+MAX_MEAN_DEVIATION_MM = 8.0
+MAX_SYNTHETIC_MEAN_MM = 1.0
 
 
 @pytest.fixture(scope="module")
