@@ -29,7 +29,7 @@ __all__ = ["ClassifyConfig", "classify", "classify_silhouettes", "read_silhouett
            "load_manifest", "ClassifyError", "ModelError", "ModelChecksumError", "ViewsInputError", "MODELS_DIR"]
 
 STAGE = "classify"
-_CACHE: dict[tuple[str, float, float, int], Cascade] = {}
+_CACHE: dict[tuple, Cascade] = {}
 
 
 @dataclass
@@ -42,14 +42,15 @@ class ClassifyConfig(StageConfig):
                                    "the product takes the rotational path.", min=0.5, max=1.0)
     models_dir: str = option("", "Folder of the classifier models and MANIFEST.json (empty: the shipped models).")
     candidates: int = option(5, "Most likely archetypes listed as candidates (the measurement stage fits each and keeps the best; on the default rig's reconstructions the truth is the first candidate for 57% of products, among 3 for 86%, among 5 for 92%).", min=1, max=40)
+    family_candidates: bool = option(True, "Also list the most likely archetype of every macro family the first candidates leave out (a box taken for a bottle can still be fitted as a box).")
 
 
 def cascade_for(cfg: ClassifyConfig) -> Cascade:
     d = str(Path(cfg.models_dir) if cfg.models_dir else MODELS_DIR)
-    key = (d, cfg.threshold, cfg.rotational_iou, cfg.candidates)
+    key = (d, cfg.threshold, cfg.rotational_iou, cfg.candidates, cfg.family_candidates)
     if key not in _CACHE:
         _CACHE[key] = Cascade.load(Path(d), threshold=cfg.threshold, rotational_iou=cfg.rotational_iou,
-                                   candidates=cfg.candidates)
+                                   candidates=cfg.candidates, family_candidates=cfg.family_candidates)
     return _CACHE[key]
 
 

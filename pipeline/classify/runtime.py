@@ -93,10 +93,11 @@ class Cascade:
     """The shipped classifier (an ONNX model with one output per stage) and its manifest."""
 
     def __init__(self, models_dir: Path, manifest: dict[str, Any], threshold: float = 0.8,
-                 rotational_iou: float = 0.95, candidates: int = 3):
+                 rotational_iou: float = 0.95, candidates: int = 3, family_candidates: bool = False):
         import onnxruntime as ort
 
         self.n_candidates = candidates
+        self.family_candidates = family_candidates
         self.dir = Path(models_dir)
         self.manifest = manifest
         self.threshold = threshold
@@ -182,7 +183,16 @@ class Cascade:
                 if m[j]:
                     joint.append((p_yes * p_fl[i] * q[j], fl + s))
         joint.sort(key=lambda t: -t[0])
-        candidates = [{"archetype": c, "catalogable": c is not None, "p": round(float(p), 4)} for p, c in joint[:self.n_candidates]]
+        top = joint[:self.n_candidates]
+        if self.family_candidates:
+            # and the most likely code of every macro family the first ones leave out, so that
+            # a fit can still put the product into the right family
+            seen = {c[:2] for _, c in top if c}
+            for p, c in joint[self.n_candidates:]:
+                if c and c[:2] not in seen:
+                    seen.add(c[:2])
+                    top.append((p, c))
+        candidates = [{"archetype": c, "catalogable": c is not None, "p": round(float(p), 4)} for p, c in top]
         catalogable = p_yes >= 0.5
         conf = {"catalogable": round(max(p_yes, 1 - p_yes), 4)}
         code = fl = None

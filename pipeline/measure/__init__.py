@@ -481,11 +481,36 @@ def _step(code: str) -> int:
     return step_px(code)
 
 
+def top_outline_rms(views: dict[str, View], code: str, doc: dict[str, Any]) -> float | None:
+    """RMS difference (mm) between the top view's outline radius and that of the model measured
+    as ``code`` (``doc``), along `TOP_ANGLES`; None without a top view or model outline."""
+    from pipeline.measure.shapes import make_shape, polygon_radial, ring_polygons
+
+    top = views.get("top")
+    if top is None:
+        return None
+    try:
+        measured = top_radial(top, TOP_ANGLES)
+        if doc.get("profile"):  # revolved: a circle of the profile's largest radius
+            model = np.full(len(TOP_ANGLES), max(r for r, _ in doc["profile"]))
+        else:
+            polys = ring_polygons(make_shape(_archetype(code), doc["parameters"], bool(doc.get("rotational"))))
+            if not polys:
+                return None
+            model = polygon_radial(polys, TOP_ANGLES)
+    except Exception:  # an outline that cannot be compared does not decide
+        return None
+    ok = np.isfinite(measured) & np.isfinite(model)
+    return float(np.sqrt(np.mean((model[ok] - measured[ok]) ** 2))) if ok.any() else None
+
+
 def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     """Index of the candidate archetype to keep, from each candidate's measurement.
 
-    ``fits``: per candidate ``{"archetype", "p" (classifier probability), "rms_mm" (refinement
-    residual), "parameters" (count)}``, or ``{"error": ...}`` when it could not be measured.
+    ``fits``: per candidate ``{"archetype", "p" (classifier probability), "rms_mm" (the
+    refinement residual of the front/side profiles combined with the top outline's,
+    `top_outline_rms`), "parameters" (count)}``, or ``{"error": ...}`` when it could not be
+    measured.
     The candidate whose model fits the silhouettes best wins; a candidate with fewer
     parameters wins over it while its residual is within ``simpler_tolerance`` (plus
     ``simpler_margin_mm``) of the best (a five-profile bottle can imitate a three-profile one);
@@ -535,7 +560,13 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
                     fits.append({"archetype": c, "p": probs.get(c, 0.0), "error": str(exc)})
                     continue
                 docs.append(d)
-                fits.append({"archetype": c, "p": probs.get(c, 0.0), "rms_mm": d["refinement"]["rms_mm"],
+                prof_rms = d["refinement"]["rms_mm"]
+                top_rms = top_outline_rms(views, c, d)
+                # the front/side profiles alone cannot tell an elliptical section from a box's
+                # rectangle: the top outline is part of the comparison
+                rms = prof_rms if top_rms is None else float(np.hypot(prof_rms, top_rms))
+                fits.append({"archetype": c, "p": probs.get(c, 0.0), "rms_mm": round(rms, 4),
+                             "profile_rms_mm": prof_rms, "top_rms_mm": None if top_rms is None else round(top_rms, 4),
                              "parameters": len(d["parameters"])})
             if all(d is None for d in docs):
                 raise MeasureError("none of the candidate archetypes could be measured: "

@@ -85,7 +85,8 @@ def test_needs_review_below_threshold(fresh_products):
     spec, sils = fresh_products[0]
     strict = classify_silhouettes(sils, ClassifyConfig(threshold=1.0))
     assert strict.needs_review
-    assert len(strict.candidates) == 5 and len({c["archetype"] for c in strict.candidates}) == 5
+    assert len(strict.candidates) >= 5 and len({c["archetype"] for c in strict.candidates}) == len(strict.candidates)
+    assert {c["archetype"][:2] for c in strict.candidates if c["archetype"]} == {"01", "02", "03", "04", "05"}
     lax = classify_silhouettes(sils, ClassifyConfig(threshold=0.0))
     assert not lax.needs_review
     assert lax.archetype == strict.archetype and lax.confidence == strict.confidence
