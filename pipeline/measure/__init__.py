@@ -553,11 +553,11 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
             for c in codes:
                 try:
                     d = measure(views, c, cfg, rotational)
-                except MeasureError as exc:
-                    if len(codes) == 1:
+                except Exception as exc:  # one candidate that cannot be measured does not end the stage
+                    if len(codes) == 1 or not isinstance(exc, (MeasureError, ValueError, ArithmeticError)):
                         raise
                     docs.append(None)
-                    fits.append({"archetype": c, "p": probs.get(c, 0.0), "error": str(exc)})
+                    fits.append({"archetype": c, "p": probs.get(c, 0.0), "error": f"{type(exc).__name__}: {exc}"})
                     continue
                 docs.append(d)
                 prof_rms = d["refinement"]["rms_mm"]

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.measure.errors import UnmeasurableError
 from pipeline.measure.silhouette import Profile
 
 #: Slope step of the derivative analysis, pixels, per macro family (paper: 5 to 10 px, by the
@@ -220,6 +221,9 @@ def _tube(arch, F, S, H, step, ini):
     # the side profile rises along the cone to the round body, then eases down into the crimp:
     # the body's diameter is its widest half-depth, reached where the cone ends
     above = S.z > z_ch + 0.5
+    if not above.any():
+        raise UnmeasurableError(f"{arch.code}: the side view shows nothing above the cap ({z_ch:.1f} mm): "
+                                "no tube body to measure")
     R = float(S.half[above].max())
     z_body = walk_up_until(S, z_ch + 0.5, lambda h: h >= R - 0.12) or z_ch + 8.0
     ch = slope_changes(S, step, z_ch + 2 * step * s + 0.5, z_body + 3.0, thresh=0.1)
