@@ -98,8 +98,10 @@ def calibrate_rig(capture_dir: Path, out: Path, min_markers: int = 4, keep_backg
     if keep_background:
         import shutil
 
-        bg = out.parent / "background"
-        tmp = out.parent / ".background.tmp"
+        from pipeline.reconstruct.capture import BACKGROUND_DIR
+
+        bg = out.parent / BACKGROUND_DIR
+        tmp = out.parent / f".{BACKGROUND_DIR}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
         for v in cap.views:

@@ -139,14 +139,17 @@ def copy_background(src: Path, out_dir: Path) -> int:
     background from the other views."""
     import shutil
 
+    from pipeline.reconstruct.capture import BACKGROUND_DIR
+
     if not src.is_dir():
         return 0
     names = {p.name for p in (out_dir / "images").glob("*.png")}
+    dst = out_dir / BACKGROUND_DIR
     n = 0
     for p in src.glob("*.png"):
         if p.name in names:
-            (out_dir / "background").mkdir(exist_ok=True)
-            shutil.copyfile(p, out_dir / "background" / p.name)
+            dst.mkdir(exist_ok=True)
+            shutil.copyfile(p, dst / p.name)
             n += 1
     return n
 
@@ -166,7 +169,9 @@ class RealRigBackend(RigBackend):
 
     def capture(self, out_dir: Path, sku: str, job_id: int):
         result = self.rig.capture(out_dir, product=sku, sku=sku, rig_json=self.calibration)
-        copy_background(Path(self.settings.calibration).parent / "background", Path(out_dir))
+        from pipeline.reconstruct.capture import BACKGROUND_DIR
+
+        copy_background(Path(self.settings.calibration).parent / BACKGROUND_DIR, Path(out_dir))
         return result
 
     def health(self) -> list[dict[str, Any]]:

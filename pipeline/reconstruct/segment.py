@@ -330,18 +330,14 @@ def _exposure_gain(image: np.ndarray, background: np.ndarray) -> np.ndarray:
     return (np.median(r[near], axis=0) if near.sum() > 100 else med).astype(np.float32)
 
 
-def clean_plate_difference(image: np.ndarray, background: np.ndarray, gain: np.ndarray | None = None,
-                           sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """((h, w) float32 colour difference in 8-bit levels (Euclidean over RGB, after a Gaussian
-    of ``sigma`` px against the sensor noise), (h, w, 3) float32 background at the image's
-    exposure) of a view against its empty-rig image."""
-    g = _exposure_gain(image, background) if gain is None else gain
-    bg = cv2.multiply(background.astype(np.float32), tuple(float(x) for x in g) + (0.0,))
-    D = cv2.subtract(image.astype(np.float32), bg)
-    if sigma > 0:
-        D = cv2.GaussianBlur(D, (0, 0), sigma)
-    d = cv2.sqrt(cv2.transform(cv2.multiply(D, D), np.ones((1, 3), np.float32)))
-    return d, bg
+def _at_gain(image: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """(h, w, 3) float32 ``image`` with each channel scaled by ``gain``."""
+    return cv2.multiply(image.astype(np.float32), tuple(float(x) for x in gain) + (0.0,))
+
+
+def _colour_norm(D: np.ndarray) -> np.ndarray:
+    """(h, w) Euclidean norm over the channels of an (h, w, 3) float32 difference."""
+    return cv2.sqrt(cv2.transform(cv2.multiply(D, D), np.ones((1, 3), np.float32)))
 
 
 def _noise_threshold(d: np.ndarray, factor: float) -> float:
@@ -360,7 +356,7 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     difference stands out of the sensor noise; a candidate region counts when it holds
     pixels well above it (hysteresis) and is not a speck against the largest region. Then,
     at full resolution in the product's box only, holes are filled and the boundary is put
-    where a pixel is half product, half background (`boundary_matting`).
+    where a pixel is half product, half background (`edge_matting`).
 
     tolerance_px : for a background that was registered to the image (not exactly aligned),
         the difference is taken to the range of the background over this many half-resolution
@@ -370,7 +366,7 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     gain = _exposure_gain(image, background)
     si = cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
     sb = cv2.resize(background, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-    bgs = cv2.multiply(sb.astype(np.float32), tuple(float(x) for x in gain) + (0.0,))
+    bgs = _at_gain(sb, gain)
     sf = si.astype(np.float32)
     if tolerance_px > 0:
         k = np.ones((2 * tolerance_px + 1, 2 * tolerance_px + 1), np.uint8)
@@ -378,12 +374,7 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
         D = np.where(sf > hi, sf - hi, np.where(sf < lo, sf - lo, 0.0)).astype(np.float32)
     else:
         D = cv2.subtract(sf, bgs)
-    ones = np.ones((1, 3), np.float32)
-
-    def norm(a: np.ndarray) -> np.ndarray:
-        return cv2.sqrt(cv2.transform(cv2.multiply(a, a), ones))
-
-    d = norm(cv2.GaussianBlur(D, (0, 0), 0.8))
+    d = _colour_norm(cv2.GaussianBlur(D, (0, 0), 0.8))
     t = _noise_threshold(d, cfg.noise_factor)
     # A second, smoother difference finds faces that differ from the background by only a
     # few levels (a grey side on a grey plate): its noise is several times lower.
@@ -392,7 +383,7 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     quiet = (d <= t).astype(np.float32)
     den = cv2.GaussianBlur(quiet, (0, 0), LOW_CONTRAST_SIGMA)
     D_low = cv2.GaussianBlur(D * quiet[..., None], (0, 0), LOW_CONTRAST_SIGMA) / np.maximum(den, 1e-3)[..., None]
-    d_low = norm(D_low)
+    d_low = _colour_norm(D_low)
     t_low = max(_noise_threshold(d_low, cfg.noise_factor), 1.5)
     cand = (d > t) | ((d_low > t_low) & (den > 0.5))
     # (odd kernels only: OpenCV anchors an even kernel off centre, which shifts the result)
@@ -417,7 +408,7 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     Y0, Y1, X0, X1 = 2 * y0, min(h, 2 * y1), 2 * x0, min(w, 2 * x1)
     full = cv2.resize(sub, (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_NEAREST) > 0
     full = ndimage.binary_fill_holes(full)
-    bg = cv2.multiply(background[Y0:Y1, X0:X1].astype(np.float32), tuple(float(x) for x in gain) + (0.0,))
+    bg = _at_gain(background[Y0:Y1, X0:X1], gain)
     full = edge_matting(image[Y0:Y1, X0:X1], full, bg, t)
     out = np.zeros((h, w), bool)
     out[Y0:Y1, X0:X1] = full
