@@ -13,7 +13,7 @@ import numpy as np
 # Samples around a curved section (ellipse, superellipse, rounded rectangle).
 RING_SAMPLES = 48
 # Samples a superellipse's CAD spline passes through.
-SPLINE_SAMPLES = 96
+SPLINE_SAMPLES = 48
 
 
 @dataclass(frozen=True)
@@ -63,9 +63,13 @@ class SuperEllipse:
     a: float
     b: float
     n: float = 2.0
+    spline: bool = False
+    """Always the sampled curve and its CAD spline, n = 2 too: a loft whose other sections are
+    splines stays one compact surface when every section is one (an exact ellipse among
+    splines makes the kernel raise every section's degree and merge all their knots)."""
 
     def _is_ellipse(self) -> bool:
-        return abs(self.n - 2.0) < 1e-9
+        return abs(self.n - 2.0) < 1e-9 and not self.spline
 
     def points(self, n: int = RING_SAMPLES) -> np.ndarray:
         if self._is_ellipse():
@@ -89,7 +93,7 @@ class SuperEllipse:
         return self.a, self.b
 
     def scaled(self, sx: float, sy: float | None = None) -> "SuperEllipse":
-        return SuperEllipse(self.a * sx, self.b * (sx if sy is None else sy), self.n)
+        return SuperEllipse(self.a * sx, self.b * (sx if sy is None else sy), self.n, self.spline)
 
     def edges(self, z: float):
         if self._is_ellipse():

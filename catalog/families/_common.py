@@ -7,7 +7,7 @@ from typing import Mapping
 import numpy as np
 
 from catalog.params import Bound, Param, View
-from catalog.sections import Ellipse
+from catalog.sections import Ellipse, SuperEllipse
 from catalog.shape import Run
 
 F, S, T = View.FRONT, View.SIDE, View.TOP
@@ -175,10 +175,18 @@ def top_runs(kind: str, p: Mapping[str, float], z0: float, sec, smooth_shoulder:
         if smooth_shoulder:
             a, b = sec.half_extents
             phi = np.linspace(0, np.pi / 2, DOME_SECTIONS)
-            st = [(z0 + (z1 - z0) * np.sin(f), Ellipse(rn + (a - rn) * np.cos(f), rn + (b - rn) * np.cos(f))) for f in phi]
+            n = getattr(sec, "n", 2.0)
+            if abs(n - 2.0) < 1e-9:
+                st = [(z0 + (z1 - z0) * np.sin(f), Ellipse(rn + (a - rn) * np.cos(f), rn + (b - rn) * np.cos(f))) for f in phi]
+                st[-1] = (z1, neck)
+            else:  # a squarer body rounds off into the neck: every section a spline (see SuperEllipse)
+                st = [(z0 + (z1 - z0) * np.sin(f), SuperEllipse(rn + (a - rn) * np.cos(f), rn + (b - rn) * np.cos(f),
+                                                                  2.0 + (n - 2.0) * np.cos(f), spline=True)) for f in phi]
             st[0] = (z0, sec)
-            st[-1] = (z1, neck)
             runs.append(Run("smooth", st))
+            # the neck joins the shoulder's last section as the same curve (a kernel fuse of a
+            # spline circle with an exact one leaves an invalid solid)
+            neck = st[-1][1]
             runs.append(Run("ruled", [(z1, neck), (z2, neck)]))
         else:
             runs.append(Run("ruled", [(z0, sec), (z1, neck), (z2, neck)]))

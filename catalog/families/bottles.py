@@ -98,12 +98,12 @@ def _stations(p: Mapping[str, float], n: int, top: str):
 def _make(n: int, top: str, linear: bool):
     def make(p: Mapping[str, float]) -> Stack:
         zs, w, d = _stations(p, n, top)
-        sq = p["squareness"] if linear else 2.0
+        sq = p["squareness"]
         if linear:
             body = [Run("ruled", [(z, SuperEllipse(wi / 2, di / 2, sq)) for z, wi, di in zip(zs, w, d)])]
         else:
             body = smooth_body(zs, [x / 2 for x in w], [x / 2 for x in d],
-                               section=lambda a, b: SuperEllipse(a, b, 2.0))
+                               section=lambda a, b: SuperEllipse(a, b, sq))
         body = body if isinstance(body, list) else [body]
         top_sec = body[-1].stations[-1][1]
         return Stack(body + top_runs(top, p, zs[-1], top_sec, smooth_shoulder=not linear))
@@ -126,7 +126,7 @@ def _circular(n: int, linear: bool):
         for k in range(n):
             if f"width_{k}" in q:
                 q[f"depth_{k}"] = q[f"width_{k}"]
-        if linear and "squareness" in q:
+        if "squareness" in q:
             q["squareness"] = 2.0
         return q
 
@@ -189,8 +189,11 @@ def _visible(n: int, top: str, linear: bool):
 def _archetype(family: str, first: int, second: int, n: int, top: str, linear: bool) -> Archetype:
     code = f"{family}{first:02d}{second:02d}"
     params = [P("height", 60, 320, 190, F, "overall height, base to the top of the apical part")]
-    if linear:
-        params.append(P("squareness", 2.0, 5.0, 3.0, T, "section exponent: 2 ellipse, larger squarer (superellipse)", unit="1"))
+    # linear bottles are squarish by default, curved ones elliptical; both take any exponent
+    # (a real curved bottle, a mustard squeeze bottle say, is often squarer than an ellipse)
+    # (a smooth loft through squarer sections than 3.5 overshoots its stations in the CAD model)
+    params.append(P("squareness", 2.0, 5.0 if linear else 3.5, 3.0 if linear else 2.0, T,
+                    "section exponent: 2 ellipse, larger squarer (superellipse)", unit="1"))
     params += _body_params(n)
     params += top_params(top, f"width_{n - 1}", f"depth_{n - 1}")
     params += top_heights(top, f"width_{n - 1}", f"depth_{n - 1}", smooth_shoulder=not linear)
@@ -201,7 +204,7 @@ def _archetype(family: str, first: int, second: int, n: int, top: str, linear: b
     elif linear:
         first_desc = f"{n} profiles joined by straight (ruled) surfaces"
     else:
-        first_desc = f"{n} elliptical profiles joined by one smooth loft"
+        first_desc = f"{n} (super)elliptical profiles joined by one smooth loft"
     return Archetype(
         code=code,
         name=f"{kind} bottle, {n} profile{'s' if n > 1 else ''}, {TOP_NAMES[top]}",
