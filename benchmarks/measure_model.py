@@ -44,6 +44,7 @@ REAL = [
     ("YcbCrackerBox.ply", "020201", None),
     ("YcbTomatoSoupCan.ply", "040101", True),
     ("YcbMustardBottle.ply", "050102", None),
+    ("YcbMustardBottle.ply", "050302", None),
     ("YcbMustardBottle.ply", "040502", None),
 ]
 

@@ -9,8 +9,10 @@ sub-pixel edges, 1D median filter; `pipeline.measure.silhouette`); derivative an
 half-front and half-side profiles placing the archetype's reference geometries in Z, sizes
 read at those heights (`pipeline.measure.families`); refinement by least squares over the
 archetype's parameters against the model's own silhouettes, residual reported
-(`pipeline.measure.fit`); section-shape parameters (squareness, corner radius) fitted to the
-top outline. Rotational products (families 04 and 05 with circular top views) also get their
+(`pipeline.measure.fit`); section-shape parameters fitted to the top outline (corner radius)
+or, for a bottle's squareness, to the half-profile of the diagonal ``front_right`` view, which
+sees every section's shape (the top outline shows only the widest sections; without the
+diagonal view the top outline is used). Rotational products (families 04 and 05 with circular top views) also get their
 (radius, z) profile points straight from the silhouettes, for `catalog.revolve`; where the top
 shows a rolled rim (a band standing out from the wall and falling again at the crest, as a
 can's seam), the lid is modeled recessed inside it, as deep as the rim band is tall: the
@@ -44,7 +46,7 @@ import numpy as np
 
 from pipeline.measure.errors import CutOffError, EmptyViewError, MeasureError, UnmeasurableError
 from pipeline.measure.families import Initial, measure_initial
-from pipeline.measure.fit import _rows, profile_residual, refine, refine_top
+from pipeline.measure.fit import _rows, profile_residual, refine, refine_diagonal, refine_top
 from pipeline.measure.silhouette import Profile, View, load_views, product_blob, top_radial, vertical_profile
 from pipeline.stage import StageConfig, open_stage, option, write_json
 
@@ -53,6 +55,8 @@ __all__ = ["MeasureConfig", "measure_views", "measure", "choose_candidate", "Mea
 
 STAGE = "measure"
 TOP_ANGLES = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+#: XY direction across which the diagonal ``front_right`` view measures half-sizes.
+DIAGONAL = np.array([np.sqrt(0.5), np.sqrt(0.5)])
 
 
 @dataclass
@@ -248,9 +252,10 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
     if abs(F.height - S.height) > 2.0:
         raise UnmeasurableError(f"the front view is {F.height:.1f} mm tall and the right view {S.height:.1f} mm: "
                                 "expected the same product in both (views disagree)")
+    D = vertical_profile(views["front_right"], cfg.median_px, blobs["front_right"]) if "front_right" in views else None
     # measure in the model's frame: base on z = 0
     zb = F.z_bottom
-    for P in (F, S):
+    for P in (F, S) if D is None else (F, S, D):
         P.z = P.z - zb
         P.z_top, P.z_bottom = P.z_top - zb, P.z_bottom - zb
     reasons: list[str] = []
@@ -359,6 +364,13 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
     for name in top_names:
         if rotational:
             params[name] = 2.0 if name == "squareness" else params[name]
+            continue
+        if name == "squareness" and D is not None:
+            # the diagonal view sees every section's shape; the top outline only the widest
+            v, rms, u = refine_diagonal(arch, params, name, D, DIAGONAL, 3.0)
+            params[name] = v
+            top_fit[name] = {"rms_mm": rms, "uncertainty": u, "view": "front_right"}
+            ini.set(name, 3.0, "front_right", "section exponent fitted to the diagonal view's half-profile")
             continue
         if top is None:
             reasons.append(f"{name} is measured on the top view, which is missing; left at its default {params[name]:g}")

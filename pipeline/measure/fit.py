@@ -12,7 +12,9 @@ from typing import Mapping
 import numpy as np
 from scipy.optimize import least_squares
 
-from pipeline.measure.shapes import make_shape, outline_polylines, polygon_radial, right_chain, ring_polygons, row_mean_half
+from pipeline.measure.shapes import (
+    make_shape, outline_polylines, polygon_radial, right_chain, ring_polygons, row_mean_half, support_outline,
+)
 from pipeline.measure.silhouette import Profile
 
 #: Weight of the height residual against one profile row.
@@ -147,6 +149,59 @@ def refine_top(arch, params: Mapping[str, float], name: str, radial: np.ndarray,
     J = res.jac
     try:
         u = float(np.sqrt(np.linalg.pinv(J.T @ J)[0, 0]) * max(rms, 0.05))
+    except np.linalg.LinAlgError:
+        u = float("inf")
+    return float(res.x[0]), rms, u
+
+
+def superellipse_fit(radial: np.ndarray, angles: np.ndarray, n0: float = 2.5) -> tuple[float, float, float, float]:
+    """Superellipse ``|x/a|^n + |y/b|^n = 1`` fitted to an outline given as radius along
+    ``angles`` (about its centre); ``(a, b, n, rms mm)``. The top outline of a linear bottle is
+    its widest sections: their exponent, read without the model's station sizes (which the
+    profiles place, not the outline)."""
+    c, s = np.abs(np.cos(angles)), np.abs(np.sin(angles))
+
+    def fun(x):
+        a, b, n = x
+        return (np.power(c / a, n) + np.power(s / b, n) + 1e-12) ** (-1.0 / n) - radial
+
+    a0 = float(np.max(radial * c)) or 1.0
+    b0 = float(np.max(radial * s)) or 1.0
+    res = least_squares(fun, [a0, b0, n0], bounds=([0.5 * a0, 0.5 * b0, 1.0], [1.5 * a0 + 1, 1.5 * b0 + 1, 8.0]),
+                        loss="soft_l1", f_scale=LOSS_SCALE_MM, max_nfev=60)
+    a, b, n = map(float, res.x)
+    return a, b, n, float(np.sqrt(np.mean(fun(res.x) ** 2)))
+
+
+def refine_diagonal(arch, params: Mapping[str, float], name: str, D: Profile, direction: np.ndarray,
+                    x0: float) -> tuple[float, float, float]:
+    """Fit one section-shape parameter (a linear bottle's squareness) to the half-profile ``D``
+    of a diagonal view looking across ``direction`` (unit XY): the model's ring extents along
+    that direction against the measured half-size row by row. (value, RMS residual mm,
+    uncertainty). Unlike the top outline, which only shows the widest sections, every height
+    of the body contributes."""
+    base = dict(params)
+    P = {p.name: p for p in arch.params}[name]
+    lo, hi = P.min * 0.5 if P.min > 0 else 0.0, P.max * 1.5
+    zd, hd, bd = _rows(D)
+
+    def fun(x):
+        p = dict(base)
+        p[name] = float(x[0])
+        try:
+            poly = support_outline(make_shape(arch, p, False), direction)
+        except Exception:
+            return np.full(len(zd), 50.0)
+        if poly is None:
+            return np.full(len(zd), 50.0)
+        return row_mean_half(poly, zd, bd) - hd
+
+    x0 = float(np.clip(x0, lo + 1e-6, hi - 1e-6))
+    res = least_squares(fun, [x0], bounds=([lo], [hi]), loss="soft_l1", f_scale=LOSS_SCALE_MM, diff_step=1e-3, max_nfev=40)
+    r = fun(res.x)
+    rms = float(np.sqrt(np.mean(r**2)))
+    try:
+        u = float(np.sqrt(np.linalg.pinv(res.jac.T @ res.jac)[0, 0]) * max(rms, D.mm_per_px / np.sqrt(12.0)) * ROW_CORRELATION)
     except np.linalg.LinAlgError:
         u = float("inf")
     return float(res.x[0]), rms, u

@@ -89,6 +89,24 @@ def ring_polygons(shape) -> list[np.ndarray]:
     return out
 
 
+def support_outline(shape, direction: np.ndarray) -> np.ndarray | None:
+    """(m, 2) of (h, z): a stack's silhouette half-size seen across ``direction`` (a unit XY
+    vector; the extent of every ring along it, ring by ring up the stack). Rings joined slot by
+    slot interpolate between their extents, as `outline_polylines` does for the front and side.
+    None for a shape that is not a stack."""
+    from catalog.shape import Stack, _ring_count
+
+    if not isinstance(shape, Stack):
+        return None
+    d = np.asarray(direction, float)[:2]
+    out = []
+    for run in shape.runs:
+        for z, sec in run.stations:
+            pts = np.asarray(sec.points(_ring_count(sec)), float)
+            out.append((float(np.max(pts @ d)), z))
+    return np.asarray(out, float)
+
+
 def polygon_radial(polys: list[np.ndarray], angles: np.ndarray) -> np.ndarray:
     """Outermost distance from the origin along rays at ``angles`` to any of the closed polygons."""
     d = np.stack([np.cos(angles), np.sin(angles)], 1)  # (n, 2)

@@ -50,8 +50,9 @@ class View:
                 + row[..., None] * self.mm_per_px * self.down)
 
 
-def load_views(views_dir: Path, names=("front", "right", "top")) -> dict[str, View]:
-    """The silhouettes named in ``views_dir/views.json`` (views stage output)."""
+def load_views(views_dir: Path, names=("front", "right", "top"), optional=("front_right",)) -> dict[str, View]:
+    """The silhouettes named in ``views_dir/views.json`` (views stage output): every one of
+    ``names``, and those of ``optional`` that the views stage wrote."""
     views_dir = Path(views_dir)
     doc_path = views_dir / "views.json"
     if not doc_path.is_file():
@@ -61,8 +62,10 @@ def load_views(views_dir: Path, names=("front", "right", "top")) -> dict[str, Vi
     except ValueError as exc:
         raise MeasureError(f"{doc_path} is not readable JSON: {exc}") from exc
     out = {}
-    for name in names:
+    for name in (*names, *optional):
         e = doc.get("views", {}).get(name)
+        if e is None and name in optional:
+            continue
         if e is None:
             raise MeasureError(f"{doc_path} has no '{name}' view; expected the views {', '.join(names)}")
         p = views_dir / e.get("silhouette", f"silhouette_{name}.png")

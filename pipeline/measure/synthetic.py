@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import trimesh
 
-VIEW_NAMES = ("front", "right", "top")
+VIEW_NAMES = ("front", "right", "top", "front_right")
 
 
 def write_views(mesh: trimesh.Trimesh, views_dir: Path, mm_per_px: float = 0.2, margin_mm: float = 2.0,

@@ -1,4 +1,6 @@
-"""The views stage: the reconstruction in the product frame and its six metric orthographic views.
+"""The views stage: the reconstruction in the product frame and its six metric orthographic
+views, plus one diagonal view (``front_right``, looking at the front-right vertical edge) that
+measures a section's shape between its axes (a linear bottle's squareness).
 
     from pipeline.views import ViewsConfig, make_views
     make_views(Path("job"))          # reads job/reconstruct/, writes job/views/
@@ -32,6 +34,8 @@ from pipeline.views.raster import rasterize
 
 STAGE = "views"
 
+_H = float(np.sqrt(0.5))
+
 #: name -> (look direction, image right, image down), product frame. Front looks along +Y
 #: (front face toward -Y), the right view along -X (DESIGN.md's side view).
 VIEW_AXES: dict[str, tuple[tuple[float, float, float], ...]] = {
@@ -41,7 +45,13 @@ VIEW_AXES: dict[str, tuple[tuple[float, float, float], ...]] = {
     "left": ((1, 0, 0), (0, -1, 0), (0, 0, -1)),
     "top": ((0, 0, -1), (1, 0, 0), (0, -1, 0)),
     "bottom": ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
+    # 45 degrees between the front and the right view: its half-width at height z is the
+    # section's extent along (1, 1, 0) / sqrt(2), which the front, side and top views cannot see
+    # where the widest sections hide the others from the top
+    "front_right": ((-_H, _H, 0), (_H, _H, 0), (0, 0, -1)),
 }
+#: The six views of the paper (the diagonal one is for measurement only).
+SIX_VIEWS = ("front", "rear", "left", "right", "top", "bottom")
 
 
 @dataclass
@@ -201,7 +211,7 @@ def make_views(job_dir: Path, config: ViewsConfig | None = None, capture_dir: Pa
                 cv2.imwrite(str(st.dir / sil), ov.silhouette.astype(np.uint8) * 255)
                 e = ov.to_json()
                 e["silhouette"] = sil
-                if cap_views:
+                if cap_views and name in SIX_VIEWS:
                     col = f"color_{name}.png"
                     try:
                         rgb = colour_orthophoto(ov, pose, cap_views, image)

@@ -66,15 +66,29 @@ def test_measures_known_products(job_factory, code, seed):
     assert st["median_mm"] < 0.3 and st["mean_mm"] < 0.5, st
     # every parameter is traced to a view and a feature
     for rec in doc["measurements"]:
-        assert rec["view"] in ("front", "right", "top") and rec["feature"]
+        assert rec["view"] in ("front", "right", "top", "front_right") and rec["feature"]
         assert rec["uncertainty"] is not None and rec["uncertainty"] < 2.0
 
 
-def test_section_shape_from_top_view(job_factory):
+def test_section_shape_from_diagonal_view_or_top_view(job_factory):
     job, truth, _ = job_factory("040101", {**catalog.get("040101").defaults(), "squareness": 4.2})
     doc = measure(load_views(job / "views"), "040101")
+    assert abs(doc["parameters"]["squareness"] - 4.2) < 0.1
+    assert next(r for r in doc["measurements"] if r["name"] == "squareness")["view"] == "front_right"
+    # views written without the diagonal one: the top outline measures it
+    doc = measure(load_views(job / "views", optional=()), "040101")
     assert abs(doc["parameters"]["squareness"] - 4.2) < 0.15
     assert next(r for r in doc["measurements"] if r["name"] == "squareness")["view"] == "top"
+
+
+def test_curved_bottle_squareness_from_diagonal_view(job_factory):
+    # a curved bottle squarer than an ellipse (a squeeze bottle, say)
+    a = catalog.get("050302")
+    job, truth, mesh = job_factory("050302", {**a.defaults(), "squareness": 3.0})
+    doc = measure(load_views(job / "views"), "050302")
+    assert abs(doc["parameters"]["squareness"] - 3.0) < 0.1
+    _, st = deviation(mesh, model_from_measurements(doc)[0].mesh)
+    assert st["median_mm"] < 0.3 and st["mean_mm"] < 0.5, st
 
 
 def test_rotational_product_is_revolved_from_its_profile(job_factory):
@@ -99,7 +113,7 @@ def test_non_round_product_is_not_rotational(job_factory):
 
 def test_empty_views_raise(job_factory):
     job, _, _ = job_factory("020101")
-    for name in ("front", "right", "top"):
+    for name in ("front", "right", "top", "front_right"):
         cv2.imwrite(str(job / "views" / f"silhouette_{name}.png"), np.zeros((200, 300), np.uint8))
     doc = json.loads((job / "views" / "views.json").read_text())
     for e in doc["views"].values():
@@ -237,7 +251,7 @@ def test_rotational_lid_recessed_inside_a_rim(tmp_path, rim):
 def test_stations_of_a_smooth_body_are_found_on_the_profiles(job_factory):
     # five profiles, the middle ones barely apart in width: the turning points of the profiles
     # do not place the stations; the search over station heights on the profiles does
-    p = {"height": 237.88, "width_0": 108.13, "depth_0": 26.73, "width_1": 91.64, "depth_1": 23.31,
+    p = {"height": 237.88, "squareness": 2.0, "width_0": 108.13, "depth_0": 26.73, "width_1": 91.64, "depth_1": 23.31,
          "width_2": 89.11, "depth_2": 18.34, "width_3": 74.66, "depth_3": 24.29, "width_4": 66.41,
          "depth_4": 17.84, "z_1": 42.32, "z_2": 92.19, "z_3": 118.8}
     job, truth, _ = job_factory("050301", p)

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from pipeline.reconstruct import ReconstructConfig, load_capture, reconstruct_from_masks
-from pipeline.views import VIEW_AXES, ViewsConfig, make_views, render_ortho
+from pipeline.views import SIX_VIEWS, VIEW_AXES, ViewsConfig, make_views, render_ortho
 from pipeline.views.orient import product_pose
 from pipeline.views.raster import coverage, rasterize
 from tests.pipeline import synth
@@ -114,7 +114,7 @@ def test_views_stage_writes_metric_views(job):
         # 28 views: the hull stands about 0.2 mm (1 px) proud of the cylinder on average.
         assert iou(sil, ref.silhouette) > 0.975, (name, iou(sil, ref.silhouette))
         assert boundary_error_px(sil, ref.silhouette) <= 1.5, name
-        assert (job / "views" / e["color"]).is_file()
+        assert (job / "views" / e["color"]).is_file() if name in SIX_VIEWS else "color" not in e
     # The cylinder's diameter and height, read off the front view at the recorded scale.
     e = doc["views"]["front"]
     sil = cv2.imread(str(job / "views" / e["silhouette"]), 0) > 0
@@ -176,7 +176,7 @@ def test_views_of_the_exact_hull_match_the_truth_silhouettes(sim_views):
         assert iou(sil, ref) > tol, (name, iou(sil, ref))
         assert boundary_error_px(sil, ref) <= 1.0, (name, boundary_error_px(sil, ref))
         assert boundary_error_px(ref, sil) <= 1.0, name
-        assert (job / "views" / e["color"]).is_file()
+        assert (job / "views" / e["color"]).is_file() if name in SIX_VIEWS else "color" not in e
 
 
 def test_sim_product_at_another_yaw_gives_the_same_front_view(sim_views):
