@@ -120,7 +120,7 @@ def fill_silhouette(mesh: trimesh.Trimesh, name: str, mm_per_px: float, margin_m
     of 870). With `coverage`, the (h, w) float32 covered share of every pixel instead."""
     from pipeline.views import VIEW_AXES
 
-    _, right, down = (np.asarray(a, float) for a in VIEW_AXES[name])
+    look, right, down = (np.asarray(a, float) for a in VIEW_AXES[name])
     V = np.asarray(mesh.vertices, float)
     u, v = V @ right, V @ down
     u0 = np.floor((u.min() - margin_mm) / mm_per_px) * mm_per_px
@@ -129,7 +129,11 @@ def fill_silhouette(mesh: trimesh.Trimesh, name: str, mm_per_px: float, margin_m
     h = int(np.ceil((v.max() + margin_mm - v0) / mm_per_px)) + 1
     K, shift = SUPERSAMPLE, 4
     xy = np.stack([(u - u0) / mm_per_px, (v - v0) / mm_per_px], 1) * K + (K - 1) / 2
-    tri = np.round(xy * (1 << shift)).astype(np.int32)[np.asarray(mesh.faces)]
+    # the faces that face the viewer cover a closed mesh's silhouette; faces seen edge-on
+    # would only add slivers that fatten the outline
+    faces = np.asarray(mesh.faces)
+    facing = faces[np.asarray(mesh.face_normals) @ look < -1e-6]
+    tri = np.round(xy * (1 << shift)).astype(np.int32)[facing if len(facing) else faces]
     img = np.zeros((h * K, w * K), np.uint8)
     for t in tri:
         cv2.fillConvexPoly(img, t, 1, lineType=cv2.LINE_8, shift=shift)
