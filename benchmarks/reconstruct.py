@@ -4,7 +4,9 @@
 
 For every product (random catalog products from ``--seed``, or the real scans with
 ``--real``): simulate a capture, run the calibrated reconstruct stage and report
-  seconds           the stage (segmentation, calibration check, carving, meshing);
+  seconds           the stage (segmentation, calibration check, carving, meshing); "warm" where
+                    the capture's empty-rig images were already decoded by an earlier product
+                    (as in a running station: every capture of a rig carries the same ones);
   impl mean / p95   reconstruction against the ideal hull (truth masks carved at half the voxel);
   method mean / p95 reconstruction against the truth mesh.
 ``--truth-masks`` carves from the truth masks instead of the segmentation (hull accuracy alone).
@@ -37,6 +39,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.reconstruct import ReconstructConfig, load_capture, reconstruct, reconstruct_from_masks  # noqa: E402
+from pipeline.reconstruct.capture import BACKGROUNDS  # noqa: E402
 from pipeline.reconstruct.sfm import recover_views  # noqa: E402
 
 
@@ -82,6 +85,7 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
     views = real_views(cap_dir)
     tm = [cv2.imread(str(cap_dir / "truth" / "masks" / f"{v.name}.png"), 0) > 0 for v in cap.views]
     sfm = None
+    warm = None
     t0 = time.perf_counter()
     if truth_masks and mode == "calibrated":
         rec, _ = reconstruct_from_masks(cap.views, tm, cap.plate_diameter, exact)
@@ -91,7 +95,9 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
         by = {v.name: m for v, m in zip(cap.views, tm)}
         rec, _ = reconstruct_from_masks(rv, [by[v.name] for v in rv], cap.plate_diameter, exact)
     else:
+        hits = BACKGROUNDS.hits
         res = reconstruct(cap_dir, job, cfg)
+        warm = BACKGROUNDS.hits > hits
         rec = trimesh.load(job / "reconstruct" / "mesh.ply", force="mesh")
         sfm = res["results"].get("sfm")
         if sfm is not None:
@@ -112,7 +118,8 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
     dm = surface_distance(rec, truth)
     info = json.loads((cap_dir / "truth" / "truth.json").read_text())
     return {"seconds": secs, "impl_mean": di.mean(), "impl_p95": np.percentile(di, 95), "method_mean": dm.mean(),
-            "method_p95": np.percentile(dm, 95), "archetype": info.get("archetype"), "views": len(cap.views), **out}
+            "method_p95": np.percentile(dm, 95), "archetype": info.get("archetype"), "views": len(cap.views),
+            "backgrounds": {None: "", True: "warm", False: "cold"}[warm], **out}
 
 
 def main() -> None:
@@ -145,7 +152,7 @@ def main() -> None:
             r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode)
             r["product"] = Path(prod).stem if prod else r["archetype"]
             rows.append(r)
-            print(f"{r['product']!s:>24} views {r['views']:3d}  {r['seconds']:6.2f} s  impl {r['impl_mean']:.3f}/{r['impl_p95']:.3f} mm"
+            print(f"{r['product']!s:>24} views {r['views']:3d}  {r['seconds']:6.2f} s {r['backgrounds']:>4}  impl {r['impl_mean']:.3f}/{r['impl_p95']:.3f} mm"
                   f"  method {r['method_mean']:.3f}/{r['method_p95']:.3f} mm", flush=True)
             if "sfm_s" in r:
                 print(f"{'':>24} sfm {r['sfm_s']:6.2f} s  registered {r['registered']}/{r['sfm_views']} (placed {r['placed']}/{r['views']})"
@@ -158,6 +165,10 @@ def main() -> None:
     for k, rs in sorted(fam.items()):
         print(f"  family {k}: n={len(rs)}  method mean {np.median([r['method_mean'] for r in rs]):.3f} mm"
               f"  p95 {np.median([r['method_p95'] for r in rs]):.3f} mm")
+    warm = [r["seconds"] for r in rows if r["backgrounds"] == "warm"]
+    if warm:  # the empty-rig images decoded by an earlier job of the same process (a running station)
+        print(f"  seconds with the empty-rig images already decoded: {np.median(warm):.2f} (n={len(warm)}); "
+              f"decoding them too: {np.median([r['seconds'] for r in rows if r['backgrounds'] == 'cold']):.2f}")
     print(f"  all: seconds {np.median([r['seconds'] for r in rows]):.2f}  impl mean {np.median([r['impl_mean'] for r in rows]):.3f}"
           f"  p95 {np.median([r['impl_p95'] for r in rows]):.3f} mm  method mean {np.median([r['method_mean'] for r in rows]):.3f} mm")
     if args.mode == "sfm":

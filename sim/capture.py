@@ -195,7 +195,7 @@ def _in_frame(scene: SimScene, view: View) -> bool:
 BACKGROUND_DIR = "background"
 
 
-def write_background(out_dir: Path, scene: SimScene, views: Sequence[View], seed: int,
+def write_background(out_dir: Path, scene: SimScene, views: Sequence[View],
                      light_levels: Sequence[float] | None = None) -> None:
     """``background/``: every view of the empty rig, as the rig's calibration capture recorded
     it (for captures taken through the emulated devices; :func:`simulate_capture` writes the
@@ -204,7 +204,7 @@ def write_background(out_dir: Path, scene: SimScene, views: Sequence[View], seed
     folder.mkdir(parents=True, exist_ok=True)
     for v in views:
         clean = scene.render_background(v.camera, v.turntable_deg, light_levels)
-        img = apply_sensor(clean, scene.degradations, background_noise_seed(seed, v.camera_index, v.turntable_index))
+        img = apply_sensor(clean, scene.degradations, background_noise_seed(v.camera_index, v.turntable_index))
         write_image(folder / f"{v.name}.png", img)
 
 
@@ -272,7 +272,7 @@ def simulate_capture(
         write_image(out / view.image, img)
 
     def finish_background(view: View, clean: np.ndarray) -> None:
-        img = apply_sensor(clean, scene.degradations, background_noise_seed(seed, view.camera_index, view.turntable_index))
+        img = apply_sensor(clean, scene.degradations, background_noise_seed(view.camera_index, view.turntable_index))
         write_image(out / BACKGROUND_DIR / f"{view.name}.png", img)
 
     # the renderer is single-threaded: the sensor model and file writing run beside it

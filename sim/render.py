@@ -54,10 +54,11 @@ def view_noise_seed(capture_seed: int, camera_index: int, turntable_index: int) 
     return int(ss.generate_state(1, np.uint32)[0])
 
 
-def background_noise_seed(capture_seed: int, camera_index: int, turntable_index: int) -> int:
-    """The sensor-noise seed of one view of the empty rig written beside a capture (its own
-    noise: the background was taken at another time than the capture)."""
-    ss = np.random.SeedSequence([int(capture_seed) & 0xFFFFFFFF, int(camera_index), int(turntable_index), 0xBAC6])
+def background_noise_seed(camera_index: int, turntable_index: int) -> int:
+    """The sensor-noise seed of one view of the empty rig written beside a capture: its own
+    noise (the background was taken at another time than the capture), and the same for every
+    capture of the rig, as a real rig's captures all carry the images of its one calibration."""
+    ss = np.random.SeedSequence([int(camera_index), int(turntable_index), 0xBAC6])
     return int(ss.generate_state(1, np.uint32)[0])
 
 

@@ -104,7 +104,7 @@ class SimRigBackend(RigBackend):
             for cam in cams:
                 cam.close()
         write_calibration(Path(out_dir), self.rig, views)
-        write_background(Path(out_dir), scene, views, seed, plan.light_levels)
+        write_background(Path(out_dir), scene, views, plan.light_levels)
         if self.settings.sim.truth:
             write_truth(Path(out_dir), scene, views, depth=False)
         return result

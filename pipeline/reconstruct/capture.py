@@ -83,27 +83,97 @@ class View:
         return read_rgb(self.image_path, (self.width, self.height))
 
     def read_background(self) -> np.ndarray | None:
-        """The view's empty-rig image as (h, w, 3) uint8 RGB, or None when the capture has none."""
+        """The view's empty-rig image as (h, w, 3) uint8 RGB (read-only: shared with later
+        captures of the same rig, see `BackgroundCache`), or None when the capture has none."""
         if self.background_path is None:
             return None
-        return read_rgb(self.background_path, (self.width, self.height))
+        return BACKGROUNDS.read(self.background_path, (self.width, self.height))
 
 
-def read_rgb(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
-    path = Path(path)
+class BackgroundCache:
+    """Decoded empty-rig images, keyed by their files' content.
+
+    Every capture of a rig carries the same empty-rig images until the rig is calibrated again;
+    a station that processes job after job in one process decodes each of them once. Keyed by a
+    hash of the file's bytes (reading and hashing a PNG costs about a fortieth of decoding it), so
+    a changed background is never served stale. At most ``max_bytes`` of images are kept, the
+    least recently used dropped first."""
+
+    def __init__(self, max_bytes: int = 768 << 20):
+        import threading
+        from collections import OrderedDict
+
+        self.max_bytes = max_bytes
+        self._items: "OrderedDict[bytes, np.ndarray]" = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def read(self, path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+        import hashlib
+
+        data = _read_bytes(Path(path))
+        key = hashlib.blake2b(data, digest_size=16).digest()
+        with self._lock:
+            img = self._items.get(key)
+            if img is not None:
+                self._items.move_to_end(key)
+                self.hits += 1
+        if img is None:
+            img = _decode_rgb(Path(path), data)
+            img.setflags(write=False)
+            with self._lock:
+                self.misses += 1
+                if key not in self._items:
+                    self._items[key] = img
+                    self._bytes += img.nbytes
+                while self._bytes > self.max_bytes and len(self._items) > 1:
+                    _, old = self._items.popitem(last=False)
+                    self._bytes -= old.nbytes
+        _check_size(Path(path), img, size)
+        return img
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+            self._bytes = 0
+
+
+def _read_bytes(path: Path) -> bytes:
     if not path.is_file():
         raise ImageError(f"image {path} is missing (listed in rig.json)")
-    if path.stat().st_size == 0:
+    data = path.read_bytes()
+    if not data:
         raise ImageError(f"image {path} is empty (0 bytes), expected an 8-bit RGB PNG")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return data
+
+
+def _decode_rgb(path: Path, data: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ImageError(f"image {path} is not a readable image, expected an 8-bit RGB PNG")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _check_size(path: Path, img: np.ndarray, size: tuple[int, int] | None) -> None:
     if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
         raise ImageError(
             f"image {path} is {img.shape[1]}x{img.shape[0]} px but its camera in rig.json is "
             f"{size[0]}x{size[1]} px: the images do not match rig.json"
         )
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+#: The process's cache of empty-rig images.
+BACKGROUNDS = BackgroundCache()
+
+
+def read_rgb(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    """An image file as (h, w, 3) uint8 RGB; `ImageError` when missing, empty, unreadable or
+    not ``size`` (w, h)."""
+    path = Path(path)
+    img = _decode_rgb(path, _read_bytes(path))
+    _check_size(path, img, size)
+    return img
 
 
 @dataclass
