@@ -356,8 +356,9 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                     fit = fit2
                     for k in zn:
                         ini.trace[k]["feature"] = ini.trace[k]["feature"].split("; refined from")[0] + f"; refined from {how}"
-    if 0.08 < fit.rms_mm < 1.0 and arch.family == "05" and any(k.startswith("z_") for k in free):
-        # (a fit worse than 1 mm RMS is not a misplaced station: the archetype does not fit)
+    if 0.08 < fit.rms_mm < 4.0 and arch.family == "05" and any(k.startswith("z_") for k in free):
+        # (up to a fit 4 mm RMS off: a real product's hull, the YCB mustard bottle's say, can leave
+        # the first fit with its shoulder twice too tall and every station below it misplaced)
         fit = _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini)
     params = dict(fit.params)
     top_fit = {}
