@@ -356,7 +356,7 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                     fit = fit2
                     for k in zn:
                         ini.trace[k]["feature"] = ini.trace[k]["feature"].split("; refined from")[0] + f"; refined from {how}"
-    if 0.08 < fit.rms_mm < 4.0 and arch.family == "05" and any(k.startswith("z_") for k in free):
+    if 0.08 < fit.rms_mm < 4.0 and arch.family in ("04", "05") and any(k.startswith("z_") for k in free):
         # (up to a fit 4 mm RMS off: a real product's hull, the YCB mustard bottle's say, can leave
         # the first fit with its shoulder twice too tall and every station below it misplaced)
         fit = _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini)
@@ -444,14 +444,17 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
 
 
 def _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini):
-    """Last resort for a smooth body that still fits poorly: the apical part's height and the
+    """Last resort for a bottle that still fits poorly: the apical part's height and the
     body's stations placed together (the stations are searched on the profiles below each
-    candidate height of the apical part), refined from the best; kept where it fits better."""
+    candidate height of the apical part), refined from the best; kept where it fits better.
+    (A linear bottle's straight shoulder looks like one more profile: the first fit can spend a
+    station on it and leave the body one short.)"""
     from catalog.families._common import top_total
-    from catalog.families.bottles import CURVED_TOPS
+    from catalog.families.bottles import CURVED_TOPS, LINEAR_TOPS
     from pipeline.measure.families import smooth_station_search
 
-    top = CURVED_TOPS[int(arch.code[4:6])]
+    linear = arch.family == "04"
+    top = (LINEAR_TOPS if linear else CURVED_TOPS)[int(arch.code[4:6])]
     name = {"dome": "dome_height", "cone": "cone_height", "neck_cap": "shoulder_height"}.get(top)
     if name is None:
         return fit
@@ -463,7 +466,7 @@ def _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini):
         p = dict(fit.params)
         p[name] = float(c)
         bt = H - rest - c
-        zs, _ = smooth_station_search(F, S, bt, len(zn), n_grid=12)
+        zs, _ = smooth_station_search(F, S, bt, len(zn), n_grid=12, linear=linear)
         if len(zs) != len(zn):
             continue
         for k, z in zip(zn, zs):

@@ -396,13 +396,14 @@ def _pchip_slopes(z: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def smooth_station_search(F: Profile, S: Profile, bt: float, m: int, min_gap: float = 6.0,
-                          n_grid: int | None = None) -> tuple[list[float], float]:
+                          n_grid: int | None = None, linear: bool = False) -> tuple[list[float], float]:
     """Heights of the ``m`` interior stations of a smooth (PCHIP) body between the base and
     ``bt`` that best explain the half-profiles, the sizes read on the profiles at the stations:
     (heights, robust cost). The body the stations make is the catalog's own (PCHIP through the
-    stations, sampled `SMOOTH_PER_INTERVAL` times per interval, rings joined linearly), so no
-    model is built: every set of a grid of station heights at once, then each station moved
-    alone on finer steps."""
+    stations, sampled `SMOOTH_PER_INTERVAL` times per interval, rings joined linearly; with
+    ``linear``, a linear bottle's straight walls between the stations), so no model is built:
+    every set of a grid of station heights at once, then each station moved alone on finer
+    steps."""
     import itertools
 
     from catalog.families._common import SMOOTH_PER_INTERVAL
@@ -427,6 +428,11 @@ def smooth_station_search(F: Profile, S: Profile, bt: float, m: int, min_gap: fl
         bad = np.any(np.diff(z, axis=1) < min_gap * 0.8, axis=1)
         for P, h_meas, (e0, e1) in ((F, hf, (ends[0][0], ends[1][0])), (S, hs, (ends[0][1], ends[1][1]))):
             y = np.column_stack([np.full(c, e0), P.at(zs), np.full(c, e1)])
+            if linear:
+                for i in np.flatnonzero(~bad):
+                    r = (np.interp(zq, z[i], y[i]) - h_meas) / 0.15
+                    out[i] += np.sum(np.sqrt(1 + r * r) - 1)
+                continue
             d = _pchip_slopes(z, y)
             hk = np.diff(z, axis=1)[:, :, None]
             nodes_z = (z[:, :-1, None] + hk * t).reshape(c, -1)
