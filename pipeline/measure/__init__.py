@@ -74,8 +74,7 @@ class MeasureConfig(StageConfig):
     rim_max_mm: float = option(10.0, "Tallest rim band at the top, mm.", min=1.0, max=50.0)
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
-    simpler_tolerance: float = option(0.3, "A candidate with fewer parameters is preferred while its residual is within this fraction (plus `simpler_margin_mm`) of the best one (chosen on 100 random products through the default rig: 0.3 and 0.05 mm gave 70 right codes, 0.15 and 0.03 mm 63).", min=0.0, max=5.0)
-    simpler_margin_mm: float = option(0.05, "Absolute part of the tolerance for preferring a simpler candidate, mm.", min=0.0, max=5.0)
+    fit_weight_per_mm: float = option(1.5, "Choosing among the classifier's candidates: each scores ln(probability) - this x its fit residual (mm RMS), the highest kept; a fit 1 mm worse costs a factor e^1.5 = 4.5 in the classifier's odds. Set on the candidates' fits of two benchmark runs through the default rig (30 products with the current classifier: 22 right codes, against 18 when the best fit won with a 30% + 0.05 mm tolerance for simpler archetypes and 21 with the classifier alone; 100 products with an earlier classifier: 71, against 70 and 62).", min=0.0, max=100.0)
 
 
 def _archetype(code: str):
@@ -527,18 +526,21 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     refinement residual of the front/side profiles combined with the top outline's,
     `top_outline_rms`), "parameters" (count)}``, or ``{"error": ...}`` when it could not be
     measured.
-    The candidate whose model fits the silhouettes best wins; a candidate with fewer
-    parameters wins over it while its residual is within ``simpler_tolerance`` (plus
-    ``simpler_margin_mm``) of the best (a five-profile bottle can imitate a three-profile one);
-    equal residuals go to the classifier's more probable candidate.
+    Each measured candidate scores ``ln p - fit_weight_per_mm x rms_mm``: the classifier's odds
+    weighed by how well the archetype's model fits the silhouettes. A reconstruction's hull is
+    not the product (a roof over a wide flat top, tents between the cameras), and an archetype
+    with more parameters can fit its artefacts better than the true one; the classifier, which
+    has seen every archetype's silhouettes, says how likely each is. Equal scores go to the
+    archetype with fewer parameters.
     """
+    import math
+
     ok = [i for i, f in enumerate(fits) if "rms_mm" in f]
     if not ok:
         return 0
-    best = min(ok, key=lambda i: (fits[i]["rms_mm"], -fits[i].get("p", 0.0)))
-    limit = fits[best]["rms_mm"] * (1 + cfg.simpler_tolerance) + cfg.simpler_margin_mm
-    near = [i for i in ok if fits[i]["rms_mm"] <= limit]
-    return min(near, key=lambda i: (fits[i]["parameters"], fits[i]["rms_mm"], -fits[i].get("p", 0.0)))
+    w = cfg.fit_weight_per_mm
+    return max(ok, key=lambda i: (math.log(max(fits[i].get("p", 0.0), 1e-6)) - w * fits[i]["rms_mm"],
+                                  -fits[i].get("parameters", 0)))
 
 
 def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,

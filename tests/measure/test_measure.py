@@ -264,11 +264,11 @@ def test_stations_of_a_smooth_body_are_found_on_the_profiles(job_factory):
 def test_candidates_are_measured_and_the_best_fit_kept(job_factory):
     from pipeline.measure import measure_views
 
-    # A three-profile linear bottle that the classifier took for a curved one (first choice)
-    # or a four-profile one: its own archetype fits, the wrong family does not, and the
-    # four-profile bottle fits no better than the simpler true one.
+    # A three-profile linear bottle that the classifier took for a curved one (first choice):
+    # its own archetype fits, the wrong family does not; the four-profile bottle, as likely to
+    # the classifier as a curved one is, fits no better than the true one and loses to its odds.
     job, truth, _ = job_factory("040301", seed=3)
-    cands = [{"archetype": "050101", "p": 0.4}, {"archetype": "040401", "p": 0.3}, {"archetype": "040301", "p": 0.2}]
+    cands = [{"archetype": "050101", "p": 0.5}, {"archetype": "040301", "p": 0.3}, {"archetype": "040401", "p": 0.2}]
     doc = measure_views(job, "050101", candidates=cands)
     assert doc["archetype"] == "040301", doc["archetype"]
     st = json.loads((job / "measure" / "stage.json").read_text())["results"]
@@ -279,7 +279,9 @@ def test_candidates_are_measured_and_the_best_fit_kept(job_factory):
     assert abs(doc["parameters"]["height"] - truth["height"]) < 0.5
 
 
-def test_choose_candidate_prefers_the_simpler_of_equal_fits():
+def test_choose_candidate_weighs_the_classifier_odds_by_the_fit():
+    import math
+
     from pipeline.measure import MeasureConfig
     from pipeline.measure import choose_candidate
 
@@ -287,7 +289,9 @@ def test_choose_candidate_prefers_the_simpler_of_equal_fits():
     fits = [{"archetype": "040401", "p": 0.5, "rms_mm": 0.10, "parameters": 14},
             {"archetype": "040301", "p": 0.3, "rms_mm": 0.11, "parameters": 11},
             {"archetype": "050101", "p": 0.2, "rms_mm": 0.9, "parameters": 9}]
+    assert choose_candidate(fits, cfg) == 0  # fits alike: the classifier's odds decide
+    fits[0]["rms_mm"] = 0.11 + math.log(0.5 / 0.3) / cfg.fit_weight_per_mm + 0.05  # worse by more than its odds
     assert choose_candidate(fits, cfg) == 1
-    fits[1]["rms_mm"] = 0.4  # clearly worse: the better fit wins despite more parameters
-    assert choose_candidate(fits, cfg) == 0
+    fits[1]["p"], fits[1]["rms_mm"] = 0.5, fits[0]["rms_mm"]  # a tie: the fewer parameters
+    assert choose_candidate(fits, cfg) == 1
     assert choose_candidate([{"archetype": "x", "error": "cut off"}, fits[2]], cfg) == 1
