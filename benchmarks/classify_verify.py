@@ -6,9 +6,9 @@ it), against the classifier's first choice alone.
 
 Products: the held-out plan of `station train` (`pipeline.classify.dataset.plan`, same seed and
 size as its held-out set, so the same products), catalogable ones of ``--families``, each tilted
-as the held-out set tilts it. For each: the silhouettes the classifier reads
-(`dataset.render_silhouettes`) and the views stage's metric views (0.2 mm/px, product frame by
-`product_pose`, `pipeline.measure.synthetic.write_views`); the cascade's candidates (as the
+as the held-out set tilts it. For each: the views stage's metric views (0.2 mm/px, product frame by
+`product_pose`, `pipeline.measure.synthetic.write_views`), which both the classifier and the
+measurement read; the cascade's candidates (as the
 classify stage lists them: 5, plus the best code of every macro family they leave out); every
 candidate measured (`pipeline.measure.measure`, the top outline residual combined as in
 `measure_views`) and one chosen (`choose_candidate`). Prints first-level and code accuracy of
@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def one(spec) -> dict:
     import catalog  # noqa: F401  (loads the archetypes in the worker)
-    from pipeline.classify import ClassifyConfig, cascade_for, dataset
+    from pipeline.classify import ClassifyConfig, cascade_for, dataset, read_silhouettes
     from pipeline.measure import MeasureConfig, choose_candidate, measure, top_outline_rms
     from pipeline.measure.silhouette import load_views
     from pipeline.measure.synthetic import write_views
@@ -43,18 +43,20 @@ def one(spec) -> dict:
     # to 3 degrees; a leaning product's silhouettes are not the archetype's, and the measurement
     # fits them as badly as the product is tilted)
     mesh = dataset.build_mesh(spec)
-    res = cascade_for(ClassifyConfig()).classify(dataset.render_silhouettes(mesh))
-    codes = [res.archetype] if res.archetype else []
-    codes += [c["archetype"] for c in res.candidates if c.get("archetype") and c["archetype"] not in codes]
-    probs = {c["archetype"]: c["p"] for c in res.candidates if c.get("archetype")}
-    t0 = time.perf_counter()
     m = mesh.copy()
     m.apply_transform(np.linalg.inv(product_pose(m)))
     cfg = MeasureConfig()
     fits = []
-    with tempfile.TemporaryDirectory() as td:
-        write_views(m, Path(td))
-        views = load_views(Path(td))
+    td = tempfile.TemporaryDirectory()
+    # the views stage's silhouettes (0.2 mm/px), which the classify stage reads too
+    write_views(m, Path(td.name), names=("front", "right", "top", "bottom", "front_right"))
+    res = cascade_for(ClassifyConfig()).classify(read_silhouettes(Path(td.name)))
+    codes = [res.archetype] if res.archetype else []
+    codes += [c["archetype"] for c in res.candidates if c.get("archetype") and c["archetype"] not in codes]
+    probs = {c["archetype"]: c["p"] for c in res.candidates if c.get("archetype")}
+    t0 = time.perf_counter()
+    with td:
+        views = load_views(Path(td.name))
         for c in codes:
             try:
                 d = measure(views, c, cfg)
