@@ -122,6 +122,41 @@ def corner_radius_initial(top: View, blob: np.ndarray, a: float, b: float) -> fl
     return 0.5 * (lo + hi)
 
 
+#: A hull's roof over a flat top narrows by more than this many mm of half-size per mm of height
+#: (no catalog wall is flatter than about 1.6).
+ROOF_SLOPE = 3.0
+
+
+def _flat_topped(arch) -> bool:
+    """Archetypes whose top is one flat face: bottles with a flat top, the sharp and the
+    bulging box."""
+    return (arch.family in ("04", "05") and arch.code[4:6] == "01") or arch.code in ("020101", "020201")
+
+
+def roof_start(P: Profile) -> float:
+    """Height of the rim of a flat top under a hull's roof: walking down from the top row while
+    the half-size grows faster than `ROOF_SLOPE` over the millimetre below; the top edge where
+    there is no roof."""
+    z, h = P.z, P.half
+    k = max(1, int(round(1.0 / P.mm_per_px)))
+    i = len(z) - 1
+    while i - k >= 0 and (h[i - k] - h[i]) > ROOF_SLOPE * max(z[i] - z[i - k], 1e-9):
+        i -= 1
+    if i > len(z) - 1 - k:  # under a millimetre: no roof
+        return P.z_top
+    return float(z[i] + P.mm_per_px / 2)
+
+
+def _below(P: Profile, zr: float) -> Profile:
+    """The profile's rows up to height ``zr``, its top at ``zr``."""
+    import dataclasses
+
+    keep = P.z <= zr
+    return dataclasses.replace(P, z=P.z[keep], half=P.half[keep], raw_half=P.raw_half[keep], centre=P.centre[keep],
+                               left=P.left[keep], right=P.right[keep], z_top=float(zr),
+                               rows=P.rows[keep] if len(P.rows) == len(P.z) else P.rows)
+
+
 def revolve_profile(F: Profile, S: Profile | None, tol: float = 0.05, max_points: int = 40) -> np.ndarray:
     """(m, 2) (radius, z) points for `catalog.revolve`, base to top: the half-front profile
     (mean with the half-side one), simplified (Douglas-Peucker) to within ``tol`` mm."""
@@ -259,6 +294,12 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
         P.z_top, P.z_bottom = P.z_top - zb, P.z_bottom - zb
     reasons: list[str] = []
     warnings: list[str] = []
+    if _flat_topped(arch):
+        zr = max(roof_start(F), roof_start(S))
+        if zr < F.z_top - 0.5:
+            warnings.append(f"a {F.z_top - zr:.1f} mm roof stands over the flat top (the reconstruction's, where no "
+                            f"camera looks along the top): the top is measured at its rim, {zr:.1f} mm")
+            F, S = _below(F, zr), _below(S, zr)
     top = views.get("top")
     round_ = False
     spread = None

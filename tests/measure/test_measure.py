@@ -295,3 +295,20 @@ def test_choose_candidate_weighs_the_classifier_odds_by_the_fit():
     fits[1]["p"], fits[1]["rms_mm"] = 0.5, fits[0]["rms_mm"]  # a tie: the fewer parameters
     assert choose_candidate(fits, cfg) == 1
     assert choose_candidate([{"archetype": "x", "error": "cut off"}, fits[2]], cfg) == 1
+
+
+def test_a_hull_roof_over_a_flat_top_is_not_the_top(tmp_path):
+    # a box as a visual hull carves it when no camera looks along its top: a 4 mm roof
+    box = trimesh.creation.box((120.0, 70.0, 90.0))
+    box.apply_translation([0, 0, 45.0])
+    ridge = np.array([[-30.0, 0.0, 94.0], [30.0, 0.0, 94.0]])
+    hull = trimesh.convex.convex_hull(np.vstack([box.vertices, ridge]))
+    write_views(hull, tmp_path / "views")
+    doc = measure(load_views(tmp_path / "views"), "020101")
+    assert abs(doc["parameters"]["height"] - 90.0) < 0.5, doc["parameters"]
+    assert abs(doc["parameters"]["width"] - 120.0) < 0.5 and abs(doc["parameters"]["depth"] - 70.0) < 0.5
+    assert any("roof" in w for w in doc["warnings"]), doc["warnings"]
+    # the box itself: no roof found, its top where it is
+    write_views(box, tmp_path / "plain")
+    doc = measure(load_views(tmp_path / "plain"), "020101")
+    assert abs(doc["parameters"]["height"] - 90.0) < 0.3 and not any("roof" in w for w in doc["warnings"])
