@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def one(spec) -> dict:
     import catalog  # noqa: F401  (loads the archetypes in the worker)
     from pipeline.classify import ClassifyConfig, cascade_for, dataset, read_silhouettes
-    from pipeline.measure import MeasureConfig, choose_candidate, measure, top_outline_rms
+    from pipeline.measure import MeasureConfig, choose_candidate, measure_candidate
     from pipeline.measure.silhouette import load_views
     from pipeline.measure.synthetic import write_views
     from pipeline.views.orient import product_pose
@@ -47,25 +47,20 @@ def one(spec) -> dict:
     m.apply_transform(np.linalg.inv(product_pose(m)))
     cfg = MeasureConfig()
     fits = []
-    td = tempfile.TemporaryDirectory()
-    # the views stage's silhouettes (0.2 mm/px), which the classify stage reads too
-    write_views(m, Path(td.name), names=("front", "right", "top", "bottom", "front_right"))
-    res = cascade_for(ClassifyConfig()).classify(read_silhouettes(Path(td.name)))
-    codes = [res.archetype] if res.archetype else []
-    codes += [c["archetype"] for c in res.candidates if c.get("archetype") and c["archetype"] not in codes]
-    probs = {c["archetype"]: c["p"] for c in res.candidates if c.get("archetype")}
-    t0 = time.perf_counter()
-    with td:
-        views = load_views(Path(td.name))
+    with tempfile.TemporaryDirectory() as td:
+        # the views stage's silhouettes (0.2 mm/px), which the classify stage reads too
+        write_views(m, Path(td), names=("front", "right", "top", "bottom", "front_right"))
+        res = cascade_for(ClassifyConfig()).classify(read_silhouettes(Path(td)))
+        codes = [res.archetype] if res.archetype else []
+        codes += [c["archetype"] for c in res.candidates if c.get("archetype") and c["archetype"] not in codes]
+        probs = {c["archetype"]: c["p"] for c in res.candidates if c.get("archetype")}
+        t0 = time.perf_counter()
+        views = load_views(Path(td))
         for c in codes:
             try:
-                d = measure(views, c, cfg)
+                fits.append(measure_candidate(views, c, probs.get(c, 0.0), cfg)[1])
             except Exception as exc:  # as the stage: a candidate that cannot be measured is left out
                 fits.append({"archetype": c, "error": str(exc)})
-                continue
-            top = top_outline_rms(views, c, d)
-            rms = d["refinement"]["rms_mm"] if top is None else float(np.hypot(d["refinement"]["rms_mm"], top))
-            fits.append({"archetype": c, "p": probs.get(c, 0.0), "rms_mm": rms, "parameters": len(d["parameters"])})
     chosen = fits[choose_candidate(fits, cfg)]["archetype"] if fits else None
     return {"truth": spec.code, "first": res.archetype, "chosen": chosen, "seconds": time.perf_counter() - t0,
             "in_candidates": spec.code in codes}

@@ -50,7 +50,7 @@ from pipeline.measure.fit import _rows, profile_residual, refine, refine_diagona
 from pipeline.measure.silhouette import Profile, View, load_views, product_blob, top_radial, vertical_profile
 from pipeline.stage import StageConfig, open_stage, option, write_json
 
-__all__ = ["MeasureConfig", "measure_views", "measure", "choose_candidate", "MeasureError", "EmptyViewError", "CutOffError",
+__all__ = ["MeasureConfig", "measure_views", "measure", "measure_candidate", "choose_candidate", "MeasureError", "EmptyViewError", "CutOffError",
            "UnmeasurableError", "revolve_profile", "top_rim", "recessed_lid"]
 
 STAGE = "measure"
@@ -128,9 +128,8 @@ ROOF_SLOPE = 3.0
 
 
 def _flat_topped(arch) -> bool:
-    """Archetypes whose top is one flat face: bottles with a flat top, the sharp and the
-    bulging box."""
-    return (arch.family in ("04", "05") and arch.code[4:6] == "01") or arch.code in ("020101", "020201")
+    """Archetypes whose top is one flat face (the catalog's second level says "flat top")."""
+    return arch.second_level.startswith("flat top")
 
 
 def roof_start(P: Profile) -> float:
@@ -408,10 +407,11 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
             continue
         if name == "squareness" and D is not None:
             # the diagonal view sees every section's shape; the top outline only the widest
-            v, rms, u = refine_diagonal(arch, params, name, D, DIAGONAL, 3.0)
+            x0 = 3.0
+            v, rms, u = refine_diagonal(arch, params, name, D, DIAGONAL, x0)
             params[name] = v
             top_fit[name] = {"rms_mm": rms, "uncertainty": u, "view": "front_right"}
-            ini.set(name, 3.0, "front_right", "section exponent fitted to the diagonal view's half-profile")
+            ini.set(name, x0, "front_right", "section exponent fitted to the diagonal view's half-profile")
             continue
         if top is None:
             reasons.append(f"{name} is measured on the top view, which is missing; left at its default {params[name]:g}")
@@ -584,6 +584,19 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
                                   -fits[i].get("parameters", 0)))
 
 
+def measure_candidate(views: dict[str, View], code: str, p: float, cfg: MeasureConfig,
+                      rotational: bool | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """One candidate archetype measured: (measurements document, its entry for
+    `choose_candidate`). The front/side profiles alone cannot tell an elliptical section from a
+    box's rectangle: the top outline's residual is part of the comparison."""
+    d = measure(views, code, cfg, rotational)
+    prof_rms = d["refinement"]["rms_mm"]
+    top_rms = top_outline_rms(views, code, d)
+    rms = prof_rms if top_rms is None else float(np.hypot(prof_rms, top_rms))
+    return d, {"archetype": code, "p": p, "rms_mm": round(rms, 4), "profile_rms_mm": prof_rms,
+               "top_rms_mm": None if top_rms is None else round(top_rms, 4), "parameters": len(d["parameters"])}
+
+
 def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
                   rotational: bool | None = None, candidates: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """Run the measurement stage on ``job_dir/views`` for archetype ``code``; writes
@@ -611,7 +624,7 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
             docs, fits = [], []
             for c in codes:
                 try:
-                    d = measure(views, c, cfg, rotational)
+                    d, f = measure_candidate(views, c, probs.get(c, 0.0), cfg, rotational)
                 except Exception as exc:  # one candidate that cannot be measured does not end the stage
                     if len(codes) == 1 or not isinstance(exc, (MeasureError, ValueError, ArithmeticError)):
                         raise
@@ -619,14 +632,7 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
                     fits.append({"archetype": c, "p": probs.get(c, 0.0), "error": f"{type(exc).__name__}: {exc}"})
                     continue
                 docs.append(d)
-                prof_rms = d["refinement"]["rms_mm"]
-                top_rms = top_outline_rms(views, c, d)
-                # the front/side profiles alone cannot tell an elliptical section from a box's
-                # rectangle: the top outline is part of the comparison
-                rms = prof_rms if top_rms is None else float(np.hypot(prof_rms, top_rms))
-                fits.append({"archetype": c, "p": probs.get(c, 0.0), "rms_mm": round(rms, 4),
-                             "profile_rms_mm": prof_rms, "top_rms_mm": None if top_rms is None else round(top_rms, 4),
-                             "parameters": len(d["parameters"])})
+                fits.append(f)
             if all(d is None for d in docs):
                 raise MeasureError("none of the candidate archetypes could be measured: "
                                    + "; ".join(f"{f['archetype']}: {f['error']}" for f in fits))

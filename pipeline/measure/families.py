@@ -428,18 +428,16 @@ def smooth_station_search(F: Profile, S: Profile, bt: float, m: int, min_gap: fl
         bad = np.any(np.diff(z, axis=1) < min_gap * 0.8, axis=1)
         for P, h_meas, (e0, e1) in ((F, hf, (ends[0][0], ends[1][0])), (S, hs, (ends[0][1], ends[1][1]))):
             y = np.column_stack([np.full(c, e0), P.at(zs), np.full(c, e1)])
-            if linear:
-                for i in np.flatnonzero(~bad):
-                    r = (np.interp(zq, z[i], y[i]) - h_meas) / 0.15
-                    out[i] += np.sum(np.sqrt(1 + r * r) - 1)
-                continue
-            d = _pchip_slopes(z, y)
-            hk = np.diff(z, axis=1)[:, :, None]
-            nodes_z = (z[:, :-1, None] + hk * t).reshape(c, -1)
-            nodes_y = (h00 * y[:, :-1, None] + h10 * hk * d[:, :-1, None] + h01 * y[:, 1:, None]
-                       + h11 * hk * d[:, 1:, None]).reshape(c, -1)
-            nodes_z = np.column_stack([nodes_z, z[:, -1]])
-            nodes_y = np.column_stack([nodes_y, y[:, -1]])
+            if linear:  # straight walls: the stations themselves
+                nodes_z, nodes_y = z, y
+            else:
+                d = _pchip_slopes(z, y)
+                hk = np.diff(z, axis=1)[:, :, None]
+                nodes_z = (z[:, :-1, None] + hk * t).reshape(c, -1)
+                nodes_y = (h00 * y[:, :-1, None] + h10 * hk * d[:, :-1, None] + h01 * y[:, 1:, None]
+                           + h11 * hk * d[:, 1:, None]).reshape(c, -1)
+                nodes_z = np.column_stack([nodes_z, z[:, -1]])
+                nodes_y = np.column_stack([nodes_y, y[:, -1]])
             for i in np.flatnonzero(~bad):
                 r = (np.interp(zq, nodes_z[i], nodes_y[i]) - h_meas) / 0.15
                 out[i] += np.sum(np.sqrt(1 + r * r) - 1)

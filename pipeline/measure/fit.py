@@ -124,53 +124,42 @@ def refine(arch, start: Mapping[str, float], free: list[str], F: Profile, S: Pro
     return FitResult(params, list(free), rms, float(np.percentile(a, 95)), float(a.max()), unc, int(nfev), ok, msg)
 
 
-def refine_top(arch, params: Mapping[str, float], name: str, radial: np.ndarray, angles: np.ndarray,
-               x0: float) -> tuple[float, float, float]:
-    """Fit one section-shape parameter (squareness, corner radius) to the top outline radius
-    along ``angles``; (value, RMS residual mm, uncertainty)."""
+def _refine_one(arch, params: Mapping[str, float], name: str, x0: float, residual, n_res: int,
+                floor_mm: float, correlation: float = 1.0) -> tuple[float, float, float]:
+    """Least squares over the one parameter ``name`` (the others held at ``params``):
+    ``residual(shape)`` of the archetype's shape, ``n_res`` values. (value, RMS residual mm,
+    uncertainty: the standard error at an RMS no smaller than ``floor_mm``, times
+    ``correlation``)."""
     base = dict(params)
-    schema = {p.name: p for p in arch.params}
-    P = schema[name]
+    P = {p.name: p for p in arch.params}[name]
     lo, hi = P.min * 0.5 if P.min > 0 else 0.0, P.max * 1.5
 
     def fun(x):
         p = dict(base)
         p[name] = float(x[0])
         try:
-            polys = ring_polygons(make_shape(arch, p, False))
+            r = residual(make_shape(arch, p, False))
         except Exception:
-            return np.full(len(angles), 50.0)
-        return polygon_radial(polys, angles) - radial
+            r = None
+        return np.full(n_res, 50.0) if r is None else r
 
     x0 = float(np.clip(x0, lo + 1e-6, hi - 1e-6))
     res = least_squares(fun, [x0], bounds=([lo], [hi]), loss="soft_l1", f_scale=LOSS_SCALE_MM, diff_step=1e-3, max_nfev=40)
     r = fun(res.x)
     rms = float(np.sqrt(np.mean(r**2)))
-    J = res.jac
     try:
-        u = float(np.sqrt(np.linalg.pinv(J.T @ J)[0, 0]) * max(rms, 0.05))
+        u = float(np.sqrt(np.linalg.pinv(res.jac.T @ res.jac)[0, 0]) * max(rms, floor_mm) * correlation)
     except np.linalg.LinAlgError:
         u = float("inf")
     return float(res.x[0]), rms, u
 
 
-def superellipse_fit(radial: np.ndarray, angles: np.ndarray, n0: float = 2.5) -> tuple[float, float, float, float]:
-    """Superellipse ``|x/a|^n + |y/b|^n = 1`` fitted to an outline given as radius along
-    ``angles`` (about its centre); ``(a, b, n, rms mm)``. The top outline of a linear bottle is
-    its widest sections: their exponent, read without the model's station sizes (which the
-    profiles place, not the outline)."""
-    c, s = np.abs(np.cos(angles)), np.abs(np.sin(angles))
-
-    def fun(x):
-        a, b, n = x
-        return (np.power(c / a, n) + np.power(s / b, n) + 1e-12) ** (-1.0 / n) - radial
-
-    a0 = float(np.max(radial * c)) or 1.0
-    b0 = float(np.max(radial * s)) or 1.0
-    res = least_squares(fun, [a0, b0, n0], bounds=([0.5 * a0, 0.5 * b0, 1.0], [1.5 * a0 + 1, 1.5 * b0 + 1, 8.0]),
-                        loss="soft_l1", f_scale=LOSS_SCALE_MM, max_nfev=60)
-    a, b, n = map(float, res.x)
-    return a, b, n, float(np.sqrt(np.mean(fun(res.x) ** 2)))
+def refine_top(arch, params: Mapping[str, float], name: str, radial: np.ndarray, angles: np.ndarray,
+               x0: float) -> tuple[float, float, float]:
+    """Fit one section-shape parameter (squareness, corner radius) to the top outline radius
+    along ``angles``; (value, RMS residual mm, uncertainty)."""
+    return _refine_one(arch, params, name, x0, lambda shape: polygon_radial(ring_polygons(shape), angles) - radial,
+                       len(angles), 0.05)
 
 
 def refine_diagonal(arch, params: Mapping[str, float], name: str, D: Profile, direction: np.ndarray,
@@ -180,28 +169,10 @@ def refine_diagonal(arch, params: Mapping[str, float], name: str, D: Profile, di
     that direction against the measured half-size row by row. (value, RMS residual mm,
     uncertainty). Unlike the top outline, which only shows the widest sections, every height
     of the body contributes."""
-    base = dict(params)
-    P = {p.name: p for p in arch.params}[name]
-    lo, hi = P.min * 0.5 if P.min > 0 else 0.0, P.max * 1.5
     zd, hd, bd = _rows(D)
 
-    def fun(x):
-        p = dict(base)
-        p[name] = float(x[0])
-        try:
-            poly = support_outline(make_shape(arch, p, False), direction)
-        except Exception:
-            return np.full(len(zd), 50.0)
-        if poly is None:
-            return np.full(len(zd), 50.0)
-        return row_mean_half(poly, zd, bd) - hd
+    def residual(shape):
+        poly = support_outline(shape, direction)
+        return None if poly is None else row_mean_half(poly, zd, bd) - hd
 
-    x0 = float(np.clip(x0, lo + 1e-6, hi - 1e-6))
-    res = least_squares(fun, [x0], bounds=([lo], [hi]), loss="soft_l1", f_scale=LOSS_SCALE_MM, diff_step=1e-3, max_nfev=40)
-    r = fun(res.x)
-    rms = float(np.sqrt(np.mean(r**2)))
-    try:
-        u = float(np.sqrt(np.linalg.pinv(res.jac.T @ res.jac)[0, 0]) * max(rms, D.mm_per_px / np.sqrt(12.0)) * ROW_CORRELATION)
-    except np.linalg.LinAlgError:
-        u = float("inf")
-    return float(res.x[0]), rms, u
+    return _refine_one(arch, params, name, x0, residual, len(zd), D.mm_per_px / np.sqrt(12.0), ROW_CORRELATION)

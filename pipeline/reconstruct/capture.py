@@ -133,11 +133,6 @@ class BackgroundCache:
         _check_size(Path(path), img, size)
         return img
 
-    def clear(self) -> None:
-        with self._lock:
-            self._items.clear()
-            self._bytes = 0
-
 
 def _read_bytes(path: Path) -> bytes:
     if not path.is_file():

@@ -95,7 +95,7 @@ def overlay_image(job_dir: Path, model: trimesh.Trimesh, path: Path) -> bool:
     from pipeline.measure.silhouette import load_views, vertical_profile
 
     try:
-        views = load_views(Path(job_dir) / "views", names=("front", "right"))
+        views = load_views(Path(job_dir) / "views", names=("front", "right"), optional=())
     except Exception:
         return False
     mdoc = {}
