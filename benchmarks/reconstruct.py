@@ -8,7 +8,8 @@ For every product (random catalog products from ``--seed``, or the real scans wi
                     the capture's empty-rig images were already decoded by an earlier product
                     (as in a running station: every capture of a rig carries the same ones);
   impl mean / p95   reconstruction against the ideal hull (truth masks carved at half the voxel);
-  method mean / p95 reconstruction against the truth mesh.
+  method mean / p95 reconstruction against the truth mesh;
+  roof cut          how far the hull's roof over a flat top was cut (0: no top plane found).
 ``--truth-masks`` carves from the truth masks instead of the segmentation (hull accuracy alone).
 
 ``--mode sfm`` withholds the calibration: every camera is simulated off calibration
@@ -38,7 +39,9 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.reconstruct import ReconstructConfig, load_capture, reconstruct, reconstruct_from_masks  # noqa: E402
+from pipeline.reconstruct import (ReconstructConfig, carve_hull, clip_roof, load_capture, mesh_hull, read_images,  # noqa: E402
+                                  reconstruct, reconstruct_from_masks)
+from pipeline.reconstruct.planes import clip_above  # noqa: E402
 from pipeline.reconstruct.capture import BACKGROUNDS  # noqa: E402
 from pipeline.reconstruct.sfm import recover_views  # noqa: E402
 
@@ -86,9 +89,12 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
     tm = [cv2.imread(str(cap_dir / "truth" / "masks" / f"{v.name}.png"), 0) > 0 for v in cap.views]
     sfm = None
     warm = None
+    stage_times: dict = {}
     t0 = time.perf_counter()
+    top = None
     if truth_masks and mode == "calibrated":
-        rec, _ = reconstruct_from_masks(cap.views, tm, cap.plate_diameter, exact)
+        grid, top = clip_roof(carve_hull(cap.views, tm, cap.plate_diameter, exact), cap.views, read_images(cap.views), exact)
+        rec = mesh_hull(grid, exact)
     elif truth_masks:
         images = {v.name: v.read_image() for v in cap.views}
         rv, sfm = recover_views(cap, images, None, cfg.sfm)
@@ -99,6 +105,8 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
         res = reconstruct(cap_dir, job, cfg)
         warm = BACKGROUNDS.hits > hits
         rec = trimesh.load(job / "reconstruct" / "mesh.ply", force="mesh")
+        top = res["results"].get("top_plane")
+        stage_times = res["timings_s"]
         sfm = res["results"].get("sfm")
         if sfm is not None:
             sfm["seconds"] = res["timings_s"].get("sfm")
@@ -111,15 +119,21 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
                "sfm_views": sfm["sfm_views"], "placed": sfm["views_placed"], "reproj_px": sfm["reprojection_px"],
                "edge_pct": sfm["targets"]["edge_error_mean_pct"], "corner_rms": sfm["targets"]["corner_rms_mm"],
                **camera_errors(views_from_report(cap, sfm), views)}
-    # The ideal hull: truth masks carved from the real camera poses at half the voxel.
-    ideal, _ = reconstruct_from_masks(views, tm, cap.plate_diameter, ReconstructConfig(voxel_mm=cfg.voxel_mm / 2, tolerated_misses=0))
+    # The ideal hull: truth masks carved from the real camera poses at half the voxel, cut
+    # at the same top plane where the reconstruction's roof was cut.
+    fine = ReconstructConfig(voxel_mm=cfg.voxel_mm / 2, tolerated_misses=0)
+    ideal_grid = carve_hull(views, tm, cap.plate_diameter, fine)
+    if top and top["found"]:
+        ideal_grid = clip_above(ideal_grid, top["height_mm"])
+    ideal = mesh_hull(ideal_grid, fine)
     truth = trimesh.load(cap_dir / "truth" / "mesh.ply", force="mesh")
     di = surface_distance(rec, ideal)
     dm = surface_distance(rec, truth)
     info = json.loads((cap_dir / "truth" / "truth.json").read_text())
     return {"seconds": secs, "impl_mean": di.mean(), "impl_p95": np.percentile(di, 95), "method_mean": dm.mean(),
             "method_p95": np.percentile(dm, 95), "archetype": info.get("archetype"), "views": len(cap.views),
-            "backgrounds": {None: "", True: "warm", False: "cold"}[warm], **out}
+            "backgrounds": {None: "", True: "warm", False: "cold"}[warm],
+            "roof_cut_mm": top["clipped_mm"] if top else 0.0, "stage_times": stage_times, **out}
 
 
 def main() -> None:
@@ -153,7 +167,7 @@ def main() -> None:
             r["product"] = Path(prod).stem if prod else r["archetype"]
             rows.append(r)
             print(f"{r['product']!s:>24} views {r['views']:3d}  {r['seconds']:6.2f} s {r['backgrounds']:>4}  impl {r['impl_mean']:.3f}/{r['impl_p95']:.3f} mm"
-                  f"  method {r['method_mean']:.3f}/{r['method_p95']:.3f} mm", flush=True)
+                  f"  method {r['method_mean']:.3f}/{r['method_p95']:.3f} mm  roof cut {r['roof_cut_mm']:.2f} mm", flush=True)
             if "sfm_s" in r:
                 print(f"{'':>24} sfm {r['sfm_s']:6.2f} s  registered {r['registered']}/{r['sfm_views']} (placed {r['placed']}/{r['views']})"
                       f"  reproj {r['reproj_px']:.3f} px  targets rms {r['corner_rms']:.3f} mm, edges {r['edge_pct']:+.2f} %"
@@ -169,6 +183,11 @@ def main() -> None:
     if warm:  # the empty-rig images decoded by an earlier job of the same process (a running station)
         print(f"  seconds with the empty-rig images already decoded: {np.median(warm):.2f} (n={len(warm)}); "
               f"decoding them too: {np.median([r['seconds'] for r in rows if r['backgrounds'] == 'cold']):.2f}")
+    steps = [k for k in (rows[0]["stage_times"] if rows else {}) if k != "total"]
+    warm_rows = [r for r in rows if r["backgrounds"] == "warm"] or rows
+    if steps:
+        print("  stage steps, median s" + (" (backgrounds decoded)" if warm else "") + ": "
+              + ", ".join(f"{k} {np.median([r['stage_times'].get(k, 0.0) for r in warm_rows]):.2f}" for k in steps))
     print(f"  all: seconds {np.median([r['seconds'] for r in rows]):.2f}  impl mean {np.median([r['impl_mean'] for r in rows]):.3f}"
           f"  p95 {np.median([r['impl_p95'] for r in rows]):.3f} mm  method mean {np.median([r['method_mean'] for r in rows]):.3f} mm")
     if args.mode == "sfm":

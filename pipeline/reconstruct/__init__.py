@@ -14,7 +14,8 @@ Calibrated mode carves the visual hull of the silhouettes as a signed distance f
 sunken lid, a bottle's concave base) and it is slightly too big where no view lies in the
 plane of a flat face (a shallow tent over the faces of a box between camera directions)
 and over flat tops (a roof whose height is the top's radius times the slope of the
-lowest line of sight). Plane clipping from triangulated features is not built yet.
+lowest line of sight). The roof over a flat top is cut where a plane sweep finds the top
+in the images (`pipeline.reconstruct.planes`); the tent over a box's side faces stays.
 
 SfM mode (``mode="sfm"``, and automatically when the calibration check flags more than half
 of the cameras as moved, ``auto_sfm``) recovers the cameras from the images and the plate's
@@ -34,12 +35,13 @@ from pipeline.errors import ReconstructionError, SegmentationError
 from pipeline.reconstruct.calibration import check_calibration
 from pipeline.reconstruct.capture import Capture, View, load_capture
 from pipeline.reconstruct.hull import FieldGrid, SilhouetteField, carve_field, mesh_field
+from pipeline.reconstruct.planes import clip_above, clip_loss_mm, find_top_plane
 from pipeline.reconstruct.segment import SegmentConfig, segment_capture, uses_clean_plate
 from pipeline.reconstruct.sfm import SfmConfig, recover_views
 from pipeline.stage import StageConfig, open_stage, option
 
 __all__ = [
-    "ReconstructConfig", "reconstruct", "reconstruct_from_masks", "load_capture", "Capture", "View",
+    "ReconstructConfig", "reconstruct", "reconstruct_from_masks", "carve_hull", "clip_roof", "mesh_hull", "load_capture", "Capture", "View",
     "SegmentConfig", "segment_capture", "check_calibration",
 ]
 
@@ -57,6 +59,8 @@ class ReconstructConfig(StageConfig):
     max_height_mm: float = option(450.0, "Tallest product the carving looks for, mm above the plate.", min=10.0, max=2000.0)
     tolerated_misses: int = option(-1, "Views a point may fall outside of and still be carved in (0: the exact visual hull; 1-2 tolerate silhouettes that lost part of the product, at the cost of concavities only one view sees; -1: 0 with clean-plate masks, 1 with modelled backgrounds).", min=-1, max=5)
     keep_largest: bool = option(True, "Keep only the largest connected piece of the hull (a product is one piece).")
+    clip_top: bool = option(True, "Cut the hull's roof over a flat top at the plane where the views' images agree (plane sweep, `pipeline.reconstruct.planes`).")
+    clip_max_loss_mm: float = option(0.5, "A top plane is cut only where no low view's silhouette would lose more than this (99th percentile, mm): a roof is hidden behind the product in every view, a can's rim or a cone's tip is not.", min=0.0, max=10.0)
     check_calibration: bool = option(True, "Re-project the plate targets and flag cameras that moved.")
     calibration_tolerance_px: float = option(3.0, "Median target re-projection error above which a camera counts as moved, px.", min=0.1, max=100.0)
     exclude_moved_cameras: bool = option(True, "Leave out of the carving the views of cameras the calibration check flags as moved.")
@@ -80,23 +84,53 @@ def read_images(views: list[View]) -> dict[str, np.ndarray]:
 
 
 def _write_mask(path: Path, mask: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), mask.astype(np.uint8) * 255):
+    # One bit per pixel (read back as 0/255 8-bit grey): a quarter of the time of 8-bit PNG.
+    if not cv2.imwrite(str(path), mask.astype(np.uint8) * 255, [cv2.IMWRITE_PNG_BILEVEL, 1]):
         raise ReconstructionError(f"cannot write mask {path}")
 
 
-def reconstruct_from_masks(
-    views: list[View], masks: list[np.ndarray], plate_diameter: float, cfg: ReconstructConfig
-) -> tuple["trimesh.Trimesh", FieldGrid]:  # noqa: F821
-    """Carve and mesh the visual hull of calibrated silhouettes (no files written)."""
+def carve_hull(views: list[View], masks: list[np.ndarray], plate_diameter: float, cfg: ReconstructConfig) -> FieldGrid:
+    """The visual-hull field of calibrated silhouettes over the plate (`carve_field`)."""
     misses = cfg.tolerated_misses if cfg.tolerated_misses >= 0 else 0
     field_ = SilhouetteField.from_masks(views, masks, misses=misses)
     r = plate_diameter / 2
     bounds = (np.array([-r, -r, 0.0]), np.array([r, r, cfg.max_height_mm]))
-    grid = carve_field(field_, bounds, cfg.voxel_mm, cfg.coarse_mm)
+    return carve_field(field_, bounds, cfg.voxel_mm, cfg.coarse_mm)
+
+
+def mesh_hull(grid: FieldGrid, cfg: ReconstructConfig) -> "trimesh.Trimesh":  # noqa: F821
+    """The watertight mesh of a carved field; `ReconstructionError` when it holds no product."""
     mesh = mesh_field(grid, keep_largest=cfg.keep_largest)
     if len(mesh.faces) == 0 or mesh.volume <= (4 * cfg.voxel_mm) ** 3:
         raise ReconstructionError("no product: the carved hull is empty or smaller than a few voxels, the views do not agree on a product")
-    return mesh, grid
+    return mesh
+
+
+def clip_roof(grid: FieldGrid, views: list[View], images: dict[str, np.ndarray], cfg: ReconstructConfig) -> tuple[FieldGrid, dict]:
+    """``grid`` cut at the product's flat top when the images show one (`find_top_plane`)
+    and no silhouette loses by it (`clip_loss_mm`); the report says what was done."""
+    top = find_top_plane(grid, views, images)
+    rep = top.report()
+    if not top.found:
+        return grid, rep
+    loss = clip_loss_mm(grid, views, top.height_mm)
+    rep["silhouette_loss_mm"] = round(loss, 3)
+    if loss > cfg.clip_max_loss_mm:
+        rep.update(found=False, clipped_mm=0.0, reason=f"cutting at {top.height_mm:.2f} mm would take {loss:.2f} mm off a silhouette (at most {cfg.clip_max_loss_mm} mm)")
+        return grid, rep
+    return clip_above(grid, top.height_mm), rep
+
+
+def reconstruct_from_masks(
+    views: list[View], masks: list[np.ndarray], plate_diameter: float, cfg: ReconstructConfig,
+    images: dict[str, np.ndarray] | None = None,
+) -> tuple["trimesh.Trimesh", FieldGrid]:  # noqa: F821
+    """Carve and mesh the visual hull of calibrated silhouettes (no files written); with
+    ``images`` and ``cfg.clip_top``, its roof over a flat top is cut (`clip_roof`)."""
+    grid = carve_hull(views, masks, plate_diameter, cfg)
+    if images is not None and cfg.clip_top:
+        grid, _ = clip_roof(grid, views, images, cfg)
+    return mesh_hull(grid, cfg), grid
 
 
 def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | None = None) -> dict[str, Any]:
@@ -142,8 +176,10 @@ def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | No
             realign = set(st.results.get("calibration", {}).get("moved", [])) if mode == "calibrated" else {v.camera for v in cap.views}
             masks = segment_capture(cap, cfg.segment, images, realign)
         (st.dir / "masks").mkdir()
-        for name, m in masks.items():
-            _write_mask(st.dir / "masks" / f"{name}.png", m)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=2) as pool:  # PNG encoding releases the interpreter lock
+            list(pool.map(lambda item: _write_mask(st.dir / "masks" / f"{item[0]}.png", item[1]), masks.items()))
         empty = [n for n, m in masks.items() if not m.any()]
         if empty:
             st.warn(f"no product found in {len(empty)} view(s): {', '.join(empty[:8])}{' ...' if len(empty) > 8 else ''}")
@@ -153,8 +189,13 @@ def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | No
         clean = uses_clean_plate(cap, cfg.segment)
         st.results["segmentation"] = "clean_plate" if clean else "modelled_background"
         carve_cfg = cfg if cfg.tolerated_misses >= 0 else replace(cfg, tolerated_misses=0 if clean else 1)
-        with st.timed("carve_mesh"):
-            mesh, grid = reconstruct_from_masks(used, [masks[v.name] for v in used], cap.plate_diameter, carve_cfg)
+        with st.timed("carve"):
+            grid = carve_hull(used, [masks[v.name] for v in used], cap.plate_diameter, carve_cfg)
+        if cfg.clip_top:
+            with st.timed("top_plane"):
+                grid, st.results["top_plane"] = clip_roof(grid, used, images, cfg)
+        with st.timed("mesh"):
+            mesh = mesh_hull(grid, cfg)
         mesh.export(st.dir / "mesh.ply")
         st.outputs.update({"mesh": "mesh.ply", "masks": "masks"})
         lo, hi = mesh.bounds

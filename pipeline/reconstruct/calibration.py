@@ -55,8 +55,12 @@ def check_calibration(
             idx = np.round(np.linspace(0, len(vs) - 1, views_per_camera)).astype(int)
             vs = [vs[i] for i in idx]
         checked += vs
-    for v in checked:
-        found = detect_targets(images[v.name], capture.aruco_dictionary)
+    from concurrent.futures import ThreadPoolExecutor
+
+    # Detection runs in OpenCV, which releases the interpreter lock: two views at a time.
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        detections = list(pool.map(lambda v: detect_targets(images[v.name], capture.aruco_dictionary), checked))
+    for v, found in zip(checked, detections):
         errs = []
         for mid, uv in found.items():
             if mid not in known:

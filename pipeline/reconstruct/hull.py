@@ -29,6 +29,8 @@ OUTSIDE_PX = -1.0e4  # signed distance given to points that project outside an i
 SUBPIXEL_SIGMA = 1.0  # px, smoothing of the silhouette for its sub-pixel boundary
 
 
+PARALLEL_POINTS = 20000  # field evaluations of at least this many points run on two threads
+
 CROP_MARGIN_PX = 96  # distance maps are computed in the silhouette's box plus this margin
 
 
@@ -131,11 +133,28 @@ class SilhouetteField:
 
     @classmethod
     def from_masks(cls, views: list[View], masks: list[np.ndarray], misses: int = 0) -> "SilhouetteField":
-        return cls(views=list(views), sdf_px=[signed_distance_px(m) for m in masks], misses=misses)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=2) as pool:  # OpenCV's distance transforms, side by side
+            sdf = list(pool.map(signed_distance_px, masks))
+        return cls(views=list(views), sdf_px=sdf, misses=misses)
 
     def evaluate(self, X: np.ndarray, clamp: float) -> np.ndarray:
-        """(n, 3) rig-frame points, mm -> (n,) float32 field in mm, clamped to [-clamp, clamp]."""
+        """(n, 3) rig-frame points, mm -> (n,) float32 field in mm, clamped to [-clamp, clamp].
+
+        Many points are split in two halves evaluated side by side (the projections and
+        image lookups run in OpenCV and numpy, which release the interpreter lock)."""
         X = np.asarray(X, dtype=np.float32)
+        if len(X) >= PARALLEL_POINTS:
+            from concurrent.futures import ThreadPoolExecutor
+
+            half = len(X) // 2
+            with ThreadPoolExecutor(max_workers=2) as pool:
+                parts = list(pool.map(lambda P: self._evaluate(P, clamp), (X[:half], X[half:])))
+            return np.concatenate(parts)
+        return self._evaluate(X, clamp)
+
+    def _evaluate(self, X: np.ndarray, clamp: float) -> np.ndarray:
         k = self.misses + 1
         n = len(X)
         # The k smallest per-view values, sorted (row 0 smallest); the field is the k-th.

@@ -266,8 +266,12 @@ def boundary_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray
     return ndimage.binary_fill_holes(out)
 
 
+RESIDUAL_SIGMA = 1.0  # px: smoothing of the difference for the residual test of `edge_matting`
+RESIDUAL_FACTOR = 4.0  # residual test threshold, smoothed noise levels
+
+
 def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, noise: float,
-                 band_px: int = 3) -> np.ndarray:
+                 band_px: int = 3, pixel_noise: float | None = None) -> np.ndarray:
     """Put the boundary of a coarse ``mask`` where a pixel is half product, half background,
     with the background known exactly (clean plate).
 
@@ -298,10 +302,32 @@ def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, no
     n2 = np.einsum("ij,ij->i", FB, FB)
     good = n2 > (3.0 * noise) ** 2
     a = np.einsum("ij,ij->i", I[by, bx] - B, FB) / np.maximum(n2, 1e-6)
+    prod = a > 0.5
+    if pixel_noise is not None:
+        # A pixel whose colour is neither the background nor a blend of it with the inner
+        # colour F is product too: a low-contrast rim next to a bright print (F from the
+        # print would call it background). Tested on the difference smoothed by a pixel.
+        Ds = cv2.GaussianBlur(I - background, (0, 0), RESIDUAL_SIGMA)[by, bx]
+        As = np.clip(np.einsum("ij,ij->i", Ds, FB) / np.maximum(n2, 1e-6), 0.0, 1.0)
+        res = np.linalg.norm(Ds - As[:, None] * FB, axis=1)
+        sigma_s = pixel_noise / (2.0 * np.sqrt(np.pi) * RESIDUAL_SIGMA)
+        prod |= res > RESIDUAL_FACTOR * np.sqrt(3.0) * sigma_s
     out = mask.copy()
-    out[by[good], bx[good]] = a[good] > 0.5
+    out[by[good], bx[good]] = prod[good]
     out = _clean(out, 0.02)
     return ndimage.binary_fill_holes(out)
+
+
+def _pixel_noise(image: np.ndarray, background: np.ndarray, mask: np.ndarray) -> float:
+    """Robust standard deviation (per channel and pixel) of ``image - background`` over the
+    pixels of a box away from ``mask`` (dilated by 8 pixels)."""
+    away = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=8) == 0
+    D = (image.astype(np.float32) - background)[away]
+    if D.shape[0] < 200:
+        return 1.0
+    D = D[:: max(1, D.shape[0] // 20000)]
+    mad = np.median(np.abs(D - np.median(D, axis=0)), axis=0)
+    return max(float(1.4826 * np.median(mad)), 0.5)
 
 
 def _clean(mask: np.ndarray, min_fraction: float) -> np.ndarray:
@@ -409,7 +435,7 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     full = cv2.resize(sub, (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_NEAREST) > 0
     full = ndimage.binary_fill_holes(full)
     bg = _at_gain(background[Y0:Y1, X0:X1], gain)
-    full = edge_matting(image[Y0:Y1, X0:X1], full, bg, t)
+    full = edge_matting(image[Y0:Y1, X0:X1], full, bg, t, pixel_noise=_pixel_noise(image[Y0:Y1, X0:X1], bg, full))
     out = np.zeros((h, w), bool)
     out[Y0:Y1, X0:X1] = full
     return out

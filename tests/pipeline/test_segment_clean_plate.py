@@ -168,3 +168,36 @@ def test_calibration_keeps_the_empty_rig_for_later_captures(bottle, tmp_path):
     assert all(v.background_path is not None for v in cap.views)
     ious, _ = _scores(cap_dir, segment_capture(cap, SegmentConfig(background="clean_plate")))
     assert np.median(ious) > 0.975
+
+
+def test_edge_matting_keeps_a_dim_rim_beside_a_bright_print():
+    """A product whose outer 4 px (a shaded limb) are a little darker than the plate, by twice
+    the sensor noise, inside them a bright print: the print's colour as F calls the rim
+    background; the residual test (colour neither background nor a blend of it with F) keeps
+    it. (A rim lighter than the plate along the print's colour reads as a faint blend with the
+    print and is not recovered this way.)"""
+    from pipeline.reconstruct.segment import _pixel_noise, edge_matting
+
+    rng = np.random.default_rng(0)
+    h, w, sigma = 160, 200, 4.0
+    yy, xx = np.mgrid[0:h, 0:w]
+    r = np.hypot(xx - 100.3, yy - 80.6)
+    bg = np.full((h, w, 3), (107.0, 107.0, 112.0), np.float32)
+    clean = bg.copy()
+    clean[r < 50] += (-9.0, -8.0, -7.0)  # the dim rim: a 14-level shift, twice the noise norm
+    clean[r < 46] = (235.0, 235.0, 230.0)  # the print
+    img = np.clip(clean + rng.normal(0, sigma, clean.shape), 0, 255).astype(np.uint8)
+    truth = r < 50
+    coarse = r < 47.5  # what the blurred detection keeps: the rim's outer half lost
+    noise = _pixel_noise(img, bg, coarse)
+    assert abs(noise - sigma) < 0.5
+    plain = edge_matting(img, coarse, bg, noise=3.0 * sigma)
+    kept = edge_matting(img, coarse, bg, noise=3.0 * sigma, pixel_noise=noise)
+    ring = (r >= 46.5) & (r < 49.0)
+    assert plain[ring].mean() < 0.3  # F from the print: the rim is called background
+    assert kept[ring].mean() > 0.9
+    outside = r > 51.5
+    assert kept[outside].mean() < 0.002  # and no noise taken for product
+    # Over the whole outline, within a pixel of the truth.
+    area_err = (kept.sum() - truth.sum()) / (2 * np.pi * 50)
+    assert abs(area_err) < 1.0, area_err
