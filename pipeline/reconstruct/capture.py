@@ -144,10 +144,10 @@ def _read_bytes(path: Path) -> bytes:
 
 
 def _decode_rgb(path: Path, data: bytes) -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)  # decoded straight to RGB
     if img is None:
         raise ImageError(f"image {path} is not a readable image, expected an 8-bit RGB PNG")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
 
 
 def _check_size(path: Path, img: np.ndarray, size: tuple[int, int] | None) -> None:

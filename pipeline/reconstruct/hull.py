@@ -38,21 +38,32 @@ def signed_distance_px(mask: np.ndarray, subpixel: bool = True, margin: int | No
     """(h, w) bool silhouette -> (h, w) float32 signed distance to its boundary, pixels.
 
     Positive inside. The boundary lies on the pixel edges between product and background
-    pixels, so adjacent inside/outside pixels get +0.5 / -0.5.
+    pixels, so adjacent inside/outside pixels get +0.5 / -0.5. Farther than ``margin`` from
+    the silhouette's box the value is ``-margin`` (see `signed_distance_box`).
     """
+    box, x0, y0 = signed_distance_box(mask, subpixel, margin)
+    if box.shape == mask.shape:
+        return box
+    out = np.full(mask.shape, box.min() if margin is None else -float(margin), np.float32)
+    out[y0:y0 + box.shape[0], x0:x0 + box.shape[1]] = box
+    return out
+
+
+def signed_distance_box(mask: np.ndarray, subpixel: bool = True, margin: int | None = CROP_MARGIN_PX) -> tuple[np.ndarray, int, int]:
+    """The signed distance of `signed_distance_px` in the silhouette's box plus ``margin``
+    pixels only: ((bh, bw) float32, x0, y0), the box's top-left pixel in the image. Beyond
+    the margin the exact distance does not matter (the carving field is clamped to a few
+    voxels); the values are clipped at ``-margin``. An empty mask gives the whole image at
+    -1000."""
     m = np.ascontiguousarray(mask, dtype=np.uint8)
     if not m.any():
-        return np.full(m.shape, -1.0e3, np.float32)
+        return np.full(m.shape, -1.0e3, np.float32), 0, 0
+    y0, x0 = 0, 0
     if margin is not None:
-        # Farther than ``margin`` from the silhouette the exact distance does not matter
-        # (the field is clamped to a few voxels): compute it in the box around it only.
         ys, xs = np.nonzero(m.any(axis=1))[0], np.nonzero(m.any(axis=0))[0]
         y0, y1 = max(0, ys[0] - margin), min(m.shape[0], ys[-1] + margin + 1)
         x0, x1 = max(0, xs[0] - margin), min(m.shape[1], xs[-1] + margin + 1)
-        if (y1 - y0) * (x1 - x0) < 0.8 * m.size:
-            out = np.full(m.shape, -float(margin), np.float32)
-            out[y0:y1, x0:x1] = np.maximum(signed_distance_px(m[y0:y1, x0:x1] > 0, subpixel, None), -float(margin))
-            return out
+        m = np.ascontiguousarray(m[y0:y1, x0:x1])
     din = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     dout = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     sd = np.where(m > 0, din - 0.5, -(dout - 0.5)).astype(np.float32)
@@ -65,7 +76,9 @@ def signed_distance_px(mask: np.ndarray, subpixel: bool = True, margin: int | No
         near = np.abs(sd) < 2.0
         gn = np.clip(g[near], 1e-3, 1 - 1e-3)
         sd[near] = SUBPIXEL_SIGMA * special.ndtri(gn)
-    return sd
+    if margin is not None:
+        np.maximum(sd, -float(margin), out=sd)
+    return sd, int(x0), int(y0)
 
 
 def bilinear(img: np.ndarray, uv: np.ndarray, outside: float) -> np.ndarray:
@@ -126,7 +139,10 @@ class SilhouetteField:
 
     views: list[View]
     sdf_px: list[np.ndarray]
-    """Per view (h, w) float32 signed distance to the silhouette boundary, pixels."""
+    """Per view float32 signed distance to the silhouette boundary, pixels, in the
+    silhouette's box (`signed_distance_box`)."""
+    offsets: list[tuple[int, int]]
+    """Per view (x0, y0): the image pixel of ``sdf_px[i][0, 0]``."""
     misses: int = 0
     """Views a point may fall outside of and still count as inside (0: the exact visual hull;
     1 or 2 tolerate a silhouette that lost part of the product)."""
@@ -136,8 +152,8 @@ class SilhouetteField:
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(max_workers=2) as pool:  # OpenCV's distance transforms, side by side
-            sdf = list(pool.map(signed_distance_px, masks))
-        return cls(views=list(views), sdf_px=sdf, misses=misses)
+            boxes = list(pool.map(signed_distance_box, masks))
+        return cls(views=list(views), sdf_px=[b[0] for b in boxes], offsets=[(b[1], b[2]) for b in boxes], misses=misses)
 
     def evaluate(self, X: np.ndarray, clamp: float) -> np.ndarray:
         """(n, 3) rig-frame points, mm -> (n,) float32 field in mm, clamped to [-clamp, clamp].
@@ -163,10 +179,13 @@ class SilhouetteField:
         idx = np.flatnonzero(X[:, 2] > -clamp)
         Xt = np.ascontiguousarray(X[idx])  # (m, 3)
         La = np.full((k, idx.size), clamp, np.float32)
-        for view, sd in zip(self.views, self.sdf_px):
+        for view, sd, (x0, y0) in zip(self.views, self.sdf_px, self.offsets):
             if idx.size == 0:
                 break
             uv, z = project32(view, Xt)
+            if x0 or y0:
+                uv -= np.array([x0, y0], np.float32)
+            # Beyond the box (and the image) a point is outside the silhouette.
             s = bilinear(sd, uv, OUTSIDE_PX)
             mm = s * (z * np.float32(1.0 / view.focal))
             mm[~(z > 0)] = -clamp
