@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from pipeline.reconstruct import ReconstructConfig, load_capture, reconstruct_from_masks
-from pipeline.reconstruct.hull import bilinear, signed_distance_px
+from pipeline.reconstruct.hull import bilinear, signed_distance_box, signed_distance_px
 from tests.pipeline import synth
 
 
@@ -26,6 +26,20 @@ def test_signed_distance_of_a_disc_is_subpixel():
         # Sub-pixel at the boundary (where the surface is placed), within a pixel elsewhere.
         assert abs(v.mean() + dr) < (0.05 if dr == 0 else 0.3)
         assert v.std() < 0.25
+
+
+def test_distance_box_is_the_full_map_cropped():
+    yy, xx = np.mgrid[0:480, 640:0:-1]
+    mask = ((xx - 300.5) ** 2 / 60.0**2 + (yy - 200.2) ** 2 / 35.0**2) < 1.0
+    box, x0, y0 = signed_distance_box(mask, margin=40)
+    full = signed_distance_px(mask, margin=None)
+    assert (x0, y0) == (np.nonzero(mask.any(axis=0))[0][0] - 40, np.nonzero(mask.any(axis=1))[0][0] - 40)
+    crop = full[y0:y0 + box.shape[0], x0:x0 + box.shape[1]]
+    assert np.allclose(box, np.maximum(crop, -40.0))
+    # The full-size map puts -margin around the box.
+    pasted = signed_distance_px(mask, margin=40)
+    assert pasted.shape == mask.shape and pasted[0, 0] == -40.0
+    assert np.allclose(pasted[y0:y0 + box.shape[0], x0:x0 + box.shape[1]], box)
 
 
 @pytest.fixture(scope="module")
