@@ -74,7 +74,7 @@ class MeasureConfig(StageConfig):
     rim_max_mm: float = option(10.0, "Tallest rim band at the top, mm.", min=1.0, max=50.0)
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
-    fit_weight_per_mm: float = option(1.5, "Choosing among the classifier's candidates: each scores ln(probability) - this x its fit residual (mm RMS), the highest kept; a fit 1 mm worse costs a factor e^1.5 = 4.5 in the classifier's odds. Set on the candidates' fits of two benchmark runs through the default rig (30 products with the current classifier: 22 right codes, against 18 when the best fit won with a 30% + 0.05 mm tolerance for simpler archetypes and 21 with the classifier alone; 100 products with an earlier classifier: 71, against 70 and 62).", min=0.0, max=100.0)
+    fit_weight_per_mm: float = option(4.0, "Choosing among the classifier's candidates: each scores ln(probability) - this x its fit residual (mm RMS), the highest kept; a fit 1 mm worse costs a factor e^4 = 55 in the classifier's odds. Set on the candidates' fits of two benchmark runs through the default rig with the roof-cut hulls and the retrained classifier (`station bench --synthetic 12 --seed 8` and `--synthetic 40 --seed 9`, 49 products measured): 39 right codes for weights 4 to 6, 37 for 1.5, 38 for 3 or 8 to 15, 33 for the classifier alone.", min=0.0, max=100.0)
 
 
 def _archetype(code: str):
