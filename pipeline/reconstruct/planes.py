@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from pipeline.reconstruct.capture import View
-from pipeline.reconstruct.hull import FieldGrid, project32
+from pipeline.reconstruct.hull import FieldGrid, bilinear, project32
 
 STEP_MM = 1.0  # coarse sweep step
 FINE_MM = 0.25  # refinement step around the best coarse height
@@ -150,8 +150,7 @@ def find_top_plane(
             if g is None:
                 g = grey[v.name] = cv2.GaussianBlur(cv2.cvtColor(images[v.name], cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 0.8)
             uv, _ = project32(v, P)
-            s = cv2.remap(g, uv[:, 0].reshape(-1, 1), uv[:, 1].reshape(-1, 1), cv2.INTER_LINEAR, borderValue=-1.0).ravel()
-            rows.append(s)
+            rows.append(bilinear(g, uv, -1.0))  # any number of points (a large top holds tens of thousands)
         return np.array(rows), len(pts), steep
 
     def score(H: float) -> tuple[float, int, int]:

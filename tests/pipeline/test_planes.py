@@ -19,6 +19,8 @@ PRODUCTS = {
     # A wide, short flat-topped bottle: every camera of the CI rig looks down on its top.
     "flat": ("040101", {"width_0": 110.0, "depth_0": 80.0, "height": 70.0}, None),
     "dome": ("040103", {"width_0": 110.0, "depth_0": 80.0, "height": 90.0, "dome_height": 20.0}, None),
+    # A top of more than 32,767 plane points (OpenCV's remap takes fewer rows than that).
+    "wide": ("020101", {"width": 300.0, "depth": 200.0, "height": 60.0}, None),
     # The same flat top in one plain colour: nothing for the views to agree on.
     "plain": ("040101", {"width_0": 110.0, "depth_0": 80.0, "height": 70.0}, Appearance("matte", (0.62, 0.35, 0.30), 0.8)),
 }
@@ -59,6 +61,18 @@ def test_cutting_the_roof_brings_the_hull_onto_the_product(carved):
     assert d1.mean() < 0.6 * d0.mean(), (d0.mean(), d1.mean())
     # Still a visual hull below the plane: it holds the product.
     assert after.volume > truth.volume * 0.995
+
+
+def test_a_wide_top_is_swept(carved):
+    """Some 50,000 plane points per height: the sweep samples them all and peaks at the top
+    (on this rig's 640-pixel views the box's print agrees over +-2 mm, a maximum too broad
+    to be taken for a flat top, which only keeps the roof)."""
+    _, cap, images, grid, truth = carved["wide"]
+    top = find_top_plane(grid, cap.views, images)
+    assert top.points > 40000
+    best_h, best_s = max(top.curve, key=lambda c: c[1])
+    assert abs(best_h - truth.bounds[1][2]) < 0.6 and best_s > 0.9, top.curve
+    assert top.found or "no clear maximum" in top.reason
 
 
 def test_a_dome_is_not_cut(carved):
