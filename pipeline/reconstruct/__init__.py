@@ -122,14 +122,11 @@ def clip_roof(grid: FieldGrid, views: list[View], images: dict[str, np.ndarray],
 
 
 def reconstruct_from_masks(
-    views: list[View], masks: list[np.ndarray], plate_diameter: float, cfg: ReconstructConfig,
-    images: dict[str, np.ndarray] | None = None,
+    views: list[View], masks: list[np.ndarray], plate_diameter: float, cfg: ReconstructConfig
 ) -> tuple["trimesh.Trimesh", FieldGrid]:  # noqa: F821
-    """Carve and mesh the visual hull of calibrated silhouettes (no files written); with
-    ``images`` and ``cfg.clip_top``, its roof over a flat top is cut (`clip_roof`)."""
+    """Carve and mesh the visual hull of calibrated silhouettes (no files written, no roof
+    cut: that needs the images, `clip_roof`)."""
     grid = carve_hull(views, masks, plate_diameter, cfg)
-    if images is not None and cfg.clip_top:
-        grid, _ = clip_roof(grid, views, images, cfg)
     return mesh_hull(grid, cfg), grid
 
 

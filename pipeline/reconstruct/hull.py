@@ -23,7 +23,7 @@ from skimage import measure
 from pipeline.errors import ReconstructionError
 from pipeline.reconstruct.capture import View
 
-OUTSIDE_PX = -1.0e4  # signed distance given to points that project outside an image
+OUTSIDE_PX = -1.0e4  # signed distance given to points that project outside a view's distance box (or image)
 
 
 SUBPIXEL_SIGMA = 1.0  # px, smoothing of the silhouette for its sub-pixel boundary
@@ -44,7 +44,7 @@ def signed_distance_px(mask: np.ndarray, subpixel: bool = True, margin: int | No
     box, x0, y0 = signed_distance_box(mask, subpixel, margin)
     if box.shape == mask.shape:
         return box
-    out = np.full(mask.shape, box.min() if margin is None else -float(margin), np.float32)
+    out = np.full(mask.shape, -float(margin), np.float32)  # margin is set: the box is smaller
     out[y0:y0 + box.shape[0], x0:x0 + box.shape[1]] = box
     return out
 
