@@ -314,6 +314,11 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "renders both sets, trains, evaluates the exported ONNX model on the held-out set with onnxruntime,",
               "writes this page and its plots, and copies `cascade.onnx` and `MANIFEST.json` into",
               "`pipeline/classify/models` (the station refuses a model whose sha256 differs from the manifest's).",
+              "The run is deterministic: one seed fixes the initial weights, the batch order and every",
+              "augmentation, the learning-rate schedule depends on the step count alone, and training runs on",
+              "one thread with torch's deterministic kernels, so the command gives the same `cascade.onnx`, byte",
+              "for byte (the manifest's sha256), on the same software (`tests/classify/test_train.py` checks it on",
+              "a small run).",
               f"Recorded run: training {tr['seconds'] / 60:.1f} min"
               + (f" (limited to {tr['time_limit_s'] / 60:.0f} min of training)" if tr.get("time_limit_s") else "")
               + (f", {tr['run_seconds'] / 60:.1f} min for the whole run (data sets rendered by "
@@ -335,8 +340,10 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "  the same count. The profile branch alone improved with every added product (see above): more",
               "  products and more epochs are the next step, and so are training curves from the rig's visual hulls",
               "  (the real scans through the rig read worse than the same meshes rendered directly).",
-              "- With `--time-limit`, the learning-rate schedule follows the wall clock: a rerun on a busier or",
-              "  idler machine runs a different number of epochs (the manifest records `epochs_run`).",
+              "- `--time-limit` stops training at the end of the epoch in which the limit falls, before the",
+              "  learning rate has decayed: the manifest marks such a model `stopped_early`, and it is not what",
+              "  the command reproduces (before, the schedule followed the wall clock, and three runs of the",
+              "  same data gave 83.3%, 86.2% and 81.5% on the first level of families 04/05).",
               ""]
     if extra:
         for title, body in extra.items():

@@ -107,7 +107,10 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
 
     from pipeline.classify.net import MobileNetV3Small
 
+    # one seed fixes the initial weights, the batch order and every augmentation; with one thread and
+    # deterministic kernels the same command on the same data trains the same network, bit for bit
     torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
     rng = np.random.default_rng(seed)
     data = dataset.load(data_path)
     meta = json.loads((Path(data_path).parent / "dataset.json").read_text())
@@ -142,11 +145,12 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
     done = False
 
     def progress() -> float:
-        p = step / steps
-        if time_limit_s:
-            p = max(p, (time.time() - t_start) / time_limit_s)
-        return min(p, 1.0)
+        return min(step / steps, 1.0)
 
+    def out_of_time() -> bool:
+        return bool(time_limit_s) and time.time() - t_start >= time_limit_s
+
+    stopped_early = False
     for ep in range(epochs):
         model.train()
         t0 = time.time()
@@ -157,7 +161,8 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
             if p >= 1.0:
                 done = True
                 break
-            # warm-up over the first 8%, then cosine decay (over steps, or over the time limit)
+            # warm-up over the first 8% of the steps, then cosine decay: the schedule depends on
+            # the step count alone, never on the wall clock, so that a rerun is the same run
             cur = lr * (p / 0.08 if p < 0.08 else 0.5 * (1 + np.cos(np.pi * (p - 0.08) / 0.92)))
             for g in opt.param_groups:
                 g["lr"] = max(cur, lr * 1e-3)
@@ -188,8 +193,11 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
             best = score
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         if done or progress() >= 1.0:
-            if ep + 1 < epochs:
-                log(f"stopping after epoch {ep + 1}: the time limit of {time_limit_s:.0f} s is spent")
+            break
+        if out_of_time():
+            stopped_early = True
+            log(f"stopping after epoch {ep + 1} of {epochs}: the time limit of {time_limit_s:.0f} s is spent "
+                f"(the learning rate had not decayed: this model is not what the full schedule gives)")
             break
     model.load_state_dict(best_state)
     model.eval()
@@ -219,7 +227,8 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
            if profiles else {}),
         "codes": list(labels.all_codes()),
         "training": {"data_seed": meta["seed"], "torch_seed": seed, "epochs_run": len(history), "epochs": epochs,
-                     "batch": batch, "lr": lr, "time_limit_s": time_limit_s, "steps": step, "products": meta["products"], "images": meta["images"],
+                     "batch": batch, "lr": lr, "time_limit_s": time_limit_s,
+                     "stopped_early": stopped_early, "steps": step, "products": meta["products"], "images": meta["images"],
                      "split_products": meta["splits"], "split_images": {"train": len(tr), "val": len(va), "test": len(te)},
                      "per_first_level": meta["per_first_level"], "negatives": meta["negatives"],
                      "variants": meta["variants"], "seconds": round(time.time() - t_start, 1), "history": history},

@@ -26,8 +26,9 @@ def train(
     workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the data sets."),
     profiles: bool = typer.Option(True, "--profiles/--no-profiles", help="Second input branch: a 1-D CNN over the "
                                   "front and right silhouettes' profile curves (widths, slopes, centres)."),
-    time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Stop training after this many seconds "
-                                               "(the learning-rate schedule follows the limit)."),
+    time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Stop training at the end of the epoch in "
+                                               "which this many seconds are spent (the schedule does not follow it: "
+                                               "such a model is marked stopped_early and is not the reproducible run)."),
     docs: Optional[Path] = typer.Option(None, "--docs", help="Folder for classifier.md and its plots (default OUT/docs)."),
     install: bool = typer.Option(False, "--install", help="Copy the trained model and MANIFEST.json into the "
                                  "shipped models folder (pipeline/classify/models)."),

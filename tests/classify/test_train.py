@@ -48,3 +48,18 @@ def test_small_training_run_exports_a_matching_onnx(tmp_path):
     (tmp_path / "models" / "MANIFEST.json").write_text(json.dumps(m))
     with pytest.raises(ModelChecksumError):
         Cascade.load(tmp_path / "models")
+
+
+def test_training_is_reproducible(tmp_path):
+    """The same data and seed train the same network: `station train` reruns are the shipped run."""
+    from pipeline.classify import dataset, train
+
+    npz = dataset.generate(tmp_path / "data", seed=3, per_first_level=1, negatives=7, variants=1, log=None)
+    a = train.train(npz, tmp_path / "a", epochs=2, size=32, width=0.25, batch=8, log=lambda m: None)
+    b = train.train(npz, tmp_path / "b", epochs=2, size=32, width=0.25, batch=8, log=lambda m: None)
+    c = train.train(npz, tmp_path / "c", epochs=2, size=32, width=0.25, batch=8, seed=1, log=lambda m: None)
+    assert a["training"]["steps"] == b["training"]["steps"] > 0 and not a["training"]["stopped_early"]
+    assert a["files"]["cascade.onnx"]["sha256"] == b["files"]["cascade.onnx"]["sha256"]
+    assert [h["loss"] for h in a["training"]["history"]] == [h["loss"] for h in b["training"]["history"]]
+    # and the seed matters: another seed is another network
+    assert c["files"]["cascade.onnx"]["sha256"] != a["files"]["cascade.onnx"]["sha256"]
