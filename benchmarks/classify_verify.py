@@ -63,7 +63,7 @@ def one(spec) -> dict:
                 fits.append({"archetype": c, "error": str(exc)})
     chosen = fits[choose_candidate(fits, cfg)]["archetype"] if fits else None
     return {"truth": spec.code, "first": res.archetype, "chosen": chosen, "seconds": time.perf_counter() - t0,
-            "in_candidates": spec.code in codes}
+            "in_candidates": spec.code in codes, "fits": fits}
 
 
 def main() -> None:
@@ -74,6 +74,7 @@ def main() -> None:
     ap.add_argument("--families", default="04,05")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--limit", type=int, default=0, help="at most this many products per first-level class (0: all)")
+    ap.add_argument("--save", type=Path, help="write every product's candidate fits to this JSON file")
     a = ap.parse_args()
     from pipeline.classify import dataset
 
@@ -89,6 +90,10 @@ def main() -> None:
         specs = keep
     with ProcessPoolExecutor(a.workers) as pool:
         rows = list(pool.map(one, specs, chunksize=4))
+    if a.save:
+        import json
+
+        a.save.write_text(json.dumps(rows, indent=1))
     by: dict[str, list] = {}
     for r in rows:
         by.setdefault(r["truth"][:4], []).append(r)

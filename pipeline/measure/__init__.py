@@ -74,7 +74,8 @@ class MeasureConfig(StageConfig):
     rim_max_mm: float = option(10.0, "Tallest rim band at the top, mm.", min=1.0, max=50.0)
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
-    fit_weight_per_mm: float = option(4.0, "Choosing among the classifier's candidates: each scores ln(probability) - this x its fit residual (mm RMS), the highest kept; a fit 1 mm worse costs a factor e^4 = 55 in the classifier's odds. Set on the candidates' fits of two benchmark runs through the default rig with the roof-cut hulls and the retrained classifier (`station bench --synthetic 12 --seed 8` and `--synthetic 40 --seed 9`, 49 products measured): 39 right codes for weights 4 to 6, 37 for 1.5, 38 for 3 or 8 to 15, 33 for the classifier alone.", min=0.0, max=100.0)
+    fit_weight_per_mm: float = option(20.0, "Choosing among the classifier's candidates (`choose_candidate`): each scores ln(probability) - this x its front/side profile residual (mm RMS) - `top_weight_per_mm` x its top outline residual; a profile fit 0.1 mm worse costs a factor e^2 = 7.4 in the classifier's odds. Set on exact views and on reconstructions (docs/classifier.md, section The station's choice).", min=0.0, max=1000.0)
+    top_weight_per_mm: float = option(3.0, "The same for the top outline's residual (mm RMS), which is noisier than the profiles' (about 0.1 mm for the right archetype on exact views, 0.4 at worst): a candidate whose top outline cannot be compared takes the worst residual of the others.", min=0.0, max=1000.0)
 
 
 def _archetype(code: str):
@@ -359,12 +360,13 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                     best, best_c = list(combo), c
             if best is not None:
                 starts.append(("the best of a coarse grid of stations", best))
-            if arch.family == "05":
-                # the body is a PCHIP through its stations: search the station heights on the
-                # profiles themselves (no model built), then refine from there
+            if arch.family in ("04", "05"):
+                # the body is a PCHIP (05) or straight walls (04) through its stations: search the
+                # station heights on the profiles themselves (no model built, every set of a grid
+                # and then each station on finer steps), then refine from there
                 from pipeline.measure.families import smooth_station_search
 
-                zs_, _ = smooth_station_search(F, S, bt, len(zn))
+                zs_, _ = smooth_station_search(F, S, bt, len(zn), linear=arch.family == "04")
                 if len(zs_) == len(zn):
                     starts.append(("the station heights that best interpolate the profiles", zs_))
             alts = []
@@ -563,25 +565,48 @@ def top_outline_rms(views: dict[str, View], code: str, doc: dict[str, Any]) -> f
 def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     """Index of the candidate archetype to keep, from each candidate's measurement.
 
-    ``fits``: per candidate ``{"archetype", "p" (classifier probability), "rms_mm" (the
-    refinement residual of the front/side profiles combined with the top outline's,
-    `top_outline_rms`), "parameters" (count)}``, or ``{"error": ...}`` when it could not be
-    measured.
-    Each measured candidate scores ``ln p - fit_weight_per_mm x rms_mm``: the classifier's odds
-    weighed by how well the archetype's model fits the silhouettes. A reconstruction's hull is
-    not the product (a roof over a wide flat top, tents between the cameras), and an archetype
-    with more parameters can fit its artefacts better than the true one; the classifier, which
-    has seen every archetype's silhouettes, says how likely each is. Equal scores go to the
-    archetype with fewer parameters.
+    ``fits``: per candidate ``{"archetype", "p" (classifier probability), "profile_rms_mm" (the
+    refinement residual of the front/side profiles), "top_rms_mm" (`top_outline_rms`, None when
+    the outline cannot be compared), "rms_mm" (both combined), "parameters" (count)}``, or
+    ``{"error": ...}`` when it could not be measured.
+
+    Each measured candidate scores ``ln p - fit_weight_per_mm x profile_rms_mm -
+    top_weight_per_mm x top_rms_mm``: the classifier's odds weighed by how well the archetype's
+    model fits the silhouettes. The profiles carry the first-level features (where the profiles
+    stand, straight or smooth walls) and fit the right archetype to a few hundredths of a mm on
+    exact views; the top outline tells sections apart (an ellipse from a rounded rectangle) but
+    is noisier, so it weighs less. A candidate without a top residual takes the worst of the
+    others' (an outline that cannot be checked earns nothing).
+
+    Then Occam's rule: an archetype with more parameters can fit whatever a simpler one of the
+    same family and apical part fits (a 5-profile bottle with one profile on the line through
+    its neighbours is a 4-profile bottle), so among the candidates of the best one's family and
+    second level whose profile residual is no larger than its own, the one with the fewest
+    parameters is kept. Remaining ties go to the higher score.
     """
     import math
 
     ok = [i for i, f in enumerate(fits) if "rms_mm" in f]
     if not ok:
         return 0
-    w = cfg.fit_weight_per_mm
-    return max(ok, key=lambda i: (math.log(max(fits[i].get("p", 0.0), 1e-6)) - w * fits[i]["rms_mm"],
-                                  -fits[i].get("parameters", 0)))
+    tops = [fits[i]["top_rms_mm"] for i in ok if fits[i].get("top_rms_mm") is not None]
+    worst_top = max(tops) if tops else 0.0
+
+    def score(i: int) -> float:
+        f = fits[i]
+        prof = f.get("profile_rms_mm", f["rms_mm"])
+        top = f.get("top_rms_mm")
+        return (math.log(max(f.get("p", 0.0), 1e-6)) - cfg.fit_weight_per_mm * prof
+                - cfg.top_weight_per_mm * (worst_top if top is None else top))
+
+    def prof(i: int) -> float:
+        return fits[i].get("profile_rms_mm", fits[i]["rms_mm"])
+
+    k = max(ok, key=lambda i: (score(i), -fits[i].get("parameters", 0)))
+    code = fits[k]["archetype"] or ""
+    near = [i for i in ok if (fits[i]["archetype"] or "")[:2] == code[:2] and (fits[i]["archetype"] or "")[4:] == code[4:]
+            and prof(i) <= prof(k)]
+    return min(near, key=lambda i: (fits[i].get("parameters", 0), -score(i)))
 
 
 def measure_candidate(views: dict[str, View], code: str, p: float, cfg: MeasureConfig,

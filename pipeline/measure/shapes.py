@@ -77,9 +77,14 @@ def shape_height(front: np.ndarray) -> tuple[float, float]:
 
 
 def ring_polygons(shape) -> list[np.ndarray]:
-    """The (n, 2) XY polygons of every ring of a stack (the top view's outline is their union)."""
-    from catalog.shape import Stack, _ring_count
+    """The (n, 2) XY polygons of every ring of a stack (the top view's outline is their union);
+    for an extruded profile its footprint, the rectangle of the profile's width by the depth."""
+    from catalog.shape import ExtrudedProfile, Stack, _ring_count
 
+    if isinstance(shape, ExtrudedProfile):
+        x = np.asarray(shape.profile, float)[:, 0]
+        h = shape.depth / 2
+        return [np.array([[x.min(), -h], [x.max(), -h], [x.max(), h], [x.min(), h]])]
     if not isinstance(shape, Stack):
         return []
     out = []

@@ -286,15 +286,43 @@ def test_choose_candidate_weighs_the_classifier_odds_by_the_fit():
     from pipeline.measure import choose_candidate
 
     cfg = MeasureConfig()
-    fits = [{"archetype": "040401", "p": 0.5, "rms_mm": 0.10, "parameters": 14},
-            {"archetype": "040301", "p": 0.3, "rms_mm": 0.11, "parameters": 11},
-            {"archetype": "050101", "p": 0.2, "rms_mm": 0.9, "parameters": 9}]
+
+    def fit(code, p, prof, top, n):
+        return {"archetype": code, "p": p, "profile_rms_mm": prof, "top_rms_mm": top,
+                "rms_mm": math.hypot(prof, top or 0.0), "parameters": n}
+
+    fits = [fit("040402", 0.5, 0.030, 0.10, 14), fit("050201", 0.3, 0.031, 0.10, 11), fit("050101", 0.2, 0.9, 0.1, 9)]
     assert choose_candidate(fits, cfg) == 0  # fits alike: the classifier's odds decide
-    fits[0]["rms_mm"] = 0.11 + math.log(0.5 / 0.3) / cfg.fit_weight_per_mm + 0.05  # worse by more than its odds
+    fits[0]["profile_rms_mm"] = 0.031 + math.log(0.5 / 0.3) / cfg.fit_weight_per_mm + 0.01  # worse by more than its odds
     assert choose_candidate(fits, cfg) == 1
-    fits[1]["p"], fits[1]["rms_mm"] = 0.5, fits[0]["rms_mm"]  # a tie: the fewer parameters
-    assert choose_candidate(fits, cfg) == 1
+    # the top outline weighs less: the same difference there does not outweigh the odds
+    fits[0]["profile_rms_mm"], fits[0]["top_rms_mm"] = 0.030, 0.10 + 0.9 * math.log(0.5 / 0.3) / cfg.top_weight_per_mm
+    assert choose_candidate(fits, cfg) == 0
     assert choose_candidate([{"archetype": "x", "error": "cut off"}, fits[2]], cfg) == 1
+
+
+def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
+    """A 5-profile bottle fits a 4-profile one as well (one profile on the line between its
+    neighbours): the classifier's preference for it does not win over the fewer parameters."""
+    from pipeline.measure import MeasureConfig
+    from pipeline.measure import choose_candidate
+
+    cfg = MeasureConfig()
+    fits = [{"archetype": "040503", "p": 0.77, "profile_rms_mm": 0.0318, "top_rms_mm": 0.174, "rms_mm": 0.177, "parameters": 16},
+            {"archetype": "040403", "p": 0.20, "profile_rms_mm": 0.0318, "top_rms_mm": 0.174, "rms_mm": 0.177, "parameters": 13},
+            {"archetype": "040303", "p": 0.03, "profile_rms_mm": 0.0318, "top_rms_mm": 0.174, "rms_mm": 0.177, "parameters": 10}]
+    fits[2]["profile_rms_mm"] = 0.7  # three profiles cannot: it stays out
+    assert choose_candidate(fits, cfg) == 1
+    # a real fifth profile fits better than the four: the five-profile archetype stays
+    fits[0]["profile_rms_mm"] = 0.02
+    assert choose_candidate(fits, cfg) == 0
+    # other apical parts are not nested: a flat-topped archetype is no simpler version of a capped one
+    fits = [dict(fits[0], profile_rms_mm=0.0318), dict(fits[1], archetype="040401")]
+    assert choose_candidate(fits, cfg) == 0
+    # an outline that cannot be compared earns nothing: it takes the worst of the others'
+    fits = [{"archetype": "020104", "p": 0.5, "profile_rms_mm": 0.08, "top_rms_mm": None, "rms_mm": 0.08, "parameters": 4},
+            {"archetype": "040101", "p": 0.2, "profile_rms_mm": 0.002, "top_rms_mm": 0.13, "rms_mm": 0.13, "parameters": 5}]
+    assert choose_candidate(fits, cfg) == 1
 
 
 def test_a_hull_roof_over_a_flat_top_is_not_the_top(tmp_path):
