@@ -136,13 +136,14 @@ def _flat_topped(arch) -> bool:
 def roof_start(P: Profile) -> float:
     """Height of the rim of a flat top under a hull's roof: walking down from the top row while
     the half-size grows faster than `ROOF_SLOPE` over the millimetre below; the top edge where
-    there is no roof."""
+    there is no roof. A roof lower than a millimetre counts too (its rows are a fraction of the
+    width under them, and a residual on them would favour an archetype with a rounded top)."""
     z, h = P.z, P.half
     k = max(1, int(round(1.0 / P.mm_per_px)))
     i = len(z) - 1
     while i - k >= 0 and (h[i - k] - h[i]) > ROOF_SLOPE * max(z[i] - z[i - k], 1e-9):
         i -= 1
-    if i > len(z) - 1 - k:  # under a millimetre: no roof
+    if i == len(z) - 1:  # the top row is as wide as the rows under it: no roof
         return P.z_top
     return float(z[i] + P.mm_per_px / 2)
 
@@ -336,7 +337,7 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
     if fit.rms_mm > 0.08 and (arch.family == "05" or any(k.startswith("z_") for k in free)):
         # stations of a smooth loft are weak features: also start from stations spread evenly
         # and from the strongest slope changes of the profiles
-        from pipeline.measure.families import combined_changes, step_px
+        from pipeline.measure.families import combined_changes, smooth_station_search, step_px, top_half
 
         zn = sorted((k for k in free if k.startswith("z_")), key=lambda k: int(k[2:]))
         if zn:
@@ -364,8 +365,6 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                 # the body is a PCHIP (05) or straight walls (04) through its stations: search the
                 # station heights on the profiles themselves (no model built, every set of a grid
                 # and then each station on finer steps), then refine from there
-                from pipeline.measure.families import smooth_station_search
-
                 zs_, _ = smooth_station_search(F, S, bt, len(zn), linear=arch.family == "04")
                 if len(zs_) == len(zn):
                     starts.append(("the station heights that best interpolate the profiles", zs_))
@@ -384,9 +383,8 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                     # left them far off with the stations)
                     last = len(zn) + 1
                     alt = dict(alt)
-                    for j, z in ((0, 0.3), (last, min(bt, fit.params["height"] - 0.3))):
-                        alt[f"width_{j}"] = 2 * float(F.at(z))
-                        alt[f"depth_{j}"] = 2 * float(S.at(z))
+                    alt["width_0"], alt["depth_0"] = 2 * float(F.at(0.3)), 2 * float(S.at(0.3))
+                    alt[f"width_{last}"], alt[f"depth_{last}"] = 2 * top_half(F, bt), 2 * top_half(S, bt)
                     if rotational:
                         alt = arch.circular(alt)
                     alts.append((cost(alt), how + " (end profiles read there)", alt))
@@ -493,7 +491,7 @@ def _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini):
     station on it and leave the body one short.)"""
     from catalog.families._common import top_total
     from catalog.families.bottles import CURVED_TOPS, LINEAR_TOPS
-    from pipeline.measure.families import smooth_station_search
+    from pipeline.measure.families import smooth_station_search, top_half
 
     linear = arch.family == "04"
     top = (LINEAR_TOPS if linear else CURVED_TOPS)[int(arch.code[4:6])]
@@ -513,9 +511,10 @@ def _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini):
             continue
         for k, z in zip(zn, zs):
             p[k] = float(z)
-        for j, z in [(int(k[2:]), z) for k, z in zip(zn, zs)] + [(0, 0.3), (len(zn) + 1, bt)]:
+        for j, z in [(int(k[2:]), z) for k, z in zip(zn, zs)] + [(0, 0.3)]:
             p[f"width_{j}"] = 2 * float(F.at(min(z, H - 0.3)))
             p[f"depth_{j}"] = 2 * float(S.at(min(z, H - 0.3)))
+        p[f"width_{len(zn) + 1}"], p[f"depth_{len(zn) + 1}"] = 2 * top_half(F, bt), 2 * top_half(S, bt)
         if rotational:
             p = arch.circular(p)
         v = cost(p)

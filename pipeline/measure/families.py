@@ -350,6 +350,19 @@ def _bottle_body(F, S, H, step, ini, n, linear, bt):
         ini.set(f"depth_{k}", 2 * b, "right", f"half-depth at profile {k} x 2", z)
 
 
+TOP_EDGE_MM = 1.5
+"""Rows under a silhouette's top edge that a visual hull rounds off (or roofs over, under a millimetre
+tall, which `roof_start` does not take off): a flat-topped body's top size is read below them."""
+
+
+def top_half(P: Profile, bt: float) -> float:
+    """Half-size of a body at its top ``bt``: on the profile 0.3 mm under it, or, where the body ends
+    at the silhouette's top edge, on the straight line fitted over the 2.5 mm under `TOP_EDGE_MM`."""
+    if bt > P.z_top - TOP_EDGE_MM:
+        return end_value(P, bt - TOP_EDGE_MM - 2.5, bt - TOP_EDGE_MM, bt - 0.3)
+    return float(P.at(bt - 0.3))
+
+
 def _extrema_stations(F, S, step, bt, m):
     """Interior stations of a smooth body: turning points (local extrema) of the half-width
     and half-depth, else spread evenly."""
@@ -408,14 +421,17 @@ def smooth_station_search(F: Profile, S: Profile, bt: float, m: int, min_gap: fl
 
     from catalog.families._common import SMOOTH_PER_INTERVAL
 
-    sel = (F.z > 0.3) & (F.z < bt - 0.3)
+    # a body that ends at the silhouette's top (a flat top) ends in the rows a hull rounds off
+    # or roofs over: its top size is read on the straight line below them, and they are left out
+    flat = bt > F.z_top - TOP_EDGE_MM
+    sel = (F.z > 0.3) & (F.z < bt - (TOP_EDGE_MM if flat else 0.3))
     zq = F.z[sel]
     if m <= 0 or zq.size < 10 or bt < (m + 1) * min_gap:
         return [], np.inf
     hf, hs = F.half[sel], S.at(zq)
     k = max(1, zq.size // 200)  # ~200 rows: the search only places the stations
     zq, hf, hs = zq[::k], hf[::k], hs[::k]
-    ends = ((float(F.at(0.3)), float(S.at(0.3))), (float(F.at(bt - 0.3)), float(S.at(bt - 0.3))))
+    ends = ((float(F.at(0.3)), float(S.at(0.3))), (top_half(F, bt), top_half(S, bt)))
     t = np.linspace(0.0, 1.0, SMOOTH_PER_INTERVAL + 1)[:-1]
     h00, h10 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t
     h01, h11 = -2 * t**3 + 3 * t**2, t**3 - t**2

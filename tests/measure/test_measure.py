@@ -325,15 +325,18 @@ def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
     assert choose_candidate(fits, cfg) == 1
 
 
-def test_a_hull_roof_over_a_flat_top_is_not_the_top(tmp_path):
-    # a box as a visual hull carves it when no camera looks along its top: a 4 mm roof
+@pytest.mark.parametrize("roof_mm", [4.0, 0.7])
+def test_a_hull_roof_over_a_flat_top_is_not_the_top(tmp_path, roof_mm):
+    # a box as a visual hull carves it when no camera looks along its top: a roof of 4 mm, or
+    # one under a millimetre, which still narrows the top rows of the front view to a half
     box = trimesh.creation.box((120.0, 70.0, 90.0))
     box.apply_translation([0, 0, 45.0])
-    ridge = np.array([[-30.0, 0.0, 94.0], [30.0, 0.0, 94.0]])
+    ridge = np.array([[-30.0, 0.0, 90.0 + roof_mm], [30.0, 0.0, 90.0 + roof_mm]])
     hull = trimesh.convex.convex_hull(np.vstack([box.vertices, ridge]))
     write_views(hull, tmp_path / "views")
     doc = measure(load_views(tmp_path / "views"), "020101")
-    assert abs(doc["parameters"]["height"] - 90.0) < 0.5, doc["parameters"]
+    assert abs(doc["parameters"]["height"] - 90.0) < (0.5 if roof_mm > 1 else 0.3), doc["parameters"]
+    assert doc["refinement"]["rms_mm"] < 0.15
     assert abs(doc["parameters"]["width"] - 120.0) < 0.5 and abs(doc["parameters"]["depth"] - 70.0) < 0.5
     assert any("roof" in w for w in doc["warnings"]), doc["warnings"]
     # the box itself: no roof found, its top where it is
