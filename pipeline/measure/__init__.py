@@ -126,11 +126,19 @@ def corner_radius_initial(top: View, blob: np.ndarray, a: float, b: float) -> fl
 #: A hull's roof over a flat top narrows by more than this many mm of half-size per mm of height
 #: (no catalog wall is flatter than about 1.6).
 ROOF_SLOPE = 3.0
+ROOF_RIM_MM = 0.3  # a row this much narrower than the rows 1-2 mm under it is still roof
+
+
+FLAT_TOPMOST = ("shoulder, neck and cap", "tapered lid")
+"""Second levels other than "flat top..." whose topmost face is flat too (a cap's top, a tapered
+lid's top), under which a hull's roof stands as well. Not a dome or an arched lid (round all the way
+up), nor a cone (its wall can be steeper than `ROOF_SLOPE`), a tube's crimp or a pouch's seal."""
 
 
 def _flat_topped(arch) -> bool:
-    """Archetypes whose top is one flat face (the catalog's second level says "flat top")."""
-    return arch.second_level.startswith("flat top")
+    """Archetypes whose topmost face is flat (the catalog's second level says "flat top", or a cap
+    or a tapered lid ends them)."""
+    return arch.second_level.startswith("flat top") or arch.second_level in FLAT_TOPMOST
 
 
 def roof_start(P: Profile) -> float:
@@ -145,6 +153,10 @@ def roof_start(P: Profile) -> float:
         i -= 1
     if i == len(z) - 1:  # the top row is as wide as the rows under it: no roof
         return P.z_top
+    # the roof's foot widens more slowly than ROOF_SLOPE over the millimetre below it: on down
+    # to the first row as wide as the rows under it (the rim)
+    while i - 2 * k >= 0 and h[i] < np.median(h[i - 2 * k:i - k + 1]) - max(ROOF_RIM_MM, 0.02 * h[i]):
+        i -= 1
     return float(z[i] + P.mm_per_px / 2)
 
 

@@ -343,3 +343,20 @@ def test_a_hull_roof_over_a_flat_top_is_not_the_top(tmp_path, roof_mm):
     write_views(box, tmp_path / "plain")
     doc = measure(load_views(tmp_path / "plain"), "020101")
     assert abs(doc["parameters"]["height"] - 90.0) < 0.3 and not any("roof" in w for w in doc["warnings"])
+
+
+def test_a_roof_over_a_cap_is_not_the_top(tmp_path):
+    """A capped bottle's hull: a 3 mm roof over the cap's flat top (no camera looks along it).
+    The cap is measured under it, not 3 mm taller: walking down the roof's steep part, then its
+    foot (which widens by less than ROOF_SLOPE per mm) down to the rim."""
+    a = catalog.get("040102")
+    p = a.defaults()
+    mesh = a.build(p).mesh
+    top = float(mesh.bounds[1, 2])
+    roof = trimesh.creation.cone(radius=p["cap_diameter"] / 2, height=3.0, sections=64)
+    roof.apply_translation([0, 0, top])
+    write_views(trimesh.util.concatenate([mesh, roof]), tmp_path / "views")
+    doc = measure(load_views(tmp_path / "views"), "040102")
+    assert abs(doc["parameters"]["height"] - p["height"]) < 0.4, doc["parameters"]
+    assert abs(doc["parameters"]["cap_height"] - p["cap_height"]) < 0.5, doc["parameters"]
+    assert any("roof" in w for w in doc["warnings"]), doc["warnings"]
