@@ -573,6 +573,13 @@ def top_outline_rms(views: dict[str, View], code: str, doc: dict[str, Any]) -> f
     return float(np.sqrt(np.mean((model[ok] - measured[ok]) ** 2))) if ok.any() else None
 
 
+NESTED_TOLERANCE = 0.1
+NESTED_MARGIN_MM = 0.005
+"""A simpler archetype whose profile residual is within 10% + 0.005 mm of a more complex one's fits
+as well: nested fits of the same silhouettes end that far apart (a 4-profile bottle fitted as 4 and
+as 5 profiles: 0.0242 and 0.0230 mm RMS)."""
+
+
 def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     """Index of the candidate archetype to keep, from each candidate's measurement.
 
@@ -592,8 +599,9 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     Then Occam's rule: an archetype with more parameters can fit whatever a simpler one of the
     same family and apical part fits (a 5-profile bottle with one profile on the line through
     its neighbours is a 4-profile bottle), so among the candidates of the best one's family and
-    second level whose profile residual is no larger than its own, the one with the fewest
-    parameters is kept. Remaining ties go to the higher score.
+    second level whose profile residual is no larger than its own (within the refinement's own
+    scatter, `NESTED_TOLERANCE` and `NESTED_MARGIN_MM`), the one with the fewest parameters is
+    kept. Remaining ties go to the higher score.
     """
     import math
 
@@ -615,8 +623,9 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
 
     k = max(ok, key=lambda i: (score(i), -fits[i].get("parameters", 0)))
     code = fits[k]["archetype"] or ""
+    limit = prof(k) * (1 + NESTED_TOLERANCE) + NESTED_MARGIN_MM
     near = [i for i in ok if (fits[i]["archetype"] or "")[:2] == code[:2] and (fits[i]["archetype"] or "")[4:] == code[4:]
-            and prof(i) <= prof(k)]
+            and prof(i) <= limit]
     return min(near, key=lambda i: (fits[i].get("parameters", 0), -score(i)))
 
 

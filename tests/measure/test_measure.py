@@ -313,6 +313,9 @@ def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
             {"archetype": "040303", "p": 0.03, "profile_rms_mm": 0.0318, "top_rms_mm": 0.174, "rms_mm": 0.177, "parameters": 10}]
     fits[2]["profile_rms_mm"] = 0.7  # three profiles cannot: it stays out
     assert choose_candidate(fits, cfg) == 1
+    # nested fits end a little apart: within the refinement's scatter it is still a tie
+    fits[0]["profile_rms_mm"] = 0.030
+    assert choose_candidate(fits, cfg) == 1
     # a real fifth profile fits better than the four: the five-profile archetype stays
     fits[0]["profile_rms_mm"] = 0.02
     assert choose_candidate(fits, cfg) == 0
