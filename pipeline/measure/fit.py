@@ -124,6 +124,9 @@ def refine(arch, start: Mapping[str, float], free: list[str], F: Profile, S: Pro
     return FitResult(params, list(free), rms, float(np.percentile(a, 95)), float(a.max()), unc, int(nfev), ok, msg)
 
 
+ONE_PARAMETER_GRID = 9  # values across a section parameter's catalog range tried before its least squares
+
+
 def _refine_one(arch, params: Mapping[str, float], name: str, x0: float, residual, n_res: int,
                 floor_mm: float, correlation: float = 1.0) -> tuple[float, float, float]:
     """Least squares over the one parameter ``name`` (the others held at ``params``):
@@ -144,6 +147,10 @@ def _refine_one(arch, params: Mapping[str, float], name: str, x0: float, residua
         return np.full(n_res, 50.0) if r is None else r
 
     x0 = float(np.clip(x0, lo + 1e-6, hi - 1e-6))
+    # start from the best of the catalog range's grid as well: a thin section's residual has flat
+    # stretches (a 128 x 20 mm ellipse, squareness 2.1, fitted from 3 ended at 1.08 on one)
+    grid = [x0] + [float(x) for x in np.linspace(max(P.min, lo + 1e-6), min(P.max, hi - 1e-6), ONE_PARAMETER_GRID)]
+    x0 = min(grid, key=lambda x: float(np.sum(fun([x]) ** 2)))
     res = least_squares(fun, [x0], bounds=([lo], [hi]), loss="soft_l1", f_scale=LOSS_SCALE_MM, diff_step=1e-3, max_nfev=40)
     r = fun(res.x)
     rms = float(np.sqrt(np.mean(r**2)))

@@ -363,3 +363,19 @@ def test_a_roof_over_a_cap_is_not_the_top(tmp_path):
     assert abs(doc["parameters"]["height"] - p["height"]) < 0.4, doc["parameters"]
     assert abs(doc["parameters"]["cap_height"] - p["cap_height"]) < 0.5, doc["parameters"]
     assert any("roof" in w for w in doc["warnings"]), doc["warnings"]
+
+
+def test_a_thin_section_is_not_fitted_into_a_diamond(tmp_path):
+    """A 128 x 20 mm elliptical bottle (squareness 2.1): the diagonal view's residual is flat
+    below 1.5, and a least squares started at 3 once ended there (1.08), with a top outline
+    5 mm off that turned the classifier's right code down."""
+    from pipeline.measure import top_outline_rms
+
+    a = catalog.get("040102")
+    p = {"height": 101.747, "squareness": 2.101, "width_0": 128.175, "depth_0": 19.566, "neck_diameter": 7.744,
+         "cap_diameter": 8.231, "shoulder_height": 9.942, "neck_height": 5.1, "cap_height": 8.544}
+    write_views(a.build(p).mesh, tmp_path / "views", names=("front", "right", "top", "bottom", "front_right"))
+    views = load_views(tmp_path / "views")
+    doc = measure(views, "040102")
+    assert abs(doc["parameters"]["squareness"] - 2.101) < 0.1, doc["parameters"]
+    assert top_outline_rms(views, "040102", doc) < 0.3
