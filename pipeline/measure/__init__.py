@@ -75,6 +75,7 @@ class MeasureConfig(StageConfig):
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
     fit_weight_per_mm: float = option(20.0, "Choosing among the classifier's candidates (`choose_candidate`): each scores ln(probability) - this x its front/side profile residual (mm RMS) - `top_weight_per_mm` x its top outline residual; a profile fit 0.1 mm worse costs a factor e^2 = 7.4 in the classifier's odds. Set on exact views and on reconstructions (docs/classifier.md, section The station's choice).", min=0.0, max=1000.0)
+    require_features: bool = option(True, "Choosing among the candidates, leave out those whose measured parameters do not show the features that tell their archetype from its neighbours (the catalog's sampling predicate: bulges, domes, tapers of at least max(3 mm, 2%)), unless none does.")
     top_weight_per_mm: float = option(3.0, "The same for the top outline's residual (mm RMS), which is noisier than the profiles' (about 0.1 mm for the right archetype on exact views, 0.4 at worst): a candidate whose top outline cannot be compared takes the worst residual of the others.", min=0.0, max=1000.0)
 
 
@@ -596,6 +597,9 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     is noisier, so it weighs less. A candidate without a top residual takes the worst of the
     others' (an outline that cannot be checked earns nothing).
 
+    With `require_features`, a candidate whose measured parameters fail its archetype's sampling
+    predicate (`shows_features`) is left out when another passes.
+
     Then Occam's rule: an archetype with more parameters can fit whatever a simpler one of the
     same family and apical part fits (a 5-profile bottle with one profile on the line through
     its neighbours is a 4-profile bottle), so among the candidates of the best one's family and
@@ -608,6 +612,11 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     ok = [i for i, f in enumerate(fits) if "rms_mm" in f]
     if not ok:
         return 0
+    if cfg.require_features:
+        # an archetype whose measured features would not show (a bulging box measured with
+        # bulges of 1 mm: the tents of a hull) is what its simpler neighbour is
+        shown = [i for i in ok if fits[i].get("shows_features") is not False]
+        ok = shown or ok
     tops = [fits[i]["top_rms_mm"] for i in ok if fits[i].get("top_rms_mm") is not None]
     worst_top = max(tops) if tops else 0.0
 
@@ -639,7 +648,21 @@ def measure_candidate(views: dict[str, View], code: str, p: float, cfg: MeasureC
     top_rms = top_outline_rms(views, code, d)
     rms = prof_rms if top_rms is None else float(np.hypot(prof_rms, top_rms))
     return d, {"archetype": code, "p": p, "rms_mm": round(rms, 4), "profile_rms_mm": prof_rms,
-               "top_rms_mm": None if top_rms is None else round(top_rms, 4), "parameters": len(d["parameters"])}
+               "top_rms_mm": None if top_rms is None else round(top_rms, 4), "parameters": len(d["parameters"]),
+               "shows_features": shows_features(code, d["parameters"])}
+
+
+def shows_features(code: str, params: dict[str, float]) -> bool | None:
+    """Whether measured parameters show the features that tell archetype ``code`` from its catalog
+    neighbours (its sampling predicate: a bulge, a dome, a taper of at least max(3 mm, 2%)); None
+    for an archetype without one or parameters it cannot judge."""
+    acc = _archetype(code).schema.accept
+    if acc is None:
+        return None
+    try:
+        return bool(acc.fn(params))
+    except Exception:  # parameters outside what the predicate can read
+        return None
 
 
 def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,

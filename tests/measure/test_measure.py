@@ -301,6 +301,15 @@ def test_choose_candidate_weighs_the_classifier_odds_by_the_fit():
     assert choose_candidate([{"archetype": "x", "error": "cut off"}, fits[2]], cfg) == 1
 
 
+def test_shows_features_reads_the_catalog_predicate():
+    from pipeline.measure import shows_features
+
+    box = {"width": 175.6, "depth": 105.7, "height": 183.2, "bulge_front": 1.8, "bulge_side": 0.38}
+    assert shows_features("020201", box) is False
+    assert shows_features("020201", {**box, "bulge_front": 6.0, "bulge_side": 5.0}) is True
+    assert shows_features("020201", catalog.get("020201").defaults()) is True
+
+
 def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
     """A 5-profile bottle fits a 4-profile one as well (one profile on the line between its
     neighbours): the classifier's preference for it does not win over the fewer parameters."""
@@ -322,6 +331,14 @@ def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
     # other apical parts are not nested: a flat-topped archetype is no simpler version of a capped one
     fits = [dict(fits[0], profile_rms_mm=0.0318), dict(fits[1], archetype="040401")]
     assert choose_candidate(fits, cfg) == 0
+    # a bulging box measured with bulges too small to show (a hull's tents) is a plain box
+    fits = [{"archetype": "020201", "p": 0.84, "profile_rms_mm": 0.152, "top_rms_mm": 0.83, "rms_mm": 0.85, "parameters": 5,
+             "shows_features": False},
+            {"archetype": "020101", "p": 0.13, "profile_rms_mm": 0.418, "top_rms_mm": 1.11, "rms_mm": 1.19, "parameters": 3,
+             "shows_features": None}]
+    assert choose_candidate(fits, cfg) == 1
+    assert choose_candidate(fits, MeasureConfig(require_features=False)) == 0
+    assert choose_candidate(fits[:1], cfg) == 0  # none shows them: the fit still decides
     # an outline that cannot be compared earns nothing: it takes the worst of the others'
     fits = [{"archetype": "020104", "p": 0.5, "profile_rms_mm": 0.08, "top_rms_mm": None, "rms_mm": 0.08, "parameters": 4},
             {"archetype": "040101", "p": 0.2, "profile_rms_mm": 0.002, "top_rms_mm": 0.13, "rms_mm": 0.13, "parameters": 5}]
