@@ -171,8 +171,8 @@ VERIFY_NOTES = [
     "products. Median verification time: 2.8 s per product (5-7 candidates measured).",
     "On reconstructions through the default rig (the 24 products of `station bench --synthetic 24",
     "--seed 11` with the shipped model, their candidates measured again on the same views), the",
-    "station's code was right for 14 with the old rule and the measurement before this model, 15",
-    "with the new rule, 19 with `require_features` as well. These also carry the measurement's new",
+    "station's code was right for 14 with the previous model, rule and measurement; for 15 with",
+    "this model and the new rule; for 19 with `require_features` as well. These also carry the measurement's new",
     "roof handling: below a cap or a tapered lid, and under a millimetre. Before `require_features`,",
     "three boxes were taken for bulging boxes there: a hull's tents read as 0.3-1.8 mm bulges.",
 ]
