@@ -620,15 +620,13 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     tops = [fits[i]["top_rms_mm"] for i in ok if fits[i].get("top_rms_mm") is not None]
     worst_top = max(tops) if tops else 0.0
 
-    def score(i: int) -> float:
-        f = fits[i]
-        prof = f.get("profile_rms_mm", f["rms_mm"])
-        top = f.get("top_rms_mm")
-        return (math.log(max(f.get("p", 0.0), 1e-6)) - cfg.fit_weight_per_mm * prof
-                - cfg.top_weight_per_mm * (worst_top if top is None else top))
-
     def prof(i: int) -> float:
         return fits[i].get("profile_rms_mm", fits[i]["rms_mm"])
+
+    def score(i: int) -> float:
+        top = fits[i].get("top_rms_mm")
+        return (math.log(max(fits[i].get("p", 0.0), 1e-6)) - cfg.fit_weight_per_mm * prof(i)
+                - cfg.top_weight_per_mm * (worst_top if top is None else top))
 
     k = max(ok, key=lambda i: (score(i), -fits[i].get("parameters", 0)))
     code = fits[k]["archetype"] or ""

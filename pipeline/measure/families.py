@@ -351,8 +351,9 @@ def _bottle_body(F, S, H, step, ini, n, linear, bt):
 
 
 TOP_EDGE_MM = 1.5
-"""Rows under a silhouette's top edge that a visual hull rounds off (or roofs over, under a millimetre
-tall, which `roof_start` does not take off): a flat-topped body's top size is read below them."""
+"""Rows under a silhouette's top edge that a visual hull rounds off (what is left of a roof that
+`roof_start` walked down, or a rounding it does not count as one): a flat-topped body's top size is
+read below them."""
 
 
 def top_half(P: Profile, bt: float) -> float:
