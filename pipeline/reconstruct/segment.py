@@ -268,10 +268,12 @@ def boundary_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray
 
 RESIDUAL_SIGMA = 1.0  # px: smoothing of the difference for the residual test of `edge_matting`
 RESIDUAL_FACTOR = 4.0  # residual test threshold, smoothed noise levels
+PEEL_ROUNDS = 3  # rounds of `edge_matting`'s test of the coarse interior the new boundary reaches
+PEEL_ALPHA = 0.5  # and the share of the product colour below which such a pixel is taken off
 
 
 def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, noise: float,
-                 band_px: int = 3, pixel_noise: float | None = None) -> np.ndarray:
+                 band_px: int = 3, pixel_noise: float | None = None, peel_rounds: int = PEEL_ROUNDS) -> np.ndarray:
     """Put the boundary of a coarse ``mask`` where a pixel is half product, half background,
     with the background known exactly (clean plate).
 
@@ -281,6 +283,11 @@ def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, no
     and stripes give their own colour), ``a`` the projection of ``I - B`` on ``F - B``. The
     pixel is product where ``a > 0.5``; where F and B differ by less than a few noise levels
     the coarse decision stays.
+
+    The coarse mask can reach further out than the band: it fills a concave corner (under a
+    bottle's cap) deeper than ``band_px``. So the pixels of the coarse interior that the new
+    boundary reaches are tested in turn against the new mask's interior colours, and dropped
+    when they are background, for up to ``peel_rounds`` rounds.
     """
     m8 = mask.astype(np.uint8)
     k = np.ones((3, 3), np.uint8)
@@ -290,32 +297,63 @@ def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, no
         if not inner.any():
             return mask
     band = (cv2.dilate(m8, k, iterations=band_px) > 0) & (inner == 0)
+    I = image.astype(np.float32)
+    Fs = cv2.GaussianBlur(I, (0, 0), 0.7)
+    Ds = cv2.GaussianBlur(I - background, (0, 0), RESIDUAL_SIGMA) if pixel_noise is not None else None
+    by, bx = np.nonzero(band)
+    good, prod, _ = _matte(I, Fs, Ds, background, noise, pixel_noise, inner, by, bx)
+    out = mask.copy()
+    out[by[good], bx[good]] = prod[good]
+    untested = inner.astype(bool)
+    h, w = mask.shape
+    for _ in range(peel_rounds):
+        o8 = out.astype(np.uint8)
+        ey, ex = np.nonzero(untested & out & (cv2.erode(o8, k) == 0))
+        if ey.size == 0:
+            break
+        # in the window of those pixels only (their nearest interior pixel is a few px away)
+        r = 2 * band_px + 4
+        y0, y1, x0, x1 = max(ey.min() - r, 0), min(ey.max() + r + 1, h), max(ex.min() - r, 0), min(ex.max() + r + 1, w)
+        inside = cv2.erode(o8[y0:y1, x0:x1], k, iterations=band_px)
+        if not inside.any():
+            break
+        g, p, a = _matte(I[y0:y1, x0:x1], Fs[y0:y1, x0:x1], None if Ds is None else Ds[y0:y1, x0:x1],
+                         background[y0:y1, x0:x1], noise, pixel_noise, inside, ey - y0, ex - x0)
+        untested[ey, ex] = False
+        drop = g & ~p & (a < PEEL_ALPHA)
+        if not drop.any():
+            break
+        out[ey[drop], ex[drop]] = False
+    out = _clean(out, 0.02)
+    return ndimage.binary_fill_holes(out)
+
+
+def _matte(I: np.ndarray, Fs: np.ndarray, Ds: np.ndarray | None, background: np.ndarray, noise: float,
+           pixel_noise: float | None, inner: np.ndarray, by: np.ndarray, bx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`edge_matting`'s decision for the pixels ``(by, bx)`` against the colours ``Fs`` (the
+    image smoothed by 0.7 px) of their nearest pixels of ``inner``: (decidable, product, the
+    share ``a`` of F in each)."""
     # Nearest inner pixel of every pixel: labels of the zero pixels of (1 - inner), scan order.
     _, labels = cv2.distanceTransformWithLabels(1 - inner, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
     ys, xs = np.nonzero(inner == 1)  # scan order, as the labels count them
-    by, bx = np.nonzero(band)
     lab = labels[by, bx] - 1
-    I = image.astype(np.float32)
-    F = cv2.GaussianBlur(I, (0, 0), 0.7)[ys[lab], xs[lab]]
+    F = Fs[ys[lab], xs[lab]]
     B = background[by, bx]
     FB = F - B
     n2 = np.einsum("ij,ij->i", FB, FB)
     good = n2 > (3.0 * noise) ** 2
     a = np.einsum("ij,ij->i", I[by, bx] - B, FB) / np.maximum(n2, 1e-6)
     prod = a > 0.5
-    if pixel_noise is not None:
+    if pixel_noise is not None and Ds is not None:
         # A pixel whose colour is neither the background nor a blend of it with the inner
         # colour F is product too: a low-contrast rim next to a bright print (F from the
         # print would call it background). Tested on the difference smoothed by a pixel.
-        Ds = cv2.GaussianBlur(I - background, (0, 0), RESIDUAL_SIGMA)[by, bx]
-        As = np.clip(np.einsum("ij,ij->i", Ds, FB) / np.maximum(n2, 1e-6), 0.0, 1.0)
-        res = np.linalg.norm(Ds - As[:, None] * FB, axis=1)
+        D = Ds[by, bx]
+        As = np.clip(np.einsum("ij,ij->i", D, FB) / np.maximum(n2, 1e-6), 0.0, 1.0)
+        res = np.linalg.norm(D - As[:, None] * FB, axis=1)
         sigma_s = pixel_noise / (2.0 * np.sqrt(np.pi) * RESIDUAL_SIGMA)
         prod |= res > RESIDUAL_FACTOR * np.sqrt(3.0) * sigma_s
-    out = mask.copy()
-    out[by[good], bx[good]] = prod[good]
-    out = _clean(out, 0.02)
-    return ndimage.binary_fill_holes(out)
+    return good, prod, a
 
 
 def _pixel_noise(image: np.ndarray, background: np.ndarray, mask: np.ndarray) -> float:
