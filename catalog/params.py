@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import difflib
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Callable, Mapping, Optional, Sequence
+from typing import Callable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -78,10 +80,28 @@ MIN_VISIBLE_MM = 3.0
 MIN_VISIBLE_SHARE = 0.02
 
 
+_VISIBLE_SCALE: ContextVar[float] = ContextVar("visible_scale", default=1.0)
+
+
 def visible_mm(largest_mm: float) -> float:
     """Least size of a distinguishing feature of a randomly sampled product whose largest
-    size is `largest_mm`: max(MIN_VISIBLE_MM, MIN_VISIBLE_SHARE x largest_mm)."""
-    return max(MIN_VISIBLE_MM, MIN_VISIBLE_SHARE * float(largest_mm))
+    size is `largest_mm`: max(MIN_VISIBLE_MM, MIN_VISIBLE_SHARE x largest_mm), times the
+    scale of an enclosing `visibility_scale` (1 outside one)."""
+    return _VISIBLE_SCALE.get() * max(MIN_VISIBLE_MM, MIN_VISIBLE_SHARE * float(largest_mm))
+
+
+@contextmanager
+def visibility_scale(scale: float) -> Iterator[None]:
+    """Within the block, the sampling predicates ask features to be `scale` times the visible
+    size (`visible_mm`): a measured product is judged with a margin below the size random
+    products are drawn with (its parameters carry measurement error)."""
+    if not (0.0 <= scale <= 10.0):
+        raise ParameterError(f"visibility scale must be within [0, 10], got {scale}")
+    token = _VISIBLE_SCALE.set(float(scale))
+    try:
+        yield
+    finally:
+        _VISIBLE_SCALE.reset(token)
 
 
 @dataclass(frozen=True)

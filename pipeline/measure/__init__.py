@@ -76,6 +76,7 @@ class MeasureConfig(StageConfig):
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
     fit_weight_per_mm: float = option(20.0, "Choosing among the classifier's candidates (`choose_candidate`): each scores ln(probability) - this x its front/side profile residual (mm RMS) - `top_weight_per_mm` x its top outline residual; a profile fit 0.1 mm worse costs a factor e^2 = 7.4 in the classifier's odds. Set on exact views and on reconstructions (docs/classifier.md, section The station's choice).", min=0.0, max=1000.0)
     require_features: bool = option(True, "Choosing among the candidates, leave out those whose measured parameters do not show the features that tell their archetype from its neighbours (the catalog's sampling predicate: bulges, domes, tapers of at least max(3 mm, 2%)), unless none does.")
+    feature_scale: float = option(1.0, "With require_features, the share of the catalog's visible size (max(3 mm, 2% of the largest size)) a measured feature must reach: below 1 leaves a margin for measurement error.", min=0.0, max=2.0)
     top_weight_per_mm: float = option(3.0, "The same for the top outline's residual (mm RMS), which is noisier than the profiles' (about 0.1 mm for the right archetype on exact views, 0.4 at worst): a candidate whose top outline cannot be compared takes the worst residual of the others.", min=0.0, max=1000.0)
 
 
@@ -647,18 +648,22 @@ def measure_candidate(views: dict[str, View], code: str, p: float, cfg: MeasureC
     rms = prof_rms if top_rms is None else float(np.hypot(prof_rms, top_rms))
     return d, {"archetype": code, "p": p, "rms_mm": round(rms, 4), "profile_rms_mm": prof_rms,
                "top_rms_mm": None if top_rms is None else round(top_rms, 4), "parameters": len(d["parameters"]),
-               "shows_features": shows_features(code, d["parameters"])}
+               "measured": {k: round(float(v), 4) for k, v in d["parameters"].items()},
+               "shows_features": shows_features(code, d["parameters"], cfg.feature_scale)}
 
 
-def shows_features(code: str, params: dict[str, float]) -> bool | None:
+def shows_features(code: str, params: dict[str, float], scale: float = 1.0) -> bool | None:
     """Whether measured parameters show the features that tell archetype ``code`` from its catalog
-    neighbours (its sampling predicate: a bulge, a dome, a taper of at least max(3 mm, 2%)); None
-    for an archetype without one or parameters it cannot judge."""
+    neighbours (its sampling predicate: a bulge, a dome, a taper of at least max(3 mm, 2%), that
+    size times ``scale``); None for an archetype without one or parameters it cannot judge."""
+    from catalog.params import visibility_scale
+
     acc = _archetype(code).schema.accept
     if acc is None:
         return None
     try:
-        return bool(acc.fn(params))
+        with visibility_scale(scale):
+            return bool(acc.fn(params))
     except Exception:  # parameters outside what the predicate can read
         return None
 

@@ -308,6 +308,16 @@ def test_shows_features_reads_the_catalog_predicate():
     assert shows_features("020201", box) is False
     assert shows_features("020201", {**box, "bulge_front": 6.0, "bulge_side": 5.0}) is True
     assert shows_features("020201", catalog.get("020201").defaults()) is True
+    # with a margin (feature_scale): a 2.5 mm dome on a 190 mm bottle against 3.8 mm, then 1.9
+    low_dome = {**catalog.get("040103").defaults(), "dome_height": 2.5}
+    assert shows_features("040103", low_dome) is False
+    assert shows_features("040103", low_dome, 0.5) is True
+    from catalog.params import visibility_scale, visible_mm
+
+    assert visible_mm(100.0) == 3.0
+    with visibility_scale(0.5):
+        assert visible_mm(100.0) == 1.5
+    assert visible_mm(100.0) == 3.0  # restored on leaving
 
 
 def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
