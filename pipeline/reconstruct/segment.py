@@ -44,7 +44,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from pipeline.errors import SegmentationError
 from pipeline.reconstruct.capture import Capture, View
@@ -226,7 +225,7 @@ def refine(image: np.ndarray, diff: np.ndarray, cfg: SegmentConfig, background: 
                 fg = _clean(fg, cfg.min_area_fraction)
             except cv2.error:
                 pass  # keep the thresholded mask
-    fg = ndimage.binary_fill_holes(fg)
+    fg = fill_holes(fg)
     if background is not None and fg.any():
         fg = boundary_matting(image, fg, cv2.resize(background, (w, h), interpolation=cv2.INTER_LINEAR), t)
     return fg
@@ -263,7 +262,7 @@ def boundary_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray
     idx = np.flatnonzero(ok.ravel())
     out.ravel()[idx[good]] = a[good] > 0.5
     out = _clean(out, 0.02)
-    return ndimage.binary_fill_holes(out)
+    return fill_holes(out)
 
 
 RESIDUAL_SIGMA = 1.0  # px: smoothing of the difference for the residual test of `edge_matting`
@@ -325,7 +324,7 @@ def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, no
             break
         out[ey[drop], ex[drop]] = False
     out = _clean(out, 0.02)
-    return ndimage.binary_fill_holes(out)
+    return fill_holes(out)
 
 
 def _matte(I: np.ndarray, Fs: np.ndarray, Ds: np.ndarray | None, background: np.ndarray, noise: float,
@@ -366,6 +365,16 @@ def _pixel_noise(image: np.ndarray, background: np.ndarray, mask: np.ndarray) ->
     D = D[:: max(1, D.shape[0] // 20000)]
     mad = np.median(np.abs(D - np.median(D, axis=0)), axis=0)
     return max(float(1.4826 * np.median(mad)), 0.5)
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` (bool) with its holes filled: the background not 4-connected to the border
+    (what `scipy.ndimage.binary_fill_holes` gives, by a flood fill, several times faster)."""
+    h, w = mask.shape
+    m = np.zeros((h + 2, w + 2), np.uint8)
+    m[1:-1, 1:-1] = mask
+    cv2.floodFill(m, None, (0, 0), 2, flags=4)
+    return m[1:-1, 1:-1] != 2
 
 
 def _clean(mask: np.ndarray, min_fraction: float) -> np.ndarray:
@@ -471,7 +480,7 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     sub = cv2.morphologyEx(sub, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     Y0, Y1, X0, X1 = 2 * y0, min(h, 2 * y1), 2 * x0, min(w, 2 * x1)
     full = cv2.resize(sub, (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_NEAREST) > 0
-    full = ndimage.binary_fill_holes(full)
+    full = fill_holes(full)
     bg = _at_gain(background[Y0:Y1, X0:X1], gain)
     full = edge_matting(image[Y0:Y1, X0:X1], full, bg, t, pixel_noise=_pixel_noise(image[Y0:Y1, X0:X1], bg, full))
     out = np.zeros((h, w), bool)
@@ -614,7 +623,7 @@ def _consistent_masks(capture: Capture, images: dict[str, np.ndarray], diffs: di
     for name, d in diffs.items():
         g = cv2.GaussianBlur(d, (0, 0), 1.0) > 0.5 * cfg.threshold
         g = cv2.morphologyEx(g.astype(np.uint8), cv2.MORPH_CLOSE, k7) > 0
-        gen[name] = ndimage.binary_fill_holes(g)
+        gen[name] = fill_holes(g)
     views = [v for v in capture.views if gen[v.name].any()]
     empty = {v.name: np.zeros((v.height, v.width), bool) for v in capture.views}
     if len(views) < 3:
@@ -637,7 +646,7 @@ def _consistent_masks(capture: Capture, images: dict[str, np.ndarray], diffs: di
         r_px = int(np.ceil(1.5 * cfg.consistency_voxel_mm * v.focal / float(np.median(z)))) + 1
         proj = cv2.dilate(proj.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_px + 1, 2 * r_px + 1))) > 0
         g = cv2.resize(gen[v.name].astype(np.uint8), (v.width, v.height), interpolation=cv2.INTER_LINEAR) > 0
-        m = ndimage.binary_fill_holes(g & proj)
+        m = fill_holes(g & proj)
         m = _clean(m, cfg.min_area_fraction)
         if m.any():
             bg = cv2.resize(bgs[v.name], (v.width, v.height), interpolation=cv2.INTER_LINEAR)
