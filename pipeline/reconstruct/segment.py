@@ -422,6 +422,28 @@ def _noise_threshold(d: np.ndarray, factor: float) -> float:
     return max(med + factor * max(mad, 0.25), 3.0)
 
 
+def _shifted_difference(image: np.ndarray, background: np.ndarray, r: int) -> np.ndarray:
+    """(h, w, 3) ``image - background`` against the background shifted by up to ``r`` pixels
+    each way, at each pixel the shift whose colour is nearest: a background a pixel off its
+    image explains its own edges, but a product over a target's black and white is still
+    far from both (a per-channel range over the window would take any colour between)."""
+    h, w = image.shape[:2]
+    pad = cv2.copyMakeBorder(background, r, r, r, r, cv2.BORDER_REPLICATE)
+    ones = np.ones((1, 3), np.float32)
+    best = best_n = None
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            D = cv2.subtract(image, pad[r + dy:r + dy + h, r + dx:r + dx + w])
+            n = cv2.transform(cv2.multiply(D, D), ones)
+            if best is None:
+                best, best_n = D, n
+            else:
+                closer = cv2.compare(n, best_n, cv2.CMP_LT)
+                cv2.copyTo(D, closer, best)
+                cv2.min(n, best_n, best_n)
+    return best
+
+
 def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConfig, tolerance_px: int = 0) -> np.ndarray:
     """(h, w) bool product mask of one view from its empty-rig image.
 
@@ -432,8 +454,9 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     where a pixel is half product, half background (`edge_matting`).
 
     tolerance_px : for a background that was registered to the image (not exactly aligned),
-        the difference is taken to the range of the background over this many half-resolution
-        pixels around each pixel, so that the outlines of the plate targets do not count.
+        the difference is taken to the nearest in colour of the background's pixels within this
+        many half-resolution pixels (`_shifted_difference`), so that the outlines of the plate
+        targets do not count.
     """
     h, w = image.shape[:2]
     gain = _exposure_gain(image, background)
@@ -442,9 +465,7 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     bgs = _at_gain(sb, gain)
     sf = si.astype(np.float32)
     if tolerance_px > 0:
-        k = np.ones((2 * tolerance_px + 1, 2 * tolerance_px + 1), np.uint8)
-        hi, lo = cv2.dilate(bgs, k), cv2.erode(bgs, k)
-        D = np.where(sf > hi, sf - hi, np.where(sf < lo, sf - lo, 0.0)).astype(np.float32)
+        D = _shifted_difference(sf, bgs, tolerance_px)
     else:
         D = cv2.subtract(sf, bgs)
     d = _colour_norm(cv2.GaussianBlur(D, (0, 0), 0.8))

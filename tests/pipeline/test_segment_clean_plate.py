@@ -233,3 +233,23 @@ def test_edge_matting_peels_a_concave_corner_the_coarse_mask_filled():
     assert peeled[corners].mean() < 0.05
     assert (peeled != truth).sum() <= 5
     assert peeled[truth].all()  # nothing of the product peeled off
+
+
+def test_shifted_difference_sees_a_product_over_a_target_edge():
+    """A registered empty-rig image a pixel off: against the nearest colour within a pixel, the
+    target's own black/white edge differs by nothing, a grey product over that edge still
+    differs (a per-channel range over the window would take any grey between black and white)."""
+    from pipeline.reconstruct.segment import _shifted_difference
+
+    h, w = 40, 60
+    bg = np.full((h, w, 3), 230.0, np.float32)
+    bg[:, 30:] = 20.0  # a target's edge
+    img = np.roll(bg, 1, axis=1)  # the view, a pixel off its registered background
+    img[10:20, 25:35] = (120.0, 130.0, 110.0)  # the product, across the edge
+    D = np.linalg.norm(_shifted_difference(img, bg, 1), axis=2)
+    assert D[25:, 1:].max() < 1e-3  # the misregistered edge explains itself (column 0: the roll)
+    assert D[10:20, 25:35].min() > 90.0  # the product does not match black or white
+    lo = cv2.erode(bg, np.ones((3, 3), np.uint8))
+    hi = cv2.dilate(bg, np.ones((3, 3), np.uint8))
+    inside_range = np.all((img >= lo) & (img <= hi), axis=2)
+    assert inside_range[10:20, 29:31].all()  # what the range test would have missed
