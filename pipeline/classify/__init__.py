@@ -43,14 +43,16 @@ class ClassifyConfig(StageConfig):
     models_dir: str = option("", "Folder of the classifier models and MANIFEST.json (empty: the shipped models).")
     candidates: int = option(5, "Most likely archetypes listed as candidates (the measurement stage fits each and keeps the best; on the default rig's reconstructions the truth is the first candidate for 57% of products, among 3 for 86%, among 5 for 92%).", min=1, max=40)
     family_candidates: bool = option(True, "Also list the most likely archetype of every macro family the first candidates leave out (a box taken for a bottle can still be fitted as a box).")
+    neighbour_candidates: int = option(2, "Also list, for this many of the first candidates, the archetypes one first-level step away in the same family with the same second level (a bottle's profile count off by one, the cascade's commonest error).", min=0, max=10)
 
 
 def cascade_for(cfg: ClassifyConfig) -> Cascade:
     d = str(Path(cfg.models_dir) if cfg.models_dir else MODELS_DIR)
-    key = (d, cfg.threshold, cfg.rotational_iou, cfg.candidates, cfg.family_candidates)
+    key = (d, cfg.threshold, cfg.rotational_iou, cfg.candidates, cfg.family_candidates, cfg.neighbour_candidates)
     if key not in _CACHE:
         _CACHE[key] = Cascade.load(Path(d), threshold=cfg.threshold, rotational_iou=cfg.rotational_iou,
-                                   candidates=cfg.candidates, family_candidates=cfg.family_candidates)
+                                   candidates=cfg.candidates, family_candidates=cfg.family_candidates,
+                                   neighbour_candidates=cfg.neighbour_candidates)
     return _CACHE[key]
 
 

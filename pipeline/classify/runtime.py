@@ -89,15 +89,33 @@ class Classification:
                 "candidates": self.candidates, "probabilities": self.probabilities, "features": self.features}
 
 
+PROFILE_FAMILIES = ("04", "05")  # bottles: the first level counts the profiles
+
+
+def profile_neighbours(code: str, codes: tuple[str, ...] | list[str]) -> list[str]:
+    """For a bottle (`PROFILE_FAMILIES`), the codes of ``codes`` with the same apical part
+    (second level) on one profile more or fewer; none for other families."""
+    if code[:2] not in PROFILE_FAMILIES:
+        return []
+    out = []
+    for step in (-1, 1):
+        n = f"{code[:2]}{int(code[2:4]) + step:02d}{code[4:]}"
+        if int(code[2:4]) + step >= 1 and n in codes:
+            out.append(n)
+    return out
+
+
 class Cascade:
     """The shipped classifier (an ONNX model with one output per stage) and its manifest."""
 
     def __init__(self, models_dir: Path, manifest: dict[str, Any], threshold: float = 0.8,
-                 rotational_iou: float = 0.95, candidates: int = 3, family_candidates: bool = False):
+                 rotational_iou: float = 0.95, candidates: int = 3, family_candidates: bool = False,
+                 neighbour_candidates: int = 0):
         import onnxruntime as ort
 
         self.n_candidates = candidates
         self.family_candidates = family_candidates
+        self.neighbour_candidates = neighbour_candidates
         self.dir = Path(models_dir)
         self.manifest = manifest
         self.threshold = threshold
@@ -192,6 +210,16 @@ class Cascade:
                 if c and c[:2] not in seen:
                     seen.add(c[:2])
                     top.append((p, c))
+        if self.neighbour_candidates:
+            # and the profile-count neighbours of the first ones: the same family and apical part
+            # with one profile more or fewer (the cascade's commonest error)
+            listed = {c for _, c in top}
+            prob = {c: q for q, c in joint}
+            for _, c in [t for t in top if t[1]][:self.neighbour_candidates]:
+                for n in profile_neighbours(c, self.codes):
+                    if n not in listed:
+                        listed.add(n)
+                        top.append((prob.get(n, 0.0), n))
         candidates = [{"archetype": c, "catalogable": c is not None, "p": round(float(p), 4)} for p, c in top]
         catalogable = p_yes >= 0.5
         conf = {"catalogable": round(max(p_yes, 1 - p_yes), 4)}

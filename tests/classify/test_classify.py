@@ -174,3 +174,22 @@ def test_symmetry_features_separate_symmetric_from_not():
     assert fb[0] > 0.97 and fb[5] > 0.97  # front and side mirror overlap about the vertical
     assert fj[0] < 0.9  # the handle breaks the front view's symmetry
     assert fb.shape == (preprocess.N_FEATURES,) and np.all((fb >= 0) & (fb <= 1))
+
+
+def test_profile_neighbours_join_the_candidates(fresh_products):
+    from pipeline.classify.runtime import profile_neighbours
+
+    codes = labels.all_codes()
+    assert profile_neighbours("050204", codes) == ["050104", "050304"]
+    assert profile_neighbours("040101", codes) == ["040201"]  # no bottle of 0 profiles
+    assert profile_neighbours("020101", codes) == [] and profile_neighbours("030101", codes) == []
+    for spec, sils in fresh_products:
+        plain = classify_silhouettes(sils, ClassifyConfig(neighbour_candidates=0))
+        wide = classify_silhouettes(sils, ClassifyConfig(neighbour_candidates=2))
+        listed = [c["archetype"] for c in wide.candidates]
+        assert listed[:len(plain.candidates)] == [c["archetype"] for c in plain.candidates]
+        assert len(set(listed)) == len(listed)
+        firsts = [c["archetype"] for c in plain.candidates if c["archetype"]][:2]
+        for c in firsts:
+            assert set(profile_neighbours(c, codes)) <= set(listed)
+        assert wide.archetype == plain.archetype and wide.confidence == plain.confidence
