@@ -2,14 +2,16 @@
 each measured on the product's metric views, the best fit kept (as the measurement stage does
 it), against the classifier's first choice alone.
 
-    python benchmarks/classify_verify.py [--seed 20261214] [--per-class 50] [--workers 2] [--families 04,05]
+    python benchmarks/classify_verify.py [--seed 20261214] [--per-class 50] [--limit N] [--workers 2]
+                                         [--families 04,05] [--neighbour-candidates 2] [--save FILE]
 
 Products: the held-out plan of `station train` (`pipeline.classify.dataset.plan`, same seed and
-size as its held-out set, so the same products), catalogable ones of ``--families``, each tilted
-as the held-out set tilts it. For each: the views stage's metric views (0.2 mm/px, product frame by
-`product_pose`, `pipeline.measure.synthetic.write_views`), which both the classifier and the
-measurement read; the cascade's candidates (as the
-classify stage lists them: 5, plus the best code of every macro family they leave out); every
+size as its held-out set, so the same products), catalogable ones of ``--families``, standing
+upright on their base (the held-out images lean by up to 3 degrees). For each: the views stage's
+metric views (0.2 mm/px, product frame by `product_pose`, `pipeline.measure.synthetic.write_views`),
+which both the classifier and the measurement read; the cascade's candidates (as the classify
+stage lists them: 5, the best code of every macro family they leave out, and the profile-count
+neighbours of the first two, ``--neighbour-candidates``); every
 candidate measured (`pipeline.measure.measure`, the top outline residual combined as in
 `measure_views`) and one chosen (`choose_candidate`). Prints first-level and code accuracy of
 the classifier's first choice and of the chosen candidate, per first-level class, and the
@@ -31,6 +33,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
+NEIGHBOURS = 2  # ClassifyConfig.neighbour_candidates (--neighbour-candidates)
+
+
 def one(spec) -> dict:
     import catalog  # noqa: F401  (loads the archetypes in the worker)
     from pipeline.classify import ClassifyConfig, cascade_for, dataset, read_silhouettes
@@ -50,7 +55,7 @@ def one(spec) -> dict:
     with tempfile.TemporaryDirectory() as td:
         # the views stage's silhouettes (0.2 mm/px), which the classify stage reads too
         write_views(m, Path(td), names=("front", "right", "top", "bottom", "front_right"))
-        res = cascade_for(ClassifyConfig()).classify(read_silhouettes(Path(td)))
+        res = cascade_for(ClassifyConfig(neighbour_candidates=NEIGHBOURS)).classify(read_silhouettes(Path(td)))
         codes = [res.archetype] if res.archetype else []
         codes += [c["archetype"] for c in res.candidates if c.get("archetype") and c["archetype"] not in codes]
         probs = {c["archetype"]: c["p"] for c in res.candidates if c.get("archetype")}
@@ -75,7 +80,11 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--limit", type=int, default=0, help="at most this many products per first-level class (0: all)")
     ap.add_argument("--save", type=Path, help="write every product's candidate fits to this JSON file")
+    ap.add_argument("--neighbour-candidates", type=int, default=2,
+                    help="profile-count neighbours of the first candidates to measure too (0: the baseline without)")
     a = ap.parse_args()
+    global NEIGHBOURS
+    NEIGHBOURS = a.neighbour_candidates
     from pipeline.classify import dataset
 
     fams = a.families.split(",")
