@@ -26,6 +26,7 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-NEIGHBOURS = 2  # ClassifyConfig.neighbour_candidates (--neighbour-candidates)
-
-
-def one(spec) -> dict:
+def one(spec, neighbours: int = 2) -> dict:
     import catalog  # noqa: F401  (loads the archetypes in the worker)
     from pipeline.classify import ClassifyConfig, cascade_for, dataset, read_silhouettes
     from pipeline.measure import MeasureConfig, choose_candidate, measure_candidate
@@ -55,7 +53,7 @@ def one(spec) -> dict:
     with tempfile.TemporaryDirectory() as td:
         # the views stage's silhouettes (0.2 mm/px), which the classify stage reads too
         write_views(m, Path(td), names=("front", "right", "top", "bottom", "front_right"))
-        res = cascade_for(ClassifyConfig(neighbour_candidates=NEIGHBOURS)).classify(read_silhouettes(Path(td)))
+        res = cascade_for(ClassifyConfig(neighbour_candidates=neighbours)).classify(read_silhouettes(Path(td)))
         codes = [res.archetype] if res.archetype else []
         codes += [c["archetype"] for c in res.candidates if c.get("archetype") and c["archetype"] not in codes]
         probs = {c["archetype"]: c["p"] for c in res.candidates if c.get("archetype")}
@@ -83,8 +81,6 @@ def main() -> None:
     ap.add_argument("--neighbour-candidates", type=int, default=2,
                     help="profile-count neighbours of the first candidates to measure too (0: the baseline without)")
     a = ap.parse_args()
-    global NEIGHBOURS
-    NEIGHBOURS = a.neighbour_candidates
     from pipeline.classify import dataset
 
     fams = a.families.split(",")
@@ -98,7 +94,7 @@ def main() -> None:
                 keep.append(s)
         specs = keep
     with ProcessPoolExecutor(a.workers) as pool:
-        rows = list(pool.map(one, specs, chunksize=4))
+        rows = list(pool.map(partial(one, neighbours=a.neighbour_candidates), specs, chunksize=4))
     if a.save:
         import json
 
