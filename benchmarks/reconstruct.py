@@ -1,16 +1,28 @@
 """Reconstruction benchmark on the simulated rig: timings and surface errors, medians printed.
 
     .venv/bin/python benchmarks/reconstruct.py [--rig default|ci] [--n 5] [--seed 0] [--truth-masks] [--mode calibrated|sfm]
+                                               [--views] [--yaw]
 
 For every product (random catalog products from ``--seed``, or the real scans with
 ``--real``): simulate a capture, run the calibrated reconstruct stage and report
   seconds           the stage (segmentation, calibration check, carving, meshing); "warm" where
                     the capture's empty-rig images were already decoded by an earlier product
                     (as in a running station: every capture of a rig carries the same ones);
-  impl mean / p95   reconstruction against the ideal hull (truth masks carved at half the voxel);
+  impl mean / p95   reconstruction against the ideal hull: the truth masks rendered at twice the
+                    cameras' resolution, carved at half the voxel ("1x": the capture's own
+                    truth masks, whose pixel staircase is itself 0.05-0.1 mm off);
   method mean / p95 reconstruction against the truth mesh;
   roof cut          how far the hull's roof over a flat top was cut (0: no top plane found).
 ``--truth-masks`` carves from the truth masks instead of the segmentation (hull accuracy alone).
+
+``--views`` also runs the views stage on each reconstruction and compares every orthographic
+silhouette with the truth mesh's, rendered in the same product frame on the same pixel grid:
+  IoU               the lowest over the six views (and front / rear);
+  boundary px       the largest over the six views of the median distance from one boundary to
+                    the other (both ways).
+``--yaw`` captures each product a second time at another yaw (30-150 degrees away, same
+parameters and appearance) and reports the IoU of its front, right and top views against the
+first capture's (the product frame's yaw comes from the footprint, so they should agree).
 
 ``--mode sfm`` withholds the calibration: every camera is simulated off calibration
 (``--off-deg`` degrees about a random axis, ``--off-mm`` mm), so rig.json's poses are wrong
@@ -81,7 +93,48 @@ def camera_errors(recovered: list, real: list) -> dict:
     return {"scale_pct": (scale - 1) * 100, "centre_mean": d.mean(), "centre_max": d.max()}
 
 
-def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated") -> dict:
+VIEW_NAMES = ("front", "rear", "left", "right", "top", "bottom")
+
+
+def view_errors(job: Path, cap_dir: Path) -> dict:
+    """Run the views stage on ``job`` and compare its six silhouettes with the truth mesh's."""
+    from pipeline.views import ViewsConfig, boundary_error_px, make_views, render_ortho, silhouette_iou
+
+    make_views(job, ViewsConfig(color=False), capture_dir=cap_dir)
+    doc = json.loads((job / "views" / "views.json").read_text())
+    pose = np.asarray(doc["pose_in_rig"])
+    truth = trimesh.load(cap_dir / "truth" / "mesh.ply", force="mesh")
+    truth.apply_transform(np.linalg.inv(pose))
+    out = {}
+    for name in VIEW_NAMES:
+        e = doc["views"][name]
+        sil = cv2.imread(str(job / "views" / e["silhouette"]), 0) > 0
+        ref = render_ortho(truth, name, e["mm_per_px"], origin_mm=np.asarray(e["origin_mm"]), size=sil.shape).silhouette
+        out[name] = {"iou": silhouette_iou(sil, ref),
+                     "boundary_px": max(boundary_error_px(sil, ref), boundary_error_px(ref, sil))}
+    return out
+
+
+def yaw_agreement(job_a: Path, job_b: Path) -> dict:
+    """IoU of the front, right and top silhouettes of two jobs of the same product."""
+    from pipeline.views import shift_to_grid, silhouette_iou
+
+    da = json.loads((job_a / "views" / "views.json").read_text())
+    db = json.loads((job_b / "views" / "views.json").read_text())
+    out = {}
+    for name in ("front", "right", "top"):
+        ea, eb = da["views"][name], db["views"][name]
+        a = cv2.imread(str(job_a / "views" / ea["silhouette"]), 0) > 0
+        b = cv2.imread(str(job_b / "views" / eb["silhouette"]), 0) > 0
+        out[name] = silhouette_iou(a, shift_to_grid(b, eb, ea, a.shape))
+    return out
+
+
+FINE_SCALE = 2  # the ideal hull's truth masks, times the cameras' resolution
+
+
+def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated",
+            fine_masks: dict | None = None) -> dict:
     cfg = ReconstructConfig(mode=mode)
     exact = ReconstructConfig(tolerated_misses=0)
     cap = load_capture(cap_dir)
@@ -119,18 +172,27 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
                "sfm_views": sfm["sfm_views"], "placed": sfm["views_placed"], "reproj_px": sfm["reprojection_px"],
                "edge_pct": sfm["targets"]["edge_error_mean_pct"], "corner_rms": sfm["targets"]["corner_rms_mm"],
                **camera_errors(views_from_report(cap, sfm), views)}
-    # The ideal hull: truth masks carved from the real camera poses at half the voxel, cut
-    # at the same top plane where the reconstruction's roof was cut.
+    # The ideal hull: the truth masks at twice the cameras' resolution carved from the real
+    # camera poses at half the voxel, cut at the same top plane where the reconstruction's
+    # roof was cut. (The full-resolution truth masks carved so, "ideal 1x", are printed too:
+    # their pixel staircase puts that hull 0.05-0.1 mm off the fine one.)
     fine = ReconstructConfig(voxel_mm=cfg.voxel_mm / 2, tolerated_misses=0)
-    ideal_grid = carve_hull(views, tm, cap.plate_diameter, fine)
-    if top and top["found"]:
-        ideal_grid = clip_above(ideal_grid, top["height_mm"])
-    ideal = mesh_hull(ideal_grid, fine)
+
+    def ideal_hull(vs: list, ms: list) -> trimesh.Trimesh:
+        g = carve_hull(vs, ms, cap.plate_diameter, fine)
+        if top and top["found"]:
+            g = clip_above(g, top["height_mm"])
+        return mesh_hull(g, fine)
+
+    ideal1 = ideal_hull(views, tm)
+    ideal = ideal1 if fine_masks is None else ideal_hull([v.scaled(FINE_SCALE) for v in views], [fine_masks[v.name] for v in views])
     truth = trimesh.load(cap_dir / "truth" / "mesh.ply", force="mesh")
     di = surface_distance(rec, ideal)
+    d1 = surface_distance(rec, ideal1)
     dm = surface_distance(rec, truth)
     info = json.loads((cap_dir / "truth" / "truth.json").read_text())
-    return {"seconds": secs, "impl_mean": di.mean(), "impl_p95": np.percentile(di, 95), "method_mean": dm.mean(),
+    return {"seconds": secs, "impl_mean": di.mean(), "impl_p95": np.percentile(di, 95),
+            "impl1_mean": d1.mean(), "impl1_p95": np.percentile(d1, 95), "method_mean": dm.mean(),
             "method_p95": np.percentile(dm, 95), "archetype": info.get("archetype"), "views": len(cap.views),
             "backgrounds": {None: "", True: "warm", False: "cold"}[warm],
             "roof_cut_mm": top["clipped_mm"] if top else 0.0, "stage_times": stage_times, **out}
@@ -146,8 +208,12 @@ def main() -> None:
     ap.add_argument("--mode", default="calibrated", choices=("calibrated", "sfm"))
     ap.add_argument("--off-deg", type=float, default=2.0, help="sfm: every camera's rotation away from rig.json, degrees")
     ap.add_argument("--off-mm", type=float, default=5.0, help="sfm: every camera's shift away from rig.json, mm")
+    ap.add_argument("--views", action="store_true", help="also compare the orthographic views with the truth mesh's")
+    ap.add_argument("--yaw", action="store_true", help="also capture each product again at another yaw and compare the views")
     args = ap.parse_args()
-    from sim.capture import simulate_capture
+    if (args.views or args.yaw) and args.truth_masks:
+        ap.error("--views and --yaw run the views stage on the stage's reconstruction: leave out --truth-masks")
+    from sim.capture import fine_truth_masks, simulate_capture
     from sim.degrade import Degradations
 
     degr = Degradations(off_calibration_deg=args.off_deg, off_calibration_mm=args.off_mm) if args.mode == "sfm" else None
@@ -163,11 +229,33 @@ def main() -> None:
         for i, prod in enumerate(products):
             cap = Path(tmp) / f"cap{i}"
             simulate_capture(cap, prod, rig=args.rig, seed=args.seed + i, degradations=degr)
-            r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode)
+            fm = fine_truth_masks(prod, args.rig, args.seed + i, FINE_SCALE, degradations=degr)
+            r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode, fm)
+            del fm
             r["product"] = Path(prod).stem if prod else r["archetype"]
             rows.append(r)
             print(f"{r['product']!s:>24} views {r['views']:3d}  {r['seconds']:6.2f} s {r['backgrounds']:>4}  impl {r['impl_mean']:.3f}/{r['impl_p95']:.3f} mm"
+                  f" (1x {r['impl1_mean']:.3f}/{r['impl1_p95']:.3f})"
                   f"  method {r['method_mean']:.3f}/{r['method_p95']:.3f} mm  roof cut {r['roof_cut_mm']:.2f} mm", flush=True)
+            if args.views or args.yaw:
+                r["views_err"] = view_errors(Path(tmp) / f"job{i}", cap)
+                ve = r["views_err"]
+                print(f"{'':>24} views: IoU min {min(x['iou'] for x in ve.values()):.4f} (front {ve['front']['iou']:.4f},"
+                      f" right {ve['right']['iou']:.4f}, top {ve['top']['iou']:.4f})"
+                      f"  boundary px max {max(x['boundary_px'] for x in ve.values()):.2f}", flush=True)
+            if args.yaw:
+                info = json.loads((cap / "truth" / "truth.json").read_text())
+                yaw0 = float(np.degrees(np.arctan2(info["pose"][1][0], info["pose"][0][0])))
+                delta = float(np.random.default_rng(args.seed + i).uniform(30.0, 150.0))
+                capb, jobb = Path(tmp) / f"cap{i}_yaw", Path(tmp) / f"job{i}_yaw"
+                simulate_capture(capb, prod if prod else info["archetype"], rig=args.rig, seed=args.seed + i,
+                                 params=None if prod else info["parameters"], yaw_deg=yaw0 + delta, degradations=degr)
+                reconstruct(capb, jobb, ReconstructConfig(mode=args.mode))
+                view_errors(jobb, capb)
+                r["yaw_iou"] = yaw_agreement(Path(tmp) / f"job{i}", jobb)
+                r["yaw_delta"] = delta
+                print(f"{'':>24} yaw +{delta:.0f} deg: front {r['yaw_iou']['front']:.4f}  right {r['yaw_iou']['right']:.4f}"
+                      f"  top {r['yaw_iou']['top']:.4f}", flush=True)
             if "sfm_s" in r:
                 print(f"{'':>24} sfm {r['sfm_s']:6.2f} s  registered {r['registered']}/{r['sfm_views']} (placed {r['placed']}/{r['views']})"
                       f"  reproj {r['reproj_px']:.3f} px  targets rms {r['corner_rms']:.3f} mm, edges {r['edge_pct']:+.2f} %"
@@ -189,7 +277,21 @@ def main() -> None:
         print("  stage steps, median s" + (" (backgrounds decoded)" if warm else "") + ": "
               + ", ".join(f"{k} {np.median([r['stage_times'].get(k, 0.0) for r in warm_rows]):.2f}" for k in steps))
     print(f"  all: seconds {np.median([r['seconds'] for r in rows]):.2f}  impl mean {np.median([r['impl_mean'] for r in rows]):.3f}"
-          f"  p95 {np.median([r['impl_p95'] for r in rows]):.3f} mm  method mean {np.median([r['method_mean'] for r in rows]):.3f} mm")
+          f"  p95 {np.median([r['impl_p95'] for r in rows]):.3f} mm (ideal 1x: {np.median([r['impl1_mean'] for r in rows]):.3f}"
+          f" / {np.median([r['impl1_p95'] for r in rows]):.3f})  method mean {np.median([r['method_mean'] for r in rows]):.3f} mm")
+    if args.views or args.yaw:
+        ious = np.array([[r["views_err"][n]["iou"] for n in VIEW_NAMES] for r in rows])
+        bpx = np.array([[r["views_err"][n]["boundary_px"] for n in VIEW_NAMES] for r in rows])
+        print(f"  views: IoU median {np.median(ious):.4f}, lowest {ious.min():.4f}; products with every view over 0.99:"
+              f" {int((ious.min(1) > 0.99).sum())}/{len(rows)}; median boundary error (px) median {np.median(bpx):.2f},"
+              f" largest {bpx.max():.2f}")
+        for j, n in enumerate(VIEW_NAMES):
+            print(f"    {n:>6}: IoU median {np.median(ious[:, j]):.4f}, lowest {ious[:, j].min():.4f};"
+                  f" boundary px median {np.median(bpx[:, j]):.2f}, largest {bpx[:, j].max():.2f}")
+    if args.yaw:
+        yi = np.array([[r["yaw_iou"][n] for n in ("front", "right", "top")] for r in rows])
+        print(f"  yaw: front-view IoU median {np.median(yi[:, 0]):.4f}, lowest {yi[:, 0].min():.4f}; all three views over"
+              f" 0.98 for {int((yi.min(1) > 0.98).sum())}/{len(rows)} products")
     if args.mode == "sfm":
         print(f"  sfm: seconds {np.median([r['sfm_s'] for r in rows]):.2f}  |scale error| {np.median([abs(r['scale_pct']) for r in rows]):.3f} %"
               f"  centre mean {np.median([r['centre_mean'] for r in rows]):.2f} mm  registered "

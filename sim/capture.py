@@ -98,6 +98,36 @@ def write_truth_meta(out_dir: Path, scene: SimScene) -> None:
     (t / "truth.json").write_text(json.dumps(truth_record(scene), indent=1))
 
 
+def fine_truth_masks(product: Product | str | Path | None = None, rig: Rig | str = "default", seed: int = 0, scale: int = 2,
+                     *, params: dict[str, float] | None = None, yaw_deg: float | None = None,
+                     offset_mm: tuple[float, float] | None = None, degradations: Degradations | None = None,
+                     ) -> dict[str, np.ndarray]:
+    """The truth masks of the capture that :func:`simulate_capture` makes with the same
+    arguments, rendered at ``scale`` times each camera's resolution: {view name: (scale h,
+    scale w) bool}. A pixel (i, j) of view ``v`` at full resolution covers the fine pixels
+    ``scale i .. scale i + scale - 1`` (and so for j); the fine camera's intrinsics are
+    ``K[:2] * scale`` with the principal point at ``(c + 0.5) * scale - 0.5``. For
+    benchmarks: an ideal visual hull carved from these is closer to the product's own than
+    one carved from the full-resolution truth masks, whose boundaries are a pixel staircase."""
+    from dataclasses import replace
+
+    if int(scale) != scale or scale < 1:
+        raise SimError(f"scale must be a whole number of at least 1, got {scale!r}")
+    rig = rig_preset(rig) if isinstance(rig, str) else rig
+
+    def fine(c):
+        K = np.array(c.K, float)
+        K[:2] *= scale
+        K[0, 2] = (c.K[0, 2] + 0.5) * scale - 0.5
+        K[1, 2] = (c.K[1, 2] + 0.5) * scale - 0.5
+        return replace(c, width=c.width * scale, height=c.height * scale, K=K)
+
+    fine_rig = replace(rig, cameras=tuple(fine(c) for c in rig.cameras))
+    validate_cameras(degradations or Degradations(), [c.id for c in rig.cameras])
+    scene = build_scene(resolve_product(product, seed, params), fine_rig, seed, degradations, yaw_deg, offset_mm)
+    return {v.name: scene.render_truth(v.camera, v.turntable_deg)[0] > 0 for v in capture_views(scene)}
+
+
 def _write_truth_view(out: Path, name: str, mask: np.ndarray, depth_mm: np.ndarray, depth: bool) -> None:
     import cv2
 

@@ -89,10 +89,12 @@ def _write_mask(path: Path, mask: np.ndarray) -> None:
         raise ReconstructionError(f"cannot write mask {path}")
 
 
-def carve_hull(views: list[View], masks: list[np.ndarray], plate_diameter: float, cfg: ReconstructConfig) -> FieldGrid:
-    """The visual-hull field of calibrated silhouettes over the plate (`carve_field`)."""
+def carve_hull(views: list[View], masks: list[np.ndarray], plate_diameter: float, cfg: ReconstructConfig,
+               coverage: list | None = None) -> FieldGrid:
+    """The visual-hull field of calibrated silhouettes over the plate (`carve_field`);
+    ``coverage``: per view the `BoundaryCoverage` of its mask or None."""
     misses = cfg.tolerated_misses if cfg.tolerated_misses >= 0 else 0
-    field_ = SilhouetteField.from_masks(views, masks, misses=misses)
+    field_ = SilhouetteField.from_masks(views, masks, misses=misses, coverage=coverage)
     r = plate_diameter / 2
     bounds = (np.array([-r, -r, 0.0]), np.array([r, r, cfg.max_height_mm]))
     return carve_field(field_, bounds, cfg.voxel_mm, cfg.coarse_mm)
@@ -171,7 +173,8 @@ def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | No
             # Cameras that moved, or every camera when the calibration is not used: their
             # empty-rig images are lined up with the views before differencing.
             realign = set(st.results.get("calibration", {}).get("moved", [])) if mode == "calibrated" else {v.camera for v in cap.views}
-            masks = segment_capture(cap, cfg.segment, images, realign)
+            coverage: dict = {}
+            masks = segment_capture(cap, cfg.segment, images, realign, coverage)
         (st.dir / "masks").mkdir()
         from concurrent.futures import ThreadPoolExecutor
 
@@ -187,7 +190,8 @@ def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | No
         st.results["segmentation"] = "clean_plate" if clean else "modelled_background"
         carve_cfg = cfg if cfg.tolerated_misses >= 0 else replace(cfg, tolerated_misses=0 if clean else 1)
         with st.timed("carve"):
-            grid = carve_hull(used, [masks[v.name] for v in used], cap.plate_diameter, carve_cfg)
+            grid = carve_hull(used, [masks[v.name] for v in used], cap.plate_diameter, carve_cfg,
+                              [coverage.get(v.name) for v in used])
         if cfg.clip_top:
             with st.timed("top_plane"):
                 grid, st.results["top_plane"] = clip_roof(grid, used, images, cfg)

@@ -6,7 +6,7 @@ integer coordinates, distortion (k1, k2, p1, p2, k3).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,17 @@ class View:
     @property
     def focal(self) -> float:
         return float(0.5 * (self.K[0, 0] + self.K[1, 1]))
+
+    def scaled(self, s: float) -> "View":
+        """The same view with its image resampled by ``s`` (intrinsics scaled, pixel centres kept:
+        the principal point moves to ``(c + 0.5) s - 0.5``)."""
+        if s == 1:
+            return self
+        K = self.K.copy()
+        K[:2] *= s
+        K[0, 2] = (self.K[0, 2] + 0.5) * s - 0.5
+        K[1, 2] = (self.K[1, 2] + 0.5) * s - 0.5
+        return replace(self, width=int(round(self.width * s)), height=int(round(self.height * s)), K=K)
 
     def to_camera(self, X: np.ndarray) -> np.ndarray:
         """(n, 3) rig-frame points -> (n, 3) camera-frame points."""

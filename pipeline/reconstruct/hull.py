@@ -34,14 +34,15 @@ PARALLEL_POINTS = 20000  # field evaluations of at least this many points run on
 CROP_MARGIN_PX = 96  # distance maps are computed in the silhouette's box plus this margin
 
 
-def signed_distance_px(mask: np.ndarray, subpixel: bool = True, margin: int | None = CROP_MARGIN_PX) -> np.ndarray:
+def signed_distance_px(mask: np.ndarray, subpixel: bool = True, margin: int | None = CROP_MARGIN_PX,
+                       coverage=None) -> np.ndarray:
     """(h, w) bool silhouette -> (h, w) float32 signed distance to its boundary, pixels.
 
     Positive inside. The boundary lies on the pixel edges between product and background
     pixels, so adjacent inside/outside pixels get +0.5 / -0.5. Farther than ``margin`` from
     the silhouette's box the value is ``-margin`` (see `signed_distance_box`).
     """
-    box, x0, y0 = signed_distance_box(mask, subpixel, margin)
+    box, x0, y0 = signed_distance_box(mask, subpixel, margin, coverage)
     if box.shape == mask.shape:
         return box
     out = np.full(mask.shape, -float(margin), np.float32)  # margin is set: the box is smaller
@@ -49,12 +50,18 @@ def signed_distance_px(mask: np.ndarray, subpixel: bool = True, margin: int | No
     return out
 
 
-def signed_distance_box(mask: np.ndarray, subpixel: bool = True, margin: int | None = CROP_MARGIN_PX) -> tuple[np.ndarray, int, int]:
+def signed_distance_box(mask: np.ndarray, subpixel: bool = True, margin: int | None = CROP_MARGIN_PX,
+                        coverage=None) -> tuple[np.ndarray, int, int]:
     """The signed distance of `signed_distance_px` in the silhouette's box plus ``margin``
     pixels only: ((bh, bw) float32, x0, y0), the box's top-left pixel in the image. Beyond
     the margin the exact distance does not matter (the carving field is clamped to a few
     voxels); the values are clipped at ``-margin``. An empty mask gives the whole image at
-    -1000."""
+    -1000.
+
+    coverage : a `pipeline.reconstruct.segment.BoundaryCoverage` of ``mask`` (rows, cols,
+        share), or None. Its shares replace the mask's 0/1 at those pixels before the
+        sub-pixel smoothing, so the boundary follows the image's own edge within each pixel.
+    """
     m = np.ascontiguousarray(mask, dtype=np.uint8)
     if not m.any():
         return np.full(m.shape, -1.0e3, np.float32), 0, 0
@@ -72,7 +79,15 @@ def signed_distance_box(mask: np.ndarray, subpixel: bool = True, margin: int | N
         # and the minimum over many views picks the worst step. Near the boundary use the
         # distance to the half level of the Gaussian-smoothed mask: for a straight edge
         # the smoothed value is Phi(d / sigma), so d = sigma * Phi^-1(value).
-        g = cv2.GaussianBlur(m.astype(np.float32), (0, 0), SUBPIXEL_SIGMA)
+        # With the product's measured share of the boundary pixels (a matte), that share
+        # replaces the pixel's 0/1 first: the smoothed value then crosses one half where the
+        # image's edge lies, not on the staircase.
+        src = m.astype(np.float32)
+        if coverage is not None and len(coverage.rows):
+            r, c = coverage.rows - y0, coverage.cols - x0
+            ok = (r >= 0) & (r < src.shape[0]) & (c >= 0) & (c < src.shape[1])
+            src[r[ok], c[ok]] = coverage.share[ok]
+        g = cv2.GaussianBlur(src, (0, 0), SUBPIXEL_SIGMA)
         near = np.abs(sd) < 2.0
         gn = np.clip(g[near], 1e-3, 1 - 1e-3)
         sd[near] = SUBPIXEL_SIGMA * special.ndtri(gn)
@@ -148,11 +163,14 @@ class SilhouetteField:
     1 or 2 tolerate a silhouette that lost part of the product)."""
 
     @classmethod
-    def from_masks(cls, views: list[View], masks: list[np.ndarray], misses: int = 0) -> "SilhouetteField":
+    def from_masks(cls, views: list[View], masks: list[np.ndarray], misses: int = 0,
+                   coverage: list | None = None) -> "SilhouetteField":
+        """coverage : per view a `BoundaryCoverage` of its mask, or None (see `signed_distance_box`)."""
         from concurrent.futures import ThreadPoolExecutor
 
+        covs = coverage if coverage is not None else [None] * len(masks)
         with ThreadPoolExecutor(max_workers=2) as pool:  # OpenCV's distance transforms, side by side
-            boxes = list(pool.map(signed_distance_box, masks))
+            boxes = list(pool.map(lambda mc: signed_distance_box(mc[0], True, CROP_MARGIN_PX, mc[1]), zip(masks, covs)))
         return cls(views=list(views), sdf_px=[b[0] for b in boxes], offsets=[(b[1], b[2]) for b in boxes], misses=misses)
 
     def evaluate(self, X: np.ndarray, clamp: float) -> np.ndarray:

@@ -57,6 +57,7 @@ class SegmentConfig(StageConfig):
     background: str = option("auto", "auto: difference every image against its view of the empty rig when the capture has background/ (clean plate), else model the background from the other views; clean_plate: require background/; model: always model it.", choices=("auto", "clean_plate", "model"))
     noise_factor: float = option(7.0, "Clean plate: a pixel is product candidate where its smoothed colour difference exceeds the background's typical difference by this many robust standard deviations.", min=2.0, max=50.0)
     strong_factor: float = option(3.0, "Clean plate: candidate regions must hold pixels this many times above the candidate threshold.", min=1.0, max=20.0)
+    coverage: bool = option(True, "Clean plate: also measure the product's share of every boundary pixel (the matte), so that the carving places each silhouette's boundary within its pixels instead of on a pixel staircase.")
 
     references: int = option(8, "Other views (same turntable position, other cameras) whose median forms each view's plate background.", min=1, max=24)
     threshold: float = option(4.5, "Colour difference (CIE Lab units, lightness weighted by `lightness_weight`) above which a pixel is product.", min=1.0, max=100.0)
@@ -66,6 +67,21 @@ class SegmentConfig(StageConfig):
     hull_consistency: bool = option(True, "Keep only what the views agree on: a coarse hull carved from generous masks bounds every view's mask.")
     consistency_voxel_mm: float = option(2.0, "Voxel of the coarse consistency hull, mm.", min=0.5, max=10.0)
     work_scale: float = option(0.5, "Scale at which the background model and differences are computed (GrabCut runs at full size).", min=0.1, max=1.0)
+
+
+@dataclass
+class BoundaryCoverage:
+    """The product's share of the pixels along a mask's boundary, where the image decides it
+    (`edge_matting`): image rows, columns, and shares in [0, 1]. A share is at least 0.5 on
+    the mask's side of the boundary and at most 0.5 outside it, so the mask stays
+    ``share > 0.5`` there; pixels not listed are 0 or 1 as the mask says."""
+
+    rows: np.ndarray
+    cols: np.ndarray
+    share: np.ndarray
+
+    def shifted(self, dy: int, dx: int) -> "BoundaryCoverage":
+        return BoundaryCoverage(self.rows + dy, self.cols + dx, self.share)
 
 
 def plate_homography(view: View) -> np.ndarray:
@@ -121,11 +137,11 @@ def background_difference(
     lab = _lab(small)
     # The plate model covers the disc and a little beyond, the backdrop model everything but
     # the disc's inside; where both apply (the rim) a pixel is background if either explains it.
-    sv = _scaled(view, s)
+    sv = view.scaled(s)
     on_plate = plate_mask(sv, diameter, shrink_mm=-4.0)
     inner = plate_mask(sv, diameter, shrink_mm=4.0)
     diff = np.full((h, w), np.inf, np.float32)
-    HA = plate_homography(_scaled(view, s))
+    HA = plate_homography(view.scaled(s))
     if refs and on_plate.any():
         warped = []
         for rv, rimg, rmask in refs:
@@ -327,6 +343,41 @@ def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, no
     return fill_holes(out)
 
 
+COVERAGE_INNER_PX = 1  # `boundary_coverage`: the product colour from the nearest pixel this far inside
+COVERAGE_SNAP = 0.15  # and shares within this of 0 or 1 are taken as 0 or 1
+
+
+def boundary_coverage(image: np.ndarray, mask: np.ndarray, background: np.ndarray, noise: float,
+                      pixel_noise: float | None = None) -> BoundaryCoverage | None:
+    """The product's share of each pixel on either side of ``mask``'s boundary (the final mask
+    of `edge_matting`, same box), from the same blend model: ``a`` of ``I = a F + (1 - a) B``,
+    F the colour of the nearest pixel ``COVERAGE_INNER_PX`` inside the mask (nearer than the
+    matting's own 3 px: a rounded product's limb darkens towards its outline, and a colour from
+    further in reads its edge pixels as partly background). Shares are kept on their pixel's
+    side of the mask (at least 0.5 inside, at most 0.5 outside) and snapped to 0 or 1 within
+    ``COVERAGE_SNAP``; pixels the blend cannot decide (F too close to B) or that the residual
+    test kept as product are left out (their mask value stands). None when the mask has no
+    interior."""
+    m8 = mask.astype(np.uint8)
+    k = np.ones((3, 3), np.uint8)
+    inner = cv2.erode(m8, k, iterations=COVERAGE_INNER_PX)
+    if not inner.any():
+        return None
+    ring = (cv2.dilate(m8, k) > 0) & (cv2.erode(m8, k) == 0)
+    by, bx = np.nonzero(ring)
+    I = image.astype(np.float32)
+    Fs = cv2.GaussianBlur(I, (0, 0), 0.7)
+    Ds = cv2.GaussianBlur(I - background, (0, 0), RESIDUAL_SIGMA) if pixel_noise is not None else None
+    good, prod, a = _matte(I, Fs, Ds, background, noise, pixel_noise, inner, by, bx)
+    use = good & ~(prod & (a <= 0.5))  # a pixel the residual test alone calls product keeps its 1
+    share = np.clip(a[use], 0.0, 1.0).astype(np.float32)
+    share[share < COVERAGE_SNAP] = 0.0
+    share[share > 1.0 - COVERAGE_SNAP] = 1.0
+    side = mask[by[use], bx[use]]
+    share = np.where(side, np.maximum(share, 0.5), np.minimum(share, 0.5)).astype(np.float32)
+    return BoundaryCoverage(by[use].astype(np.int32), bx[use].astype(np.int32), share)
+
+
 def _matte(I: np.ndarray, Fs: np.ndarray, Ds: np.ndarray | None, background: np.ndarray, noise: float,
            pixel_noise: float | None, inner: np.ndarray, by: np.ndarray, bx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`edge_matting`'s decision for the pixels ``(by, bx)`` against the colours ``Fs`` (the
@@ -445,7 +496,15 @@ def _shifted_difference(image: np.ndarray, background: np.ndarray, r: int) -> np
 
 
 def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConfig, tolerance_px: int = 0) -> np.ndarray:
-    """(h, w) bool product mask of one view from its empty-rig image.
+    """(h, w) bool product mask of one view from its empty-rig image (`clean_plate_matte`)."""
+    return clean_plate_matte(image, background, cfg, tolerance_px, coverage=False)[0]
+
+
+def clean_plate_matte(image: np.ndarray, background: np.ndarray, cfg: SegmentConfig, tolerance_px: int = 0,
+                      coverage: bool = True) -> tuple[np.ndarray, BoundaryCoverage | None]:
+    """(h, w) bool product mask of one view from its empty-rig image, and (``coverage``, and
+    for an exactly aligned background only: ``tolerance_px`` 0) the product's share of its
+    boundary pixels (`boundary_coverage`; None when not measured).
 
     Detection runs at half resolution: candidates are pixels whose smoothed colour
     difference stands out of the sensor noise; a candidate region counts when it holds
@@ -484,10 +543,10 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     weak = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(weak, connectivity=8)
     if n <= 1:
-        return np.zeros((h, w), bool)
+        return np.zeros((h, w), bool), None
     strong = np.unique(lab[(d > cfg.strong_factor * t) & (lab > 0)])
     if strong.size == 0:
-        return np.zeros((h, w), bool)
+        return np.zeros((h, w), bool), None
     areas = stats[strong, cv2.CC_STAT_AREA]
     keep = strong[areas >= max(8, cfg.min_area_fraction * areas.max())]
     x0 = int(stats[keep, cv2.CC_STAT_LEFT].min())
@@ -503,10 +562,15 @@ def clean_plate_mask(image: np.ndarray, background: np.ndarray, cfg: SegmentConf
     full = cv2.resize(sub, (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_NEAREST) > 0
     full = fill_holes(full)
     bg = _at_gain(background[Y0:Y1, X0:X1], gain)
-    full = edge_matting(image[Y0:Y1, X0:X1], full, bg, t, pixel_noise=_pixel_noise(image[Y0:Y1, X0:X1], bg, full))
+    pn = _pixel_noise(image[Y0:Y1, X0:X1], bg, full)
+    full = edge_matting(image[Y0:Y1, X0:X1], full, bg, t, pixel_noise=pn)
     out = np.zeros((h, w), bool)
     out[Y0:Y1, X0:X1] = full
-    return out
+    cov = None
+    if coverage and tolerance_px == 0 and full.any():
+        cov = boundary_coverage(image[Y0:Y1, X0:X1], full, bg, t, pn)
+        cov = cov.shifted(Y0, X0) if cov is not None else None
+    return out, cov
 
 
 def register_background(image: np.ndarray, background: np.ndarray, dictionary: str | None) -> np.ndarray | None:
@@ -532,27 +596,35 @@ def register_background(image: np.ndarray, background: np.ndarray, dictionary: s
 
 
 def segment_clean_plate(capture: Capture, cfg: SegmentConfig, images: dict[str, np.ndarray],
-                        realign: frozenset[str] | set[str] = frozenset()) -> dict[str, np.ndarray]:
+                        realign: frozenset[str] | set[str] = frozenset(),
+                        coverage: dict[str, BoundaryCoverage] | None = None) -> dict[str, np.ndarray]:
     """Masks of every view of a capture that has its empty-rig images (``background/``).
 
     realign : cameras whose empty-rig images no longer line up with their views (moved since
         calibration): their backgrounds are registered to each image first
         (`register_background`).
+    coverage : when given (and ``cfg.coverage``), filled with each view's `BoundaryCoverage`
+        (views with an exactly aligned background and a product only).
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    def one(v: View) -> np.ndarray:
+    want = coverage is not None and cfg.coverage
+
+    def one(v: View) -> tuple[np.ndarray, BoundaryCoverage | None]:
         bg = v.read_background()
         if v.camera in realign:
             bg = register_background(images[v.name], bg, capture.aruco_dictionary)
             if bg is None:  # cannot line it up: a mask from it would be the misregistration
-                return np.zeros((v.height, v.width), bool)
-            return clean_plate_mask(images[v.name], bg, cfg, tolerance_px=1)
-        return clean_plate_mask(images[v.name], bg, cfg)
+                return np.zeros((v.height, v.width), bool), None
+            return clean_plate_matte(images[v.name], bg, cfg, tolerance_px=1, coverage=False)
+        return clean_plate_matte(images[v.name], bg, cfg, coverage=want)
 
     # OpenCV releases the interpreter lock: the views run side by side.
     with ThreadPoolExecutor(max_workers=2) as pool:
-        return dict(zip((v.name for v in capture.views), pool.map(one, capture.views)))
+        results = dict(zip((v.name for v in capture.views), pool.map(one, capture.views)))
+    if want:
+        coverage.update({name: cov for name, (_, cov) in results.items() if cov is not None})
+    return {name: m for name, (m, _) in results.items()}
 
 
 def uses_clean_plate(capture: Capture, cfg: SegmentConfig) -> bool:
@@ -561,11 +633,14 @@ def uses_clean_plate(capture: Capture, cfg: SegmentConfig) -> bool:
 
 
 def segment_capture(capture: Capture, cfg: SegmentConfig, images: dict[str, np.ndarray] | None = None,
-                    realign: frozenset[str] | set[str] = frozenset()) -> dict[str, np.ndarray]:
+                    realign: frozenset[str] | set[str] = frozenset(),
+                    coverage: dict[str, BoundaryCoverage] | None = None) -> dict[str, np.ndarray]:
     """Bool product mask for every view of ``capture`` (view name -> (h, w) bool).
 
     realign : cameras that moved since calibration (their empty-rig images are registered
         to the views first; clean-plate segmentation only).
+    coverage : filled with the views' boundary coverage where the clean-plate segmentation
+        measures it (`segment_clean_plate`); left empty for modelled backgrounds.
 
     Raises `SegmentationError` when no view shows a product.
     """
@@ -576,7 +651,7 @@ def segment_capture(capture: Capture, cfg: SegmentConfig, images: dict[str, np.n
             f"segmentation 'clean_plate' needs the empty rig's image of every view in {capture.root / 'background'}; "
             f"missing for {len(missing)} view(s): {', '.join(missing[:6])}{' ...' if len(missing) > 6 else ''}")
     if uses_clean_plate(capture, cfg):
-        masks = segment_clean_plate(capture, cfg, images, realign)
+        masks = segment_clean_plate(capture, cfg, images, realign, coverage)
         if not any(m.any() for m in masks.values()):
             raise SegmentationError(
                 f"no product found in any of the {len(masks)} views of {capture.root}: every image matches "
@@ -603,7 +678,7 @@ def segment_capture(capture: Capture, cfg: SegmentConfig, images: dict[str, np.n
             group = groups[round(v.turntable_deg, 6)]
             refs = _pick_references(v, group, cfg.references)
             # References are warped from work-scale images: fold the scale into their homography.
-            ref_pairs = [(_scaled(rv, s), small[rv.name], None if first is None else first[rv.name]) for rv in refs]
+            ref_pairs = [(rv.scaled(s), small[rv.name], None if first is None else first[rv.name]) for rv in refs]
             diff, med, bg_rgb = background_difference(v, images[v.name], ref_pairs, capture.plate_diameter, cfg,
                                               fallback=medians.get(v.name))
             if final:
@@ -649,7 +724,7 @@ def _consistent_masks(capture: Capture, images: dict[str, np.ndarray], diffs: di
     empty = {v.name: np.zeros((v.height, v.width), bool) for v in capture.views}
     if len(views) < 3:
         return empty
-    small_views = [_scaled(v, s) for v in views]
+    small_views = [v.scaled(s) for v in views]
     field = SilhouetteField.from_masks(small_views, [gen[v.name] for v in views], misses=1 if len(views) > 6 else 0)
     r = capture.plate_diameter / 2
     try:
@@ -674,14 +749,3 @@ def _consistent_masks(capture: Capture, images: dict[str, np.ndarray], diffs: di
             m = boundary_matting(images[v.name], m, bg, cfg.threshold) & proj
         out[v.name] = m
     return out
-
-
-def _scaled(view: View, s: float) -> View:
-    if s == 1:
-        return view
-    K = view.K.copy()
-    K[:2] *= s
-    K[0, 2] = (view.K[0, 2] + 0.5) * s - 0.5
-    K[1, 2] = (view.K[1, 2] + 0.5) * s - 0.5
-    return View(view.name, view.camera, view.ring, int(round(view.width * s)), int(round(view.height * s)),
-                K, view.dist, view.R, view.t, view.turntable_deg, view.image_path)

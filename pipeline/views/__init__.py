@@ -119,6 +119,40 @@ def render_ortho(mesh: trimesh.Trimesh, name: str, mm_per_px: float = 0.2, margi
     return OrthoView(name, np.isfinite(depth), depth, origin_mm, look, right, down, mm_per_px)
 
 
+def silhouette_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two (h, w) bool silhouettes on the same pixel grid."""
+    return float((a & b).sum() / max(int((a | b).sum()), 1))
+
+
+def boundary_error_px(a: np.ndarray, b: np.ndarray) -> float:
+    """Median distance (px) from the boundary pixels of silhouette ``a`` to the boundary of ``b``
+    (same pixel grid; a boundary pixel is a silhouette pixel with a background 8-neighbour)."""
+    def edge(m: np.ndarray) -> np.ndarray:
+        m8 = m.astype(np.uint8)
+        return (m8 - cv2.erode(m8, np.ones((3, 3), np.uint8))) > 0
+
+    ea = edge(a)
+    if not ea.any():
+        return float("inf")
+    dist = cv2.distanceTransform((~edge(b)).astype(np.uint8), cv2.DIST_L2, 5)
+    return float(np.median(dist[ea]))
+
+
+def shift_to_grid(sil: np.ndarray, entry: dict[str, Any], ref_entry: dict[str, Any], shape: tuple[int, int]) -> np.ndarray:
+    """Silhouette ``sil`` of a view described by ``entry`` (its views.json entry) put on the pixel
+    grid of ``ref_entry`` (same view name and scale, another origin), cropped to ``shape``;
+    whole pixels."""
+    d = np.round((np.asarray(entry["origin_mm"]) - np.asarray(ref_entry["origin_mm"])) / ref_entry["mm_per_px"]).astype(int)
+    dc, dr = int(d @ np.asarray(ref_entry["right"])), int(d @ np.asarray(ref_entry["down"]))
+    out = np.zeros(shape, bool)
+    h, w = sil.shape
+    r0, c0 = max(dr, 0), max(dc, 0)
+    r1, c1 = min(dr + h, shape[0]), min(dc + w, shape[1])
+    if r1 > r0 and c1 > c0:
+        out[r0:r1, c0:c1] = sil[r0 - dr:r1 - dr, c0 - dc:c1 - dc]
+    return out
+
+
 def best_capture_view(ov: OrthoView, pose: np.ndarray, capture_views: list, centre_rig: np.ndarray):
     """The capture view that looks most nearly along this view's direction at the product."""
     look_rig = pose[:3, :3] @ ov.look

@@ -253,3 +253,41 @@ def test_shifted_difference_sees_a_product_over_a_target_edge():
     hi = cv2.dilate(bg, np.ones((3, 3), np.uint8))
     inside_range = np.all((img >= lo) & (img <= hi), axis=2)
     assert inside_range[10:20, 29:31].all()  # what the range test would have missed
+
+
+def test_boundary_coverage_puts_the_silhouette_edge_within_its_pixels():
+    """A product whose edge is a slanted line, rendered with 8x8 samples per pixel (as a lens
+    blurs it): the binary mask's edge is a staircase up to half a pixel off the line; with the
+    product's measured share of each boundary pixel the carving's signed distance crosses zero
+    a few hundredths of a pixel from it (a tenth or two where the mask itself took a pixel
+    outside the line: its share is held at one half, on the mask's side)."""
+    from pipeline.reconstruct.hull import signed_distance_px
+    from pipeline.reconstruct.segment import SegmentConfig, clean_plate_matte
+
+    rng = np.random.default_rng(3)
+    h, w, ss = 160, 200, 8
+    yy, xx = (np.mgrid[0:h * ss, 0:w * ss] + 0.5) / ss - 0.5  # sample positions, pixel units
+    edge = 120.3 + 0.137 * (yy - 80)  # the product's right edge: x < edge
+    inside = (xx > 40.2) & (xx < edge) & (yy > 30.3) & (yy < 129.6)
+    share = inside.reshape(h, ss, w, ss).mean(axis=(1, 3))
+    bg = np.full((h, w, 3), (190.0, 192.0, 196.0), np.float32)
+    product = np.array((60.0, 80.0, 120.0), np.float32)
+    clean = share[..., None] * product + (1 - share[..., None]) * bg
+    img = np.clip(clean + rng.normal(0, 1.0, clean.shape), 0, 255).round().astype(np.uint8)
+    background = np.clip(bg + rng.normal(0, 1.0, bg.shape), 0, 255).round().astype(np.uint8)
+
+    mask, cov = clean_plate_matte(img, background, SegmentConfig())
+    assert cov is not None and len(cov.rows) > 150
+    assert ((share > 0.5) == mask).mean() > 0.999
+    assert (cov.share[mask[cov.rows, cov.cols]] >= 0.5).all() and (cov.share[~mask[cov.rows, cov.cols]] <= 0.5).all()
+
+    def crossing(sd, r):  # where row r's signed distance crosses zero near the right edge
+        c = int(np.nonzero(sd[r, 100:] < 0)[0][0]) + 100
+        return c - 1 + sd[r, c - 1] / (sd[r, c - 1] - sd[r, c])
+
+    rows = np.arange(45, 116)
+    truth = 120.3 + 0.137 * (rows - 80)
+    err_bin = np.abs([crossing(signed_distance_px(mask), r) for r in rows] - truth)
+    err_cov = np.abs([crossing(signed_distance_px(mask, coverage=cov), r) for r in rows] - truth)
+    assert np.median(err_cov) < 0.05 and np.percentile(err_cov, 90) < 0.2 and err_cov.max() < 0.3, err_cov
+    assert np.median(err_bin) > 3 * np.median(err_cov) and err_bin.max() > 0.5

@@ -9,24 +9,25 @@ import pytest
 import trimesh
 
 from pipeline.reconstruct import ReconstructConfig, load_capture, reconstruct_from_masks
-from pipeline.views import SIX_VIEWS, VIEW_AXES, ViewsConfig, make_views, render_ortho
+from pipeline.views import (SIX_VIEWS, VIEW_AXES, ViewsConfig, boundary_error_px, make_views, render_ortho, shift_to_grid,
+                            silhouette_iou as iou)
 from pipeline.views.orient import product_pose
 from pipeline.views.raster import coverage, rasterize
 from tests.pipeline import synth
 
 
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum() / max((a | b).sum(), 1))
-
-
-def boundary_error_px(a: np.ndarray, b: np.ndarray) -> float:
-    """Median distance (px) from the boundary pixels of ``a`` to the boundary of ``b``."""
-    def edge(m):
-        m = m.astype(np.uint8)
-        return (m - cv2.erode(m, np.ones((3, 3), np.uint8))) > 0
-    eb = edge(b)
-    dist = cv2.distanceTransform((~eb).astype(np.uint8), cv2.DIST_L2, 5)
-    return float(np.median(dist[edge(a)]))
+def test_silhouette_comparisons_measure_a_known_shift():
+    a = np.zeros((60, 80), bool)
+    a[10:50, 20:60] = True
+    b = np.roll(a, 2, axis=1)  # the same square two pixels to the right
+    assert iou(a, a) == 1.0
+    assert iou(a, b) == pytest.approx(38 * 40 / (42 * 40))
+    assert boundary_error_px(a, a) == 0.0
+    # the left and right edges are 2 px off, the top and bottom rows lie on the other's edges
+    assert boundary_error_px(a, b) == pytest.approx(1.0, abs=0.4)
+    ea = {"origin_mm": [0.0, 0.0, 0.0], "right": [1.0, 0.0, 0.0], "down": [0.0, 0.0, -1.0], "mm_per_px": 0.5}
+    eb = dict(ea, origin_mm=[1.0, 0.0, 0.0])  # b's grid starts 2 px further right
+    assert (shift_to_grid(a, eb, ea, a.shape) == b).all()
 
 
 def test_rasterizer_covers_pixel_centres_exactly():
@@ -184,15 +185,7 @@ def test_sim_product_at_another_yaw_gives_the_same_front_view(sim_views):
     for name in ("front", "right", "top"):
         a, ea, _ = _sil(j0, name)
         b, eb, _ = _sil(j1, name)
-        # the same pixel grid: put b on a's grid by its origin (whole pixels)
-        d = np.round((np.array(eb["origin_mm"]) - np.array(ea["origin_mm"])) / ea["mm_per_px"]).astype(int)
-        right, down = np.array(ea["right"]), np.array(ea["down"])
-        dc, dr = int(d @ right), int(d @ down)
-        bb = np.zeros_like(a)
-        h, w = b.shape
-        r0, c0 = max(dr, 0), max(dc, 0)
-        r1, c1 = min(dr + h, a.shape[0]), min(dc + w, a.shape[1])
-        bb[r0:r1, c0:c1] = b[r0 - dr:r1 - dr, c0 - dc:c1 - dc]
+        bb = shift_to_grid(b, eb, ea, a.shape)  # b on a's pixel grid, by its origin
         assert iou(a, bb) > 0.98, (name, iou(a, bb))
 
 
