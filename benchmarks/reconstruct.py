@@ -1,7 +1,7 @@
 """Reconstruction benchmark on the simulated rig: timings and surface errors, medians printed.
 
     .venv/bin/python benchmarks/reconstruct.py [--rig default|ci] [--n 5] [--seed 0] [--truth-masks] [--mode calibrated|sfm]
-                                               [--views] [--yaw]
+                                               [--views] [--yaw] [--no-coverage]
 
 For every product (random catalog products from ``--seed``, or the real scans with
 ``--real``): simulate a capture, run the calibrated reconstruct stage and report
@@ -134,8 +134,9 @@ FINE_SCALE = 2  # the ideal hull's truth masks, times the cameras' resolution
 
 
 def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated",
-            fine_masks: dict | None = None) -> dict:
+            fine_masks: dict | None = None, coverage: bool = True) -> dict:
     cfg = ReconstructConfig(mode=mode)
+    cfg.segment.coverage = coverage
     exact = ReconstructConfig(tolerated_misses=0)
     cap = load_capture(cap_dir)
     views = real_views(cap_dir)
@@ -208,6 +209,7 @@ def main() -> None:
     ap.add_argument("--mode", default="calibrated", choices=("calibrated", "sfm"))
     ap.add_argument("--off-deg", type=float, default=2.0, help="sfm: every camera's rotation away from rig.json, degrees")
     ap.add_argument("--off-mm", type=float, default=5.0, help="sfm: every camera's shift away from rig.json, mm")
+    ap.add_argument("--no-coverage", action="store_true", help="carve the binary masks alone (segment.coverage off): the baseline")
     ap.add_argument("--views", action="store_true", help="also compare the orthographic views with the truth mesh's")
     ap.add_argument("--yaw", action="store_true", help="also capture each product again at another yaw and compare the views")
     args = ap.parse_args()
@@ -230,7 +232,7 @@ def main() -> None:
             cap = Path(tmp) / f"cap{i}"
             simulate_capture(cap, prod, rig=args.rig, seed=args.seed + i, degradations=degr)
             fm = fine_truth_masks(prod, args.rig, args.seed + i, FINE_SCALE, degradations=degr)
-            r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode, fm)
+            r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode, fm, not args.no_coverage)
             del fm
             r["product"] = Path(prod).stem if prod else r["archetype"]
             rows.append(r)
@@ -250,7 +252,9 @@ def main() -> None:
                 capb, jobb = Path(tmp) / f"cap{i}_yaw", Path(tmp) / f"job{i}_yaw"
                 simulate_capture(capb, prod if prod else info["archetype"], rig=args.rig, seed=args.seed + i,
                                  params=None if prod else info["parameters"], yaw_deg=yaw0 + delta, degradations=degr)
-                reconstruct(capb, jobb, ReconstructConfig(mode=args.mode))
+                cfg_b = ReconstructConfig(mode=args.mode)
+                cfg_b.segment.coverage = not args.no_coverage
+                reconstruct(capb, jobb, cfg_b)
                 view_errors(jobb, capb)
                 r["yaw_iou"] = yaw_agreement(Path(tmp) / f"job{i}", jobb)
                 r["yaw_delta"] = delta
