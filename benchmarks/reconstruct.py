@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -230,7 +231,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for i, prod in enumerate(products):
             cap = Path(tmp) / f"cap{i}"
-            simulate_capture(cap, prod, rig=args.rig, seed=args.seed + i, degradations=degr)
+            simulate_capture(cap, prod, rig=args.rig, seed=args.seed + i, degradations=degr, depth=False)
             fm = fine_truth_masks(prod, args.rig, args.seed + i, FINE_SCALE, degradations=degr)
             r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode, fm, not args.no_coverage)
             del fm
@@ -251,7 +252,8 @@ def main() -> None:
                 delta = float(np.random.default_rng(args.seed + i).uniform(30.0, 150.0))
                 capb, jobb = Path(tmp) / f"cap{i}_yaw", Path(tmp) / f"job{i}_yaw"
                 simulate_capture(capb, prod if prod else info["archetype"], rig=args.rig, seed=args.seed + i,
-                                 params=None if prod else info["parameters"], yaw_deg=yaw0 + delta, degradations=degr)
+                                 params=None if prod else info["parameters"], yaw_deg=yaw0 + delta, degradations=degr,
+                                 depth=False)
                 cfg_b = ReconstructConfig(mode=args.mode)
                 cfg_b.segment.coverage = not args.no_coverage
                 reconstruct(capb, jobb, cfg_b)
@@ -260,6 +262,8 @@ def main() -> None:
                 r["yaw_delta"] = delta
                 print(f"{'':>24} yaw +{delta:.0f} deg: front {r['yaw_iou']['front']:.4f}  right {r['yaw_iou']['right']:.4f}"
                       f"  top {r['yaw_iou']['top']:.4f}", flush=True)
+            for d in (cap, Path(tmp) / f"job{i}", Path(tmp) / f"cap{i}_yaw", Path(tmp) / f"job{i}_yaw"):
+                shutil.rmtree(d, ignore_errors=True)  # a capture is a few hundred MB
             if "sfm_s" in r:
                 print(f"{'':>24} sfm {r['sfm_s']:6.2f} s  registered {r['registered']}/{r['sfm_views']} (placed {r['placed']}/{r['views']})"
                       f"  reproj {r['reproj_px']:.3f} px  targets rms {r['corner_rms']:.3f} mm, edges {r['edge_pct']:+.2f} %"
