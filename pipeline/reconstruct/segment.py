@@ -288,7 +288,8 @@ PEEL_ALPHA = 0.5  # and the share of the product colour below which such a pixel
 
 
 def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, noise: float,
-                 band_px: int = 3, pixel_noise: float | None = None, peel_rounds: int = PEEL_ROUNDS) -> np.ndarray:
+                 band_px: int = 3, pixel_noise: float | None = None, peel_rounds: int = PEEL_ROUNDS,
+                 rim_test: bool = True) -> np.ndarray:
     """Put the boundary of a coarse ``mask`` where a pixel is half product, half background,
     with the background known exactly (clean plate).
 
@@ -302,7 +303,9 @@ def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, no
     The coarse mask can reach further out than the band: it fills a concave corner (under a
     bottle's cap) deeper than ``band_px``. So the pixels of the coarse interior that the new
     boundary reaches are tested in turn against the new mask's interior colours, and dropped
-    when they are background, for up to ``peel_rounds`` rounds.
+    when they are background, for up to ``peel_rounds`` rounds. Last (``rim_test``), the
+    pixels just outside the new boundary are tested against the colour one pixel inside it,
+    and join the product where they are more than half of it.
     """
     m8 = mask.astype(np.uint8)
     k = np.ones((3, 3), np.uint8)
@@ -339,6 +342,17 @@ def edge_matting(image: np.ndarray, mask: np.ndarray, background: np.ndarray, no
         if not drop.any():
             break
         out[ey[drop], ex[drop]] = False
+    if rim_test:
+        # The pixels just outside the new boundary, once more against the colour of the product
+        # nearest them (one pixel inside the new mask, not three inside the coarse one): a
+        # light rim next to a dark print reads as half background against the print's colour.
+        o8 = out.astype(np.uint8)
+        near_in = cv2.erode(o8, k)
+        if near_in.any():
+            oy, ox = np.nonzero((cv2.dilate(o8, k) > 0) & (o8 == 0))
+            g, _, a = _matte(I, Fs, Ds, background, noise, pixel_noise, near_in, oy, ox)
+            grow = g & (a > 0.5)
+            out[oy[grow], ox[grow]] = True
     out = _clean(out, 0.02)
     return fill_holes(out)
 

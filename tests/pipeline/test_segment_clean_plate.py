@@ -291,3 +291,33 @@ def test_boundary_coverage_puts_the_silhouette_edge_within_its_pixels():
     err_cov = np.abs([crossing(signed_distance_px(mask, coverage=cov), r) for r in rows] - truth)
     assert np.median(err_cov) < 0.05 and np.percentile(err_cov, 90) < 0.2 and err_cov.max() < 0.3, err_cov
     assert np.median(err_bin) > 3 * np.median(err_cov) and err_bin.max() > 0.5
+
+
+def test_rim_test_finds_missed_edge_pixels(tmp_path):
+    """A linear bottle on the CI rig (its default random appearance: a light rim beside darker
+    print): testing the pixels just outside the matted boundary against the colour one pixel
+    inside it finds edge pixels the band's test (colour three pixels inside the coarse mask)
+    missed, and adds fewer wrong ones than it finds."""
+    import functools
+
+    import pipeline.reconstruct.segment as seg
+
+    cap_dir = capture.simulate_capture(tmp_path / "cap", "040201", rig="ci", seed=9, depth=False)
+    cap = load_capture(cap_dir)
+    counts = {}
+    for rim in (False, True):
+        fp = fn = 0
+        matting = functools.partial(seg.edge_matting, rim_test=rim)
+        for v in cap.views:
+            t = _truth(cap_dir, v.name)
+            orig, seg.edge_matting = seg.edge_matting, matting
+            try:
+                m = seg.clean_plate_mask(v.read_image(), v.read_background(), SegmentConfig())
+            finally:
+                seg.edge_matting = orig
+            fp += int((m & ~t).sum())
+            fn += int((~m & t).sum())
+        counts[rim] = (fp, fn)
+    (fp0, fn0), (fp1, fn1) = counts[False], counts[True]
+    assert fn1 < 0.95 * fn0, counts  # measured: 1488 -> 1373 missed pixels over 25 views
+    assert fp1 + fn1 < fp0 + fn0, counts  # and 1311 -> 1348 false ones
