@@ -76,6 +76,7 @@ class MeasureConfig(StageConfig):
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
     fit_weight_per_mm: float = option(20.0, "Choosing among the classifier's candidates (`choose_candidate`): each scores ln(probability) - this x its front/side profile residual (mm RMS) - `top_weight_per_mm` x its top outline residual; a profile fit 0.1 mm worse costs a factor e^2 = 7.4 in the classifier's odds. Set on exact views and on reconstructions (docs/classifier.md, section The station's choice).", min=0.0, max=1000.0)
     require_features: bool = option(True, "Choosing among the candidates, leave out those whose measured parameters do not show the features that tell their archetype from its neighbours (the catalog's sampling predicate: bulges, domes, tapers of at least max(3 mm, 2%)), unless none does.")
+    feature_release_mm: float = option(1.0, "With require_features, the candidates whose features do not show are left out only when one that shows them fits within this much of the best fit (its residual weighed as in the choice, in mm of profile residual): a fit worse by more than that says the features are there, measured under the catalog's size.", min=0.0, max=100.0)
     feature_scale: float = option(1.0, "With require_features, the share of the catalog's visible size (max(3 mm, 2% of the largest size)) a measured feature must reach: below 1 leaves a margin for measurement error.", min=0.0, max=2.0)
     top_weight_per_mm: float = option(3.0, "The same for the top outline's residual (mm RMS), which is noisier than the profiles' (about 0.1 mm for the right archetype on exact views, 0.4 at worst): a candidate whose top outline cannot be compared takes the worst residual of the others.", min=0.0, max=1000.0)
 
@@ -599,7 +600,9 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     others' (an outline that cannot be checked earns nothing).
 
     With `require_features`, a candidate whose measured parameters fail its archetype's sampling
-    predicate (`shows_features`) is left out when another passes.
+    predicate (`shows_features`) is left out when another passes, unless every one that passes
+    fits worse than the best fit by more than `feature_release_mm` (in mm of profile residual,
+    the top outline's weighed as in the score).
 
     Then Occam's rule: an archetype with more parameters can fit whatever a simpler one of the
     same family and apical part fits (a 5-profile bottle with one profile on the line through
@@ -613,16 +616,26 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     ok = [i for i, f in enumerate(fits) if "rms_mm" in f]
     if not ok:
         return 0
-    if cfg.require_features:
-        # an archetype whose measured features would not show (a bulging box measured with
-        # bulges of 1 mm: the tents of a hull) is what its simpler neighbour is
-        shown = [i for i in ok if fits[i].get("shows_features") is not False]
-        ok = shown or ok
-    tops = [fits[i]["top_rms_mm"] for i in ok if fits[i].get("top_rms_mm") is not None]
-    worst_top = max(tops) if tops else 0.0
-
     def prof(i: int) -> float:
         return fits[i].get("profile_rms_mm", fits[i]["rms_mm"])
+
+    if cfg.require_features:
+        # an archetype whose measured features would not show (a bulging box measured with
+        # bulges of 1 mm: the tents of a hull) is what its simpler neighbour is, unless every
+        # neighbour that shows its own fits far worse
+        shown = [i for i in ok if fits[i].get("shows_features") is not False]
+        if shown:
+            tops = [fits[i]["top_rms_mm"] for i in ok if fits[i].get("top_rms_mm") is not None]
+            worst = max(tops) if tops else 0.0
+
+            def misfit(i: int) -> float:
+                top = fits[i].get("top_rms_mm")
+                return cfg.fit_weight_per_mm * prof(i) + cfg.top_weight_per_mm * (worst if top is None else top)
+
+            if min(misfit(i) for i in shown) <= min(misfit(i) for i in ok) + cfg.fit_weight_per_mm * cfg.feature_release_mm:
+                ok = shown
+    tops = [fits[i]["top_rms_mm"] for i in ok if fits[i].get("top_rms_mm") is not None]
+    worst_top = max(tops) if tops else 0.0
 
     def score(i: int) -> float:
         top = fits[i].get("top_rms_mm")

@@ -349,6 +349,15 @@ def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
     assert choose_candidate(fits, cfg) == 1
     assert choose_candidate(fits, MeasureConfig(require_features=False)) == 0
     assert choose_candidate(fits[:1], cfg) == 0  # none shows them: the fit still decides
+    # ... but not when every archetype that shows its features fits far worse (here a box
+    # 1.8 mm RMS worse than a curved bottle whose profiles were measured just under the
+    # catalog's size): the features are there
+    fits = [{"archetype": "050201", "p": 0.011, "profile_rms_mm": 0.658, "top_rms_mm": 0.483, "rms_mm": 0.81, "parameters": 12,
+             "shows_features": False},
+            {"archetype": "020102", "p": 0.003, "profile_rms_mm": 2.515, "top_rms_mm": 2.511, "rms_mm": 3.5, "parameters": 4,
+             "shows_features": True}]
+    assert choose_candidate(fits, cfg) == 0
+    assert choose_candidate(fits, MeasureConfig(feature_release_mm=3.0)) == 1
     # an outline that cannot be compared earns nothing: it takes the worst of the others'
     fits = [{"archetype": "020104", "p": 0.5, "profile_rms_mm": 0.08, "top_rms_mm": None, "rms_mm": 0.08, "parameters": 4},
             {"archetype": "040101", "p": 0.2, "profile_rms_mm": 0.002, "top_rms_mm": 0.13, "rms_mm": 0.13, "parameters": 5}]
