@@ -57,6 +57,7 @@ from pipeline.reconstruct import (ReconstructConfig, carve_hull, clip_roof, load
 from pipeline.reconstruct.planes import clip_above  # noqa: E402
 from pipeline.reconstruct.capture import BACKGROUNDS  # noqa: E402
 from pipeline.reconstruct.sfm import recover_views  # noqa: E402
+from pipeline.views import SIX_VIEWS, ViewsConfig, make_views  # noqa: E402
 
 
 def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 30000) -> np.ndarray:
@@ -94,12 +95,9 @@ def camera_errors(recovered: list, real: list) -> dict:
     return {"scale_pct": (scale - 1) * 100, "centre_mean": d.mean(), "centre_max": d.max()}
 
 
-VIEW_NAMES = ("front", "rear", "left", "right", "top", "bottom")
-
-
 def view_errors(job: Path, cap_dir: Path) -> dict:
     """Run the views stage on ``job`` and compare its six silhouettes with the truth mesh's."""
-    from pipeline.views import ViewsConfig, boundary_error_px, make_views, render_ortho, silhouette_iou
+    from pipeline.views import boundary_error_px, render_ortho, silhouette_iou
 
     make_views(job, ViewsConfig(color=False), capture_dir=cap_dir)
     doc = json.loads((job / "views" / "views.json").read_text())
@@ -107,7 +105,7 @@ def view_errors(job: Path, cap_dir: Path) -> dict:
     truth = trimesh.load(cap_dir / "truth" / "mesh.ply", force="mesh")
     truth.apply_transform(np.linalg.inv(pose))
     out = {}
-    for name in VIEW_NAMES:
+    for name in SIX_VIEWS:
         e = doc["views"][name]
         sil = cv2.imread(str(job / "views" / e["silhouette"]), 0) > 0
         ref = render_ortho(truth, name, e["mm_per_px"], origin_mm=np.asarray(e["origin_mm"]), size=sil.shape).silhouette
@@ -257,7 +255,7 @@ def main() -> None:
                 cfg_b = ReconstructConfig(mode=args.mode)
                 cfg_b.segment.coverage = not args.no_coverage
                 reconstruct(capb, jobb, cfg_b)
-                view_errors(jobb, capb)
+                make_views(jobb, ViewsConfig(color=False), capture_dir=capb)
                 r["yaw_iou"] = yaw_agreement(Path(tmp) / f"job{i}", jobb)
                 r["yaw_delta"] = delta
                 print(f"{'':>24} yaw +{delta:.0f} deg: front {r['yaw_iou']['front']:.4f}  right {r['yaw_iou']['right']:.4f}"
@@ -288,12 +286,12 @@ def main() -> None:
           f"  p95 {np.median([r['impl_p95'] for r in rows]):.3f} mm (ideal 1x: {np.median([r['impl1_mean'] for r in rows]):.3f}"
           f" / {np.median([r['impl1_p95'] for r in rows]):.3f})  method mean {np.median([r['method_mean'] for r in rows]):.3f} mm")
     if args.views or args.yaw:
-        ious = np.array([[r["views_err"][n]["iou"] for n in VIEW_NAMES] for r in rows])
-        bpx = np.array([[r["views_err"][n]["boundary_px"] for n in VIEW_NAMES] for r in rows])
+        ious = np.array([[r["views_err"][n]["iou"] for n in SIX_VIEWS] for r in rows])
+        bpx = np.array([[r["views_err"][n]["boundary_px"] for n in SIX_VIEWS] for r in rows])
         print(f"  views: IoU median {np.median(ious):.4f}, lowest {ious.min():.4f}; products with every view over 0.99:"
               f" {int((ious.min(1) > 0.99).sum())}/{len(rows)}; median boundary error (px) median {np.median(bpx):.2f},"
               f" largest {bpx.max():.2f}")
-        for j, n in enumerate(VIEW_NAMES):
+        for j, n in enumerate(SIX_VIEWS):
             print(f"    {n:>6}: IoU median {np.median(ious[:, j]):.4f}, lowest {ious[:, j].min():.4f};"
                   f" boundary px median {np.median(bpx[:, j]):.2f}, largest {bpx[:, j].max():.2f}")
     if args.yaw:

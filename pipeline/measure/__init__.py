@@ -616,8 +616,17 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     ok = [i for i, f in enumerate(fits) if "rms_mm" in f]
     if not ok:
         return 0
+
     def prof(i: int) -> float:
         return fits[i].get("profile_rms_mm", fits[i]["rms_mm"])
+
+    def worst_top_of(idx: list[int]) -> float:
+        tops = [fits[i]["top_rms_mm"] for i in idx if fits[i].get("top_rms_mm") is not None]
+        return max(tops) if tops else 0.0
+
+    def misfit(i: int, worst_top: float) -> float:
+        top = fits[i].get("top_rms_mm")
+        return cfg.fit_weight_per_mm * prof(i) + cfg.top_weight_per_mm * (worst_top if top is None else top)
 
     if cfg.require_features:
         # an archetype whose measured features would not show (a bulging box measured with
@@ -625,22 +634,13 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
         # neighbour that shows its own fits far worse
         shown = [i for i in ok if fits[i].get("shows_features") is not False]
         if shown:
-            tops = [fits[i]["top_rms_mm"] for i in ok if fits[i].get("top_rms_mm") is not None]
-            worst = max(tops) if tops else 0.0
-
-            def misfit(i: int) -> float:
-                top = fits[i].get("top_rms_mm")
-                return cfg.fit_weight_per_mm * prof(i) + cfg.top_weight_per_mm * (worst if top is None else top)
-
-            if min(misfit(i) for i in shown) <= min(misfit(i) for i in ok) + cfg.fit_weight_per_mm * cfg.feature_release_mm:
+            w = worst_top_of(ok)
+            if min(misfit(i, w) for i in shown) <= min(misfit(i, w) for i in ok) + cfg.fit_weight_per_mm * cfg.feature_release_mm:
                 ok = shown
-    tops = [fits[i]["top_rms_mm"] for i in ok if fits[i].get("top_rms_mm") is not None]
-    worst_top = max(tops) if tops else 0.0
+    worst_top = worst_top_of(ok)
 
     def score(i: int) -> float:
-        top = fits[i].get("top_rms_mm")
-        return (math.log(max(fits[i].get("p", 0.0), 1e-6)) - cfg.fit_weight_per_mm * prof(i)
-                - cfg.top_weight_per_mm * (worst_top if top is None else top))
+        return math.log(max(fits[i].get("p", 0.0), 1e-6)) - misfit(i, worst_top)
 
     k = max(ok, key=lambda i: (score(i), -fits[i].get("parameters", 0)))
     code = fits[k]["archetype"] or ""

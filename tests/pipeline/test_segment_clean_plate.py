@@ -293,7 +293,7 @@ def test_boundary_coverage_puts_the_silhouette_edge_within_its_pixels():
     assert np.median(err_bin) > 3 * np.median(err_cov) and err_bin.max() > 0.5
 
 
-def test_rim_test_finds_missed_edge_pixels(tmp_path):
+def test_rim_test_finds_missed_edge_pixels(tmp_path, monkeypatch):
     """A linear bottle on the CI rig (its default random appearance: a light rim beside darker
     print): testing the pixels just outside the matted boundary against the colour one pixel
     inside it finds edge pixels the band's test (colour three pixels inside the coarse mask)
@@ -304,17 +304,14 @@ def test_rim_test_finds_missed_edge_pixels(tmp_path):
 
     cap_dir = capture.simulate_capture(tmp_path / "cap", "040201", rig="ci", seed=9, depth=False)
     cap = load_capture(cap_dir)
+    matting = seg.edge_matting
     counts = {}
     for rim in (False, True):
+        monkeypatch.setattr(seg, "edge_matting", functools.partial(matting, rim_test=rim))
         fp = fn = 0
-        matting = functools.partial(seg.edge_matting, rim_test=rim)
         for v in cap.views:
             t = _truth(cap_dir, v.name)
-            orig, seg.edge_matting = seg.edge_matting, matting
-            try:
-                m = seg.clean_plate_mask(v.read_image(), v.read_background(), SegmentConfig())
-            finally:
-                seg.edge_matting = orig
+            m = seg.clean_plate_mask(v.read_image(), v.read_background(), SegmentConfig())
             fp += int((m & ~t).sum())
             fn += int((~m & t).sum())
         counts[rim] = (fp, fn)
