@@ -16,7 +16,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -165,12 +165,15 @@ class Rig:
     # ---------------------------------------------------------------- capture
     def capture(self, out_dir: str | Path, product: str | None = None, seed: int | None = None,
                 plan: CapturePlan | None = None, rig_json: dict | None = None, sku: str | None = None,
-                light_names: Sequence[str] | None = None) -> CaptureResult:
+                light_names: Sequence[str] | None = None,
+                on_frame: Callable[[Path, np.ndarray], None] | None = None) -> CaptureResult:
         """Run one capture into ``out_dir`` (``images/``, ``capture.json``, and ``rig.json`` if given).
 
         ``light_names`` name the light channels in capture.json (default: from ``rig_json``'s
-        ``lights``, else ``ch<n>``). Raises `CaptureError` (``device`` = the failing device,
-        ``captured`` = views saved).
+        ``lights``, else ``ch<n>``). ``on_frame(path, rgb)`` is called with every image once it
+        is written (the station keeps the decoded frames for the stages after the capture); an
+        error it raises is a warning in capture.json, never a failed capture. Raises
+        `CaptureError` (``device`` = the failing device, ``captured`` = views saved).
         """
         plan = plan or self.plan
         plan.validate()
@@ -184,9 +187,10 @@ class Rig:
             light_names = [light_names.get(c, f"ch{c}") for c in range(self.lights.channels)]
         with self._lock:
             self._cancel_idle()
-            return self._capture(out, product, sku, seed, plan, list(light_names or []))
+            return self._capture(out, product, sku, seed, plan, list(light_names or []), on_frame)
 
-    def _capture(self, out: Path, product, sku, seed, plan: CapturePlan, light_names: list[str]) -> CaptureResult:
+    def _capture(self, out: Path, product, sku, seed, plan: CapturePlan, light_names: list[str],
+                 on_frame: Callable[[Path, np.ndarray], None] | None = None) -> CaptureResult:
         t0 = time.monotonic()
         meta: dict = {
             "version": 1, "simulated": False, "product": {"id": product, "sku": sku}, "seed": seed,
@@ -251,6 +255,12 @@ class Rig:
                         continue
                     rel = f"images/{shot.view}.png"
                     write_png(out / rel, frame.image)
+                    if on_frame is not None:
+                        try:
+                            on_frame(out / rel, frame.image)
+                        except Exception as exc:  # noqa: BLE001 - a consumer's failure loses no image
+                            meta["warnings"].append(f"{rel} written, but not handed on: {exc}")
+                            on_frame = None
                     meta["views"].append({
                         "name": shot.view, "image": rel, "camera": cam.camera_id, "camera_index": shot.camera_index,
                         "turntable_index": p, "turntable_deg": float(angle), "turntable_deg_measured": pos.deg,

@@ -35,8 +35,21 @@ def _device_report(name: str, dev) -> dict[str, Any]:
                 "error": str(exc)}
 
 
+def _keep_frame(path: Path, rgb) -> None:
+    from pipeline.reconstruct.capture import FRAMES
+
+    FRAMES.put(path, rgb)
+
+
 class RigBackend:
     simulated = False
+    keep_frames = True
+    """Hand every frame to the process's image cache (`pipeline.reconstruct.capture.FRAMES`), so
+    that the stages after the capture do not decode the images again; off in a process that
+    only captures (worker role ``capture``)."""
+
+    def _on_frame(self):
+        return _keep_frame if self.keep_frames else None
 
     def capture(self, out_dir: Path, sku: str, job_id: int) -> Any:
         raise NotImplementedError
@@ -98,7 +111,7 @@ class SimRigBackend(RigBackend):
         rig = Rig(self.trigger, self.lights, self.turntable, cams, plan, idle_after_s=0)
         try:
             result = rig.capture(out_dir, product=scene.product.name, seed=seed, sku=sku,
-                                 light_names=[li.name for li in self.rig.lights])
+                                 light_names=[li.name for li in self.rig.lights], on_frame=self._on_frame())
         finally:
             rig._cancel_idle()
             for cam in cams:
@@ -168,7 +181,7 @@ class RealRigBackend(RigBackend):
         self.rig = rig_from_config(settings.rig, self.plan)
 
     def capture(self, out_dir: Path, sku: str, job_id: int):
-        result = self.rig.capture(out_dir, product=sku, sku=sku, rig_json=self.calibration)
+        result = self.rig.capture(out_dir, product=sku, sku=sku, rig_json=self.calibration, on_frame=self._on_frame())
         from pipeline.reconstruct.capture import BACKGROUND_DIR
 
         copy_background(Path(self.settings.calibration).parent / BACKGROUND_DIR, Path(out_dir))

@@ -178,6 +178,8 @@ class Worker:
                     self._estop_handled = True
                     return
 
+        # A worker that only captures hands no frames on: the stages after it run elsewhere.
+        self._with_rig(lambda rig: setattr(rig, "keep_frames", self.role == "all"))
         w = threading.Thread(target=watch, daemon=True, name="estop-watch")
         w.start()
         try:

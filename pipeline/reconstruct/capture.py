@@ -90,25 +90,29 @@ class View:
         return uv, z
 
     def read_image(self) -> np.ndarray:
-        """The view's image as (h, w, 3) uint8 RGB; `ImageError` when empty, unreadable or mis-sized."""
-        return read_rgb(self.image_path, (self.width, self.height))
+        """The view's image as (h, w, 3) uint8 RGB (read-only: see `FRAMES`); `ImageError` when
+        empty, unreadable or mis-sized."""
+        return FRAMES.read(self.image_path, (self.width, self.height))
 
     def read_background(self) -> np.ndarray | None:
         """The view's empty-rig image as (h, w, 3) uint8 RGB (read-only: shared with later
-        captures of the same rig, see `BackgroundCache`), or None when the capture has none."""
+        captures of the same rig, see `ImageCache`), or None when the capture has none."""
         if self.background_path is None:
             return None
         return BACKGROUNDS.read(self.background_path, (self.width, self.height))
 
 
-class BackgroundCache:
-    """Decoded empty-rig images, keyed by their files' content.
+class ImageCache:
+    """Decoded images, keyed by their files' content.
 
-    Every capture of a rig carries the same empty-rig images until the rig is calibrated again;
-    a station that processes job after job in one process decodes each of them once. Keyed by a
-    hash of the file's bytes (reading and hashing a PNG costs about a fortieth of decoding it), so
-    a changed background is never served stale. At most ``max_bytes`` of images are kept, the
-    least recently used dropped first."""
+    Every capture of a rig carries the same empty-rig images until the rig is calibrated again
+    (`BACKGROUNDS`); the capture's own images are decoded once per job although the stages
+    after the capture read them again, and the camera that took them already held them
+    decoded (`FRAMES`, filled by `put`). Keyed by the SHA-256 of the file's bytes (reading
+    and hashing a PNG costs about a twentieth of decoding it), so a changed file is never
+    served stale: the files stay the only record, the cache only saves decoding them. At most
+    ``max_bytes`` of images are kept, the least recently used dropped first. Images served
+    are read-only (shared by every reader)."""
 
     def __init__(self, max_bytes: int = 768 << 20):
         import threading
@@ -120,29 +124,62 @@ class BackgroundCache:
         self._lock = threading.Lock()
         self.hits = self.misses = 0
 
-    def read(self, path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    @staticmethod
+    def _key(data: bytes) -> bytes:
         import hashlib
 
-        data = _read_bytes(Path(path))
-        key = hashlib.blake2b(data, digest_size=16).digest()
+        return hashlib.sha256(data).digest()  # hardware-accelerated: 1.2 GB/s here, blake2b 0.5
+
+    def _get(self, key: bytes) -> np.ndarray | None:
         with self._lock:
             img = self._items.get(key)
             if img is not None:
                 self._items.move_to_end(key)
+            return img
+
+    def _keep(self, key: bytes, img: np.ndarray) -> None:
+        with self._lock:
+            if key not in self._items:
+                self._items[key] = img
+                self._bytes += img.nbytes
+            while self._bytes > self.max_bytes and len(self._items) > 1:
+                _, old = self._items.popitem(last=False)
+                self._bytes -= old.nbytes
+
+    def read(self, path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+        """The image file at ``path`` as (h, w, 3) uint8 RGB, decoded only when the cache does
+        not hold its content; `ImageError` as `read_rgb`."""
+        data = _read_bytes(Path(path))
+        key = self._key(data)
+        img = self._get(key)
+        with self._lock:
+            if img is None:
+                self.misses += 1
+            else:
                 self.hits += 1
         if img is None:
             img = _decode_rgb(Path(path), data)
             img.setflags(write=False)
-            with self._lock:
-                self.misses += 1
-                if key not in self._items:
-                    self._items[key] = img
-                    self._bytes += img.nbytes
-                while self._bytes > self.max_bytes and len(self._items) > 1:
-                    _, old = self._items.popitem(last=False)
-                    self._bytes -= old.nbytes
+            self._keep(key, img)
         _check_size(Path(path), img, size)
         return img
+
+    def put(self, path: Path, rgb: np.ndarray) -> None:
+        """Keep ``rgb`` as the decoded content of the image file just written to ``path`` (a
+        camera's frame, written losslessly): later reads of that file skip the decoding. The
+        file is read back and hashed, so the entry is keyed by what was written; a file that
+        changes later misses the cache."""
+        rgb = np.asarray(rgb)
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"a frame for {path} must be (h, w, 3) uint8 RGB, got {rgb.dtype} {rgb.shape}")
+        img = rgb.copy()
+        img.setflags(write=False)
+        self._keep(self._key(_read_bytes(Path(path))), img)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+            self._bytes = 0
 
 
 def _read_bytes(path: Path) -> bytes:
@@ -170,7 +207,11 @@ def _check_size(path: Path, img: np.ndarray, size: tuple[int, int] | None) -> No
 
 
 #: The process's cache of empty-rig images.
-BACKGROUNDS = BackgroundCache()
+BACKGROUNDS = ImageCache(768 << 20)
+#: The process's cache of capture images: filled by the capture (`ImageCache.put`) where it runs
+#: in the same process, and by the first stage that reads them; about two captures of the
+#: default rig (75 views of 1280 x 960).
+FRAMES = ImageCache(640 << 20)
 
 
 def read_rgb(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:

@@ -79,6 +79,25 @@ def test_capture_writes_images_and_metadata(station, tmp_path):
     assert station.emu.trigger_model.fires == 3
 
 
+def test_every_written_frame_is_handed_on_and_a_failing_consumer_loses_nothing(station, tmp_path):
+    handed = {}
+    res = station.rig.capture(tmp_path / "a", on_frame=lambda path, rgb: handed.setdefault(path.name, rgb.copy()))
+    assert sorted(handed) == sorted(f"{v['name']}.png" for v in res.views)
+    for name, rgb in handed.items():  # exactly what the file holds (PNG is lossless)
+        np.testing.assert_array_equal(cv2.imread(str(tmp_path / "a" / "images" / name))[:, :, ::-1], rgb)
+
+    calls = []
+
+    def broken(path, rgb):
+        calls.append(path.name)
+        raise MemoryError("cache full")
+
+    res = station.rig.capture(tmp_path / "b", on_frame=broken)
+    meta = json.loads((tmp_path / "b" / "capture.json").read_text())
+    assert meta["status"] == "ok" and len(_saved(tmp_path / "b")) == 9 and len(calls) == 1
+    assert meta["warnings"] == ["images/c00_t00.png written, but not handed on: cache full"]
+
+
 def test_sequence_mode_programs_delays(station, tmp_path):
     plan = station.plan
     plan.trigger_mode = "sequence"

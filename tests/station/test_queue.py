@@ -28,6 +28,12 @@ def test_capture_reaches_done_with_report_and_outputs(station):
     assert len(images) == N_CAMERAS
     img = cv2.imread(str(images[0]))
     assert img.shape == (240, 320, 3) and img.std() > 5          # a rendered view, not a blank frame
+    from pipeline.reconstruct.capture import FRAMES
+
+    misses = FRAMES.misses
+    for p in images:   # the capture handed its frames on: the stages after it decode none of them
+        assert (FRAMES.read(p) == cv2.imread(str(p))[:, :, ::-1]).all()
+    assert FRAMES.misses == misses
     meta = json.loads((folder / "capture" / "capture.json").read_text())
     assert meta["status"] == "ok" and meta["product"]["sku"] == "SKU-0001"
     assert (folder / "capture" / "rig.json").is_file()
@@ -55,6 +61,20 @@ def test_capture_reaches_done_with_report_and_outputs(station):
     names = {d["name"]: d for d in devs["devices"]}
     assert names["trigger box"]["ok"] and names["light controller"]["ok"] and names["turntable"]["ok"]
     assert sum(d["kind"] == "camera" for d in devs["devices"]) == N_CAMERAS
+
+
+def test_a_worker_that_only_captures_keeps_no_frames(station):
+    from station.rig import backend
+
+    station.start_worker("capture")
+    jid = station.client.post("/api/v1/captures", json={"sku": "SKU-CAP"}).json()["id"]
+    t_end = time.monotonic() + 60
+    while "capture" not in (station.client.get(f"/api/v1/jobs/{jid}").json().get("timings_s") or {}):
+        assert time.monotonic() < t_end, "the capture did not finish"
+        time.sleep(0.05)
+    job = station.client.get(f"/api/v1/jobs/{jid}").json()
+    assert job["state"] == "queued" and job["next_stage"] == "reconstruct"   # left for a processing worker
+    assert backend(station.settings).keep_frames is False
 
 
 def test_device_fault_fails_with_device_named_and_retry_succeeds(station):

@@ -1,4 +1,4 @@
-"""The cache of decoded empty-rig images: served by content, never stale, bounded."""
+"""The cache of decoded images (empty-rig images, capture frames): served by content, never stale, bounded."""
 from __future__ import annotations
 
 import cv2
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import ImageError
-from pipeline.reconstruct.capture import BackgroundCache
+from pipeline.reconstruct.capture import ImageCache
 
 
 def _png(path, value, size=(40, 30)):
@@ -17,7 +17,7 @@ def _png(path, value, size=(40, 30)):
 
 
 def test_same_content_is_decoded_once_and_changed_content_again(tmp_path):
-    c = BackgroundCache()
+    c = ImageCache()
     a, b = tmp_path / "a.png", tmp_path / "b.png"
     _png(a, 100)
     _png(b, 100)  # another capture's copy of the same empty-rig image
@@ -32,7 +32,7 @@ def test_same_content_is_decoded_once_and_changed_content_again(tmp_path):
 
 
 def test_errors_name_the_file_and_the_cache_stays_bounded(tmp_path):
-    c = BackgroundCache(max_bytes=2 * 40 * 30 * 3)
+    c = ImageCache(max_bytes=2 * 40 * 30 * 3)
     p = tmp_path / "v.png"
     _png(p, 10)
     with pytest.raises(ImageError, match=r"v\.png is 40x30 px but its camera in rig.json is 64x48"):
@@ -49,3 +49,22 @@ def test_errors_name_the_file_and_the_cache_stays_bounded(tmp_path):
         _png(tmp_path / f"{k}.png", 20 * k)
         c.read(tmp_path / f"{k}.png")
     assert len(c._items) == 2 and c._bytes <= c.max_bytes
+
+
+def test_a_frame_put_by_the_capture_is_served_without_decoding_until_its_file_changes(tmp_path):
+    c = ImageCache()
+    p = tmp_path / "c00_t00.png"
+    frame = _png(p, 60)[:, :, ::-1]  # the camera's frame (RGB) that the capture wrote
+    c.put(p, frame)
+    x = c.read(p, (40, 30))
+    assert (c.hits, c.misses) == (1, 0)
+    assert np.array_equal(x, frame) and not x.flags.writeable
+    frame[0, 0] = 0  # the capture's own array may be reused: the cache holds a copy
+    assert tuple(x[0, 0]) == (255 - 60, 0, 60)
+    _png(p, 61)  # overwritten (a capture retaken): decoded again, never the old frame
+    assert int(c.read(p)[5, 5, 0]) == 61 and c.misses == 1
+    with pytest.raises(ValueError, match=r"c00_t00\.png must be \(h, w, 3\) uint8 RGB"):
+        c.put(p, np.zeros((30, 40), np.float32))
+    c.clear()
+    c.read(p)
+    assert c.misses == 2
