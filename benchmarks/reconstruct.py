@@ -8,6 +8,8 @@ For every product (random catalog products from ``--seed``, or the real scans wi
   seconds           the stage (segmentation, calibration check, carving, meshing); "warm" where
                     the capture's empty-rig images were already decoded by an earlier product
                     (as in a running station: every capture of a rig carries the same ones);
+                    "held": the stage run again with the capture's images already decoded, as
+                    in a station whose capture hands its frames on (calibrated mode);
   impl mean / p95   reconstruction against the ideal hull: the truth masks rendered at twice the
                     cameras' resolution, carved at half the voxel ("1x": the capture's own
                     truth masks, whose pixel staircase is itself 0.05-0.1 mm off);
@@ -55,7 +57,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipeline.reconstruct import (ReconstructConfig, carve_hull, clip_roof, load_capture, mesh_hull, read_images,  # noqa: E402
                                   reconstruct, reconstruct_from_masks)
 from pipeline.reconstruct.planes import clip_above  # noqa: E402
-from pipeline.reconstruct.capture import BACKGROUNDS  # noqa: E402
+from pipeline.reconstruct.capture import BACKGROUNDS, FRAMES  # noqa: E402
 from pipeline.reconstruct.sfm import recover_views  # noqa: E402
 from pipeline.views import SIX_VIEWS, ViewsConfig, make_views  # noqa: E402
 
@@ -143,6 +145,7 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
     sfm = None
     warm = None
     stage_times: dict = {}
+    held_s, held_times = None, {}
     t0 = time.perf_counter()
     top = None
     if truth_masks and mode == "calibrated":
@@ -155,8 +158,18 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
         rec, _ = reconstruct_from_masks(rv, [by[v.name] for v in rv], cap.plate_diameter, exact)
     else:
         hits = BACKGROUNDS.hits
+        FRAMES.clear()  # the images decoded from the capture folder (`station process`)
         res = reconstruct(cap_dir, job, cfg)
         warm = BACKGROUNDS.hits > hits
+        if mode == "calibrated":
+            # Again with the frames already decoded, as in a station whose capture hands them
+            # on (`drivers.Rig.capture(on_frame=)`): the same state as after the first run's reads.
+            t1 = time.perf_counter()
+            held = reconstruct(cap_dir, job.with_name(job.name + "_held"), cfg)
+            held_s = time.perf_counter() - t1
+            held_times = held["timings_s"]
+            shutil.rmtree(job.with_name(job.name + "_held"))
+            t0 += held_s  # not counted in the first run's seconds
         rec = trimesh.load(job / "reconstruct" / "mesh.ply", force="mesh")
         top = res["results"].get("top_plane")
         stage_times = res["timings_s"]
@@ -195,7 +208,8 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
             "impl1_mean": d1.mean(), "impl1_p95": np.percentile(d1, 95), "method_mean": dm.mean(),
             "method_p95": np.percentile(dm, 95), "archetype": info.get("archetype"), "views": len(cap.views),
             "backgrounds": {None: "", True: "warm", False: "cold"}[warm],
-            "roof_cut_mm": top["clipped_mm"] if top else 0.0, "stage_times": stage_times, **out}
+            "roof_cut_mm": top["clipped_mm"] if top else 0.0, "stage_times": stage_times,
+            "held_s": held_s, "held_times": held_times, **out}
 
 
 def main() -> None:
@@ -235,7 +249,8 @@ def main() -> None:
             del fm
             r["product"] = Path(prod).stem if prod else r["archetype"]
             rows.append(r)
-            print(f"{r['product']!s:>24} views {r['views']:3d}  {r['seconds']:6.2f} s {r['backgrounds']:>4}  impl {r['impl_mean']:.3f}/{r['impl_p95']:.3f} mm"
+            held = f" ({r['held_s']:.2f} held)" if r["held_s"] is not None else ""
+            print(f"{r['product']!s:>24} views {r['views']:3d}  {r['seconds']:6.2f} s {r['backgrounds']:>4}{held}  impl {r['impl_mean']:.3f}/{r['impl_p95']:.3f} mm"
                   f" (1x {r['impl1_mean']:.3f}/{r['impl1_p95']:.3f})"
                   f"  method {r['method_mean']:.3f}/{r['method_p95']:.3f} mm  roof cut {r['roof_cut_mm']:.2f} mm", flush=True)
             if args.views or args.yaw:
@@ -277,6 +292,12 @@ def main() -> None:
     if warm:  # the empty-rig images decoded by an earlier job of the same process (a running station)
         print(f"  seconds with the empty-rig images already decoded: {np.median(warm):.2f} (n={len(warm)}); "
               f"decoding them too: {np.median([r['seconds'] for r in rows if r['backgrounds'] == 'cold']):.2f}")
+    held = [r["held_s"] for r in rows if r["held_s"] is not None]
+    if held:  # every product's second run: its empty-rig images were decoded by its first
+        print(f"  seconds with the empty-rig images decoded and the frames handed on by the capture (held): "
+              f"{np.median(held):.2f} (n={len(held)}), steps: " + ", ".join(
+                  f"{k} {np.median([r['held_times'].get(k, 0.0) for r in rows if r['held_times']]):.2f}"
+                  for k in rows[0]["held_times"] if k != "total"))
     steps = [k for k in (rows[0]["stage_times"] if rows else {}) if k != "total"]
     warm_rows = [r for r in rows if r["backgrounds"] == "warm"] or rows
     if steps:
