@@ -36,6 +36,7 @@ product cut off by the view border raise `EmptyViewError` / `CutOffError`.
 from __future__ import annotations
 
 import itertools
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,7 +51,7 @@ from pipeline.measure.fit import _rows, profile_residual, refine, refine_diagona
 from pipeline.measure.silhouette import Profile, View, load_views, product_blob, top_radial, vertical_profile
 from pipeline.stage import StageConfig, open_stage, option, write_json
 
-__all__ = ["MeasureConfig", "measure_views", "measure", "measure_candidate", "choose_candidate", "MeasureError", "EmptyViewError", "CutOffError",
+__all__ = ["MeasureConfig", "measure_views", "measure", "measure_candidate", "measure_candidates", "choose_candidate", "MeasureError", "EmptyViewError", "CutOffError",
            "UnmeasurableError", "revolve_profile", "top_rim", "recessed_lid"]
 
 STAGE = "measure"
@@ -78,6 +79,7 @@ class MeasureConfig(StageConfig):
     require_features: bool = option(True, "Choosing among the candidates, leave out those whose measured parameters do not show the features that tell their archetype from its neighbours (the catalog's sampling predicate: bulges, domes, tapers of at least max(3 mm, 2%)), unless none does.")
     feature_release_mm: float = option(1.0, "With require_features, the candidates whose features do not show are left out only when one that shows them fits within this much of the best fit (its residual weighed as in the choice, in mm of profile residual): a fit worse by more than that says the features are there, measured under the catalog's size.", min=0.0, max=100.0)
     feature_scale: float = option(1.0, "With require_features, the share of the catalog's visible size (max(3 mm, 2% of the largest size)) a measured feature must reach: below 1 leaves a margin for measurement error.", min=0.0, max=2.0)
+    workers: int = option(2, "Candidate archetypes measured side by side in this many worker processes (1: one after the other in the stage's own process). The fits are interpreted Python over numpy, which threads would not run side by side.", min=1, max=16)
     top_weight_per_mm: float = option(3.0, "The same for the top outline's residual (mm RMS), which is noisier than the profiles' (about 0.1 mm for the right archetype on exact views, 0.4 at worst): a candidate whose top outline cannot be compared takes the worst residual of the others.", min=0.0, max=1000.0)
 
 
@@ -681,6 +683,87 @@ def shows_features(code: str, params: dict[str, float], scale: float = 1.0) -> b
         return None
 
 
+#: Candidate errors that leave the other candidates to be compared (anything else is a fault).
+_CANDIDATE_ERRORS = (MeasureError, ValueError, ArithmeticError)
+
+
+def _candidate_task(views: dict[str, View], code: str, p: float, cfg: MeasureConfig, rotational: bool | None):
+    """`measure_candidate` in a worker process: ("ok", (doc, entry)) or ("error", message) for
+    an archetype these views cannot be measured as (an exception object need not survive the
+    trip back)."""
+    try:
+        return "ok", measure_candidate(views, code, p, cfg, rotational)
+    except _CANDIDATE_ERRORS as exc:
+        return "error", f"{type(exc).__name__}: {exc}"
+
+
+_POOL: Any = None
+_POOL_LOCK = threading.Lock()
+
+
+def _worker_pool(workers: int):
+    """The process's pool of measurement workers (started once, kept for later jobs: a worker
+    takes about a second to import the stage). Spawned, not forked: the station's process runs
+    threads."""
+    global _POOL
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers != workers:
+            if _POOL is not None:
+                _POOL.shutdown(wait=False, cancel_futures=True)
+            _POOL = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        return _POOL
+
+
+def _drop_pool(pool) -> None:
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is pool:
+            _POOL = None
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+def measure_candidates(views: dict[str, View], codes: list[str], probs: dict[str, float], cfg: MeasureConfig,
+                       rotational: bool | None = None, warn=None) -> tuple[list, list]:
+    """Every candidate archetype of ``codes`` measured (`measure_candidate`), ``cfg.workers`` at a
+    time in worker processes, the largest fits first: (documents, entries for
+    `choose_candidate`), in the order of ``codes``. A candidate these views cannot be measured
+    as gets document None and an entry with its ``error``. When the workers cannot run (a
+    worker that died, a system without processes), the rest are measured here, one after the
+    other, and ``warn`` says so."""
+    out: list = [None] * len(codes)
+    if cfg.workers > 1 and len(codes) > 1:
+        from concurrent.futures.process import BrokenProcessPool
+
+        # Largest first (the most parameters: the slowest fits), so that the two workers end together.
+        order = sorted(range(len(codes)), key=lambda i: -len(_archetype(codes[i]).params))
+        pool = None
+        try:
+            pool = _worker_pool(min(cfg.workers, len(codes)))
+            futs = {i: pool.submit(_candidate_task, views, codes[i], probs.get(codes[i], 0.0), cfg, rotational) for i in order}
+            for i, fut in futs.items():
+                out[i] = fut.result()
+        except (BrokenProcessPool, OSError, RuntimeError) as exc:
+            if pool is not None:
+                _drop_pool(pool)
+            if warn is not None:
+                warn(f"the candidates were measured one after the other: the measurement workers could not run ({type(exc).__name__}: {exc})")
+    for i, c in enumerate(codes):
+        if out[i] is None:
+            out[i] = _candidate_task(views, c, probs.get(c, 0.0), cfg, rotational)
+    docs, fits = [], []
+    for c, (status, value) in zip(codes, out):
+        if status == "ok":
+            docs.append(value[0])
+            fits.append(value[1])
+        else:
+            docs.append(None)
+            fits.append({"archetype": c, "p": probs.get(c, 0.0), "error": value})
+    return docs, fits
+
+
 def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
                   rotational: bool | None = None, candidates: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """Run the measurement stage on ``job_dir/views`` for archetype ``code``; writes
@@ -705,18 +788,11 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
                     config=cfg) as st:
         views = load_views(views_dir)
         with st.timed("measure"):
-            docs, fits = [], []
-            for c in codes:
-                try:
-                    d, f = measure_candidate(views, c, probs.get(c, 0.0), cfg, rotational)
-                except Exception as exc:  # one candidate that cannot be measured does not end the stage
-                    if len(codes) == 1 or not isinstance(exc, (MeasureError, ValueError, ArithmeticError)):
-                        raise
-                    docs.append(None)
-                    fits.append({"archetype": c, "p": probs.get(c, 0.0), "error": f"{type(exc).__name__}: {exc}"})
-                    continue
-                docs.append(d)
-                fits.append(f)
+            if len(codes) == 1:
+                d, f = measure_candidate(views, code, probs.get(code, 0.0), cfg, rotational)
+                docs, fits = [d], [f]
+            else:
+                docs, fits = measure_candidates(views, codes, probs, cfg, rotational, st.warn)
             if all(d is None for d in docs):
                 raise MeasureError("none of the candidate archetypes could be measured: "
                                    + "; ".join(f"{f['archetype']}: {f['error']}" for f in fits))

@@ -279,6 +279,33 @@ def test_candidates_are_measured_and_the_best_fit_kept(job_factory):
     assert abs(doc["parameters"]["height"] - truth["height"]) < 0.5
 
 
+def test_candidates_measured_in_worker_processes_match_one_after_the_other(job_factory, monkeypatch):
+    from concurrent.futures.process import BrokenProcessPool
+
+    import pipeline.measure as M
+
+    job, _, _ = job_factory("040301", seed=3)
+    views = load_views(job / "views")
+    codes = ["050101", "040301", "040401"]
+    probs = {"050101": 0.5, "040301": 0.3, "040401": 0.2}
+    docs1, fits1 = M.measure_candidates(views, codes, probs, M.MeasureConfig(workers=1))
+    docs2, fits2 = M.measure_candidates(views, codes, probs, M.MeasureConfig(workers=2))
+    assert [f["archetype"] for f in fits2] == codes          # in the order asked, whatever ran first
+    assert fits2 == fits1 and [d["parameters"] for d in docs2] == [d["parameters"] for d in docs1]
+
+    class Broken:  # workers that died (killed for memory, say)
+        def submit(self, *a, **k):
+            raise BrokenProcessPool("a child process terminated abruptly")
+
+        def shutdown(self, **k):
+            pass
+
+    monkeypatch.setattr(M, "_worker_pool", lambda n: Broken())
+    said = []
+    docs3, fits3 = M.measure_candidates(views, codes, probs, M.MeasureConfig(workers=2), warn=said.append)
+    assert fits3 == fits1 and len(said) == 1 and "one after the other" in said[0] and "BrokenProcessPool" in said[0]
+
+
 def test_choose_candidate_weighs_the_classifier_odds_by_the_fit():
     import math
 
