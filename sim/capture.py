@@ -15,7 +15,7 @@ import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -266,6 +266,7 @@ def simulate_capture(
     depth: bool = True,
     product_id: str | None = None,
     background: bool = True,
+    on_frame: Callable[[Path, np.ndarray], None] | None = None,
 ) -> Path:
     """Capture ``product`` on ``rig`` and write the capture folder ``out_dir``; returns it.
 
@@ -283,6 +284,8 @@ def simulate_capture(
     background : write ``background/``: every view of the empty rig, as the rig's calibration
         capture (the plate without a product, same cameras, turntable positions and lights)
         recorded it; the segmentation differences each image against its view's background.
+    on_frame : called with (path, RGB image) of every view's image once it is written, as a
+        camera's frame is handed on (`drivers.Rig.capture`); from the writing threads.
     """
     started = time.time()
     rig = rig_preset(rig) if isinstance(rig, str) else rig
@@ -300,6 +303,8 @@ def simulate_capture(
         # sensor model runs beside the renderer
         img = apply_sensor(clean, scene.degradations, view_noise_seed(seed, view.camera_index, view.turntable_index))
         write_image(out / view.image, img)
+        if on_frame is not None:
+            on_frame(out / view.image, img)
 
     def finish_background(view: View, clean: np.ndarray) -> None:
         img = apply_sensor(clean, scene.degradations, background_noise_seed(view.camera_index, view.turntable_index))

@@ -122,6 +122,7 @@ def run_one(item: Item, cfg: BenchConfig, rig) -> dict[str, Any]:
     """Capture, process and validate one product; its bench.json entry."""
     from sim.capture import simulate_capture
     from station.process import process_capture
+    from station.rig import keep_frame
 
     root = cfg.out / "products" / item.id
     entry: dict[str, Any] = {"id": item.id, "source": item.source, "product": item.product,
@@ -132,7 +133,9 @@ def run_one(item: Item, cfg: BenchConfig, rig) -> dict[str, Any]:
         cap = root / "capture"
         if not (cap / "capture.json").is_file():
             shutil.rmtree(cap, ignore_errors=True)
-            simulate_capture(cap, item.product, rig=rig, seed=seed, params=item.params, depth=False)
+            # the frames handed on as the station's own capture hands them (`station.rig`)
+            simulate_capture(cap, item.product, rig=rig, seed=seed, params=item.params, depth=False,
+                             on_frame=keep_frame)
         entry["capture_s"] = round(time.perf_counter() - t0, 3)
         code = item.expected.get("archetype") if cfg.given_code else None
         report = process_capture(cap, root / "job", archetype=code)
@@ -199,6 +202,9 @@ def summarize(entries: list[dict[str, Any]]) -> dict[str, Any]:
                                  "count": len(errs)},
             "seconds_total": {"median": _med([e["seconds"] for e in ok]),
                               "max": max((e["seconds"] for e in ok), default=None)},
+            "seconds_processing": {"median": _med([e["timings_s"]["total"] for e in ok if "total" in (e.get("timings_s") or {})]),
+                                   "max": max((e["timings_s"]["total"] for e in ok if "total" in (e.get("timings_s") or {})),
+                                              default=None)},
             "stage_seconds_median": {st: _med([e["timings_s"][st] for e in ok if st in (e.get("timings_s") or {})])
                                      for st in ("reconstruct", "views", "classify", "measure", "model", "validate")},
             "peak_mb": max((e.get("peak_mb", 0.0) for e in es), default=None),
@@ -294,7 +300,7 @@ def write_markdown(out: Path, doc: dict[str, Any]) -> Path:
     lines = ["# Benchmark", "", f"Run of {len(doc['products'])} products in {doc['wall_s']:.0f} s "
              f"(config: `{json.dumps(doc['config'])}`).", ""]
     for source, s in doc["summary"].items():
-        d, t = s["deviation_mm"], s["seconds_total"]
+        d, t, tp = s["deviation_mm"], s["seconds_total"], s.get("seconds_processing") or {}
         lines += [f"## {source} products", "", "| figure | value | paper |", "|---|---|---|",
                   f"| products (failed) | {s['products']} ({s['failed']}) | |",
                   f"| catalogable decision | {_fmt_rate(s['catalogable'])} | |",
@@ -304,7 +310,8 @@ def write_markdown(out: Path, doc: dict[str, Any]) -> Path:
                   f"| deviation, median of medians | {d['median_of_medians']} mm | under 1 mm |",
                   f"| deviation, median of means | {d['median_of_means']} mm | under 1 mm |",
                   f"| parameter error median / p95 | {s['param_abs_err_mm']['median']} / {s['param_abs_err_mm']['p95']} mm | |",
-                  f"| seconds per product, median (max) | {t['median']} ({t['max']}) | about 20 s |",
+                  f"| seconds per product from the images, median (max) | {tp.get('median')} ({tp.get('max')}) | about 20 s |",
+                  f"| seconds per product with the simulated capture's rendering, median (max) | {t['median']} ({t['max']}) | |",
                   f"| peak memory | {s['peak_mb']} MB | |", ""]
         lines += ["| family | products | archetype | family | median of means (mm) |", "|---|---|---|---|---|"]
         for f, v in s["per_family"].items():

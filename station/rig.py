@@ -35,7 +35,9 @@ def _device_report(name: str, dev) -> dict[str, Any]:
                 "error": str(exc)}
 
 
-def _keep_frame(path: Path, rgb) -> None:
+def keep_frame(path: Path, rgb) -> None:
+    """Keep a frame just written to ``path`` decoded for the stages after the capture
+    (`pipeline.reconstruct.capture.FRAMES`)."""
     from pipeline.reconstruct.capture import FRAMES
 
     FRAMES.put(path, rgb)
@@ -49,7 +51,7 @@ class RigBackend:
     only captures (worker role ``capture``)."""
 
     def _on_frame(self):
-        return _keep_frame if self.keep_frames else None
+        return keep_frame if self.keep_frames else None
 
     def capture(self, out_dir: Path, sku: str, job_id: int) -> Any:
         raise NotImplementedError

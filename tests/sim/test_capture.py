@@ -127,8 +127,13 @@ def test_same_seed_is_byte_identical(tmp_path):
 
     prod = from_trimesh(box, "box")
     a = simulate_capture(tmp_path / "a", prod, rig, seed=11)
-    b = simulate_capture(tmp_path / "b", prod, rig, seed=11)
+    handed = {}
+    b = simulate_capture(tmp_path / "b", prod, rig, seed=11, on_frame=lambda path, rgb: handed.setdefault(path.name, rgb))
     c = simulate_capture(tmp_path / "c", prod, rig, seed=12, truth=False)
+    assert sorted(handed) == sorted(p.name for p in (b / "images").glob("*.png"))   # every view's image, once
+    import cv2
+
+    assert all((cv2.imread(str(b / "images" / n))[:, :, ::-1] == rgb).all() for n, rgb in handed.items())
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     assert len(files) > 3 * 25
     for rel in files:
