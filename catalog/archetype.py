@@ -61,9 +61,11 @@ class Archetype:
     def defaults(self) -> dict[str, float]:
         return self.schema.defaults()
 
-    def validate(self, params: Mapping[str, float] | None = None, rotational: bool = False) -> dict[str, float]:
+    def validate(self, params: Mapping[str, float] | None = None, rotational: bool = False,
+                 free_sizes: bool = False) -> dict[str, float]:
         """Defaults filled in for what `params` leaves out is NOT done here: every parameter
-        must be given (use `resolve` to start from the defaults)."""
+        must be given (use `resolve` to start from the defaults). `free_sizes`: see
+        `ParamSchema.validate`."""
         values = dict(params or {})
         if rotational:
             if self.circular is None:
@@ -72,7 +74,7 @@ class Archetype:
                     f"only families {', '.join(ROTATIONAL_FAMILIES)} do"
                 )
             values = self.circular(values)
-        return self.schema.validate(values, self.code)
+        return self.schema.validate(values, self.code, free_sizes)
 
     def resolve(self, overrides: Mapping[str, float] | None = None, rotational: bool = False) -> dict[str, float]:
         """The defaults with `overrides` applied, validated."""
@@ -98,11 +100,12 @@ class Archetype:
         raise ParameterError(f"archetype {self.code}: no random rotational parameter set in {tries} draws passes "
                              f"the sampling predicate")
 
-    def build(self, params: Mapping[str, float] | None = None, rotational: bool = False):
-        """Build the model from a full parameter set (None: the defaults)."""
+    def build(self, params: Mapping[str, float] | None = None, rotational: bool = False, free_sizes: bool = False):
+        """Build the model from a full parameter set (None: the defaults); `free_sizes`: lengths
+        outside their ranges are built as given (`ParamSchema.validate`)."""
         from catalog.model import Model
 
-        values = self.resolve(None, rotational) if params is None else self.validate(params, rotational)
+        values = self.resolve(None, rotational) if params is None else self.validate(params, rotational, free_sizes)
         return Model(self, values, rotational=rotational)
 
     def as_dict(self) -> dict:

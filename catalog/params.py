@@ -71,6 +71,12 @@ def _fmt(x: float) -> str:
     return f"{x:.6g}"
 
 
+def is_size(p: "Param") -> bool:
+    """Whether a parameter is a length (mm): its range is the catalog's envelope of product
+    sizes, not a condition of the shape."""
+    return p.unit == "mm"
+
+
 # Random sampling draws products whose features are visible: a sampling predicate
 # (`ParamSchema.accept`) asks every feature that tells an archetype from its neighbours in the
 # catalog (a slope change between profiles, a taper, a bend, a dome, a rounded edge) to move
@@ -135,8 +141,12 @@ class ParamSchema:
                 return p
         raise KeyError(name)
 
-    def validate(self, values: Mapping[str, float], code: str = "") -> dict[str, float]:
+    def validate(self, values: Mapping[str, float], code: str = "", free_sizes: bool = False) -> dict[str, float]:
         """Check `values` against the schema; return them as floats in declaration order.
+
+        With `free_sizes`, lengths (unit mm) may lie outside their static ranges (a product
+        larger or smaller than the catalog foresees, as measured); the constraints between
+        parameters, and the ranges of the other parameters, still hold.
 
         Raises ParameterError naming the parameter, its value and its range (or the constraint).
         """
@@ -162,7 +172,7 @@ class ParamSchema:
                 raise ParameterError(f"parameter '{p.name}'{where} must be a number in {p.unit}, got {raw!r}") from None
             if not np.isfinite(v):
                 raise ParameterError(f"parameter '{p.name}'{where} must be finite, got {raw!r}")
-            if v < p.min or v > p.max:
+            if (v < p.min or v > p.max) and not (free_sizes and is_size(p) and v > 0):
                 raise ParameterError(
                     f"parameter '{p.name}' = {_fmt(v)} {p.unit}{where} is out of its range "
                     f"[{_fmt(p.min)}, {_fmt(p.max)}] {p.unit}"

@@ -13,9 +13,11 @@ product frame moved by the measured offset of the silhouettes' centre lines (the
 is the product's).
 
 Rotational products are revolved from their measured (radius, z) profile (`catalog.revolve`);
-the others are built by their archetype's builder. A parameter outside its range (reported by
-the measurement) is brought to the nearest valid value for the build, and that is written as
-a warning: never silently.
+the others are built by their archetype's builder. A length outside its catalog range (reported
+by the measurement) is built as measured, so the model keeps the product's size; any other
+parameter outside its range or a constraint (or every one, where the builder cannot make the
+measured sizes) is brought to the nearest valid value for the build. Either is written as a
+warning: never silently.
 """
 from __future__ import annotations
 
@@ -48,13 +50,19 @@ class ModelConfig(StageConfig):
     step: bool = option(True, "Also write model.step (needs the CAD kernel: a few seconds).")
 
 
-def _nearest_valid(arch, params: dict[str, float]) -> tuple[dict[str, float], list[str]]:
-    """Parameters brought into their ranges and constraints (in declaration order), and what changed."""
+def _nearest_valid(arch, params: dict[str, float], free_sizes: bool = False) -> tuple[dict[str, float], list[str]]:
+    """Parameters brought into their ranges and constraints (in declaration order), and what
+    changed. With ``free_sizes``, a length outside its range alone is kept as measured (noted):
+    the catalog's size range is not a condition of the shape, and a model at the range's end
+    would be the wrong size."""
+    from catalog.params import is_size
+
     out = dict(params)
     notes = []
     for p in arch.params:
         v = out[p.name]
-        lo, hi = p.min, p.max
+        free = free_sizes and is_size(p) and v > 0
+        lo, hi = (0.0, np.inf) if free else (p.min, p.max)
         if p.lo is not None:
             lo = max(lo, p.lo.fn(out))
         if p.hi is not None:
@@ -63,6 +71,8 @@ def _nearest_valid(arch, params: dict[str, float]) -> tuple[dict[str, float], li
         if abs(w - v) > 1e-9:
             notes.append(f"{p.name} = {v:.3f} {p.unit} is outside [{lo:.3f}, {hi:.3f}] {p.unit}: built with {w:.3f}")
             out[p.name] = w
+        elif free and not (p.min <= v <= p.max):
+            notes.append(f"{p.name} = {v:.3f} {p.unit} is outside its catalog range [{p.min:g}, {p.max:g}] {p.unit}: built as measured")
     return out, notes
 
 
@@ -75,9 +85,21 @@ def model_from_measurements(doc: dict[str, Any]):
         prof = np.asarray(doc["profile"], float)
         return catalog.revolve(prof), []
     arch = catalog.get(code)
-    params, notes = _nearest_valid(arch, {k: float(v) for k, v in doc["parameters"].items()})
+    measured = {k: float(v) for k, v in doc["parameters"].items()}
+    rotational = bool(doc.get("rotational"))
+    params, notes = _nearest_valid(arch, measured, free_sizes=True)
     try:
-        return arch.build(params, rotational=bool(doc.get("rotational"))), notes
+        model = arch.build(params, rotational=rotational, free_sizes=True)
+        failure = None if model.mesh.is_watertight and model.mesh.volume > 0 else "the model is not a closed solid"
+    except Exception as exc:  # noqa: BLE001 - any failure at the measured sizes falls back to the ranges
+        model, failure = None, f"{type(exc).__name__}: {exc}"
+    clamped, clamp_notes = _nearest_valid(arch, measured)
+    if model is not None and (failure is None or clamped == params):
+        return model, notes
+    if clamped != params:  # the builder cannot make the measured sizes: every parameter within its range
+        notes = clamp_notes + [f"built within the catalog's ranges: at the measured sizes {failure}"]
+    try:
+        return arch.build(clamped, rotational=rotational), notes
     except catalog.CatalogError as exc:
         raise ModelError(f"archetype {code} cannot be built from the measured parameters: {exc}") from exc
 

@@ -206,14 +206,25 @@ def test_top_view_missing_needs_review_with_the_reason(job_factory):
     assert abs(doc["parameters"]["height"] - truth["height"]) < 0.3
 
 
-def test_out_of_range_measurement_is_built_at_the_nearest_valid_value(tmp_path):
+def test_out_of_range_measurement_keeps_its_size_and_other_parameters_their_nearest_valid_value(tmp_path):
     box = trimesh.creation.box((400, 100, 150))
     box.apply_translation([0, 0, 75])
     write_views(box, tmp_path / "views")
     doc = measure(load_views(tmp_path / "views"), "020101")
+    assert any("width = 400" in r and "out of its range" in r for r in doc["review_reasons"])
     model, notes = model_from_measurements(doc)
-    assert any(n.startswith("width = 400") and "built with 320" in n for n in notes), notes
-    assert abs(model.mesh.extents[0] - 320) < 1e-6 and model.mesh.is_watertight
+    # a product larger than the catalog foresees is modelled at its size, and said to be
+    assert any(n.startswith("width = 400") and "outside its catalog range [20, 320] mm: built as measured" in n
+               for n in notes), notes
+    assert abs(model.mesh.extents[0] - doc["parameters"]["width"]) < 1e-6 and model.mesh.is_watertight
+    # a shape parameter (no length) out of its range is brought to the nearest valid value
+    arch = catalog.get("040101")
+    sq = next(p for p in arch.params if p.name == "squareness")
+    params = {**arch.defaults(), "squareness": sq.max * 3, "height": 400.0}
+    model, notes = model_from_measurements({"archetype": "040101", "parameters": params})
+    assert any(n.startswith("squareness") and f"built with {sq.max:.3f}" in n for n in notes), notes
+    assert any(n.startswith("height = 400") and "built as measured" in n for n in notes), notes
+    assert abs(model.mesh.extents[2] - 400) < 1e-6
 
 
 def _can(rim: bool) -> trimesh.Trimesh:
