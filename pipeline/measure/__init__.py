@@ -698,6 +698,7 @@ def _candidate_task(views: dict[str, View], code: str, p: float, cfg: MeasureCon
 
 
 _POOL: Any = None
+_POOL_WORKERS = 0
 _POOL_LOCK = threading.Lock()
 
 
@@ -705,15 +706,16 @@ def _worker_pool(workers: int):
     """The process's pool of measurement workers (started once, kept for later jobs: a worker
     takes about a second to import the stage). Spawned, not forked: the station's process runs
     threads."""
-    global _POOL
+    global _POOL, _POOL_WORKERS
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     with _POOL_LOCK:
-        if _POOL is None or _POOL._max_workers != workers:
+        if _POOL is None or _POOL_WORKERS != workers:
             if _POOL is not None:
                 _POOL.shutdown(wait=False, cancel_futures=True)
             _POOL = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            _POOL_WORKERS = workers
         return _POOL
 
 
@@ -737,8 +739,14 @@ def measure_candidates(views: dict[str, View], codes: list[str], probs: dict[str
     if cfg.workers > 1 and len(codes) > 1:
         from concurrent.futures.process import BrokenProcessPool
 
+        def size(code: str) -> int:
+            try:
+                return len(_archetype(code).params)
+            except Exception:  # noqa: BLE001 - an unknown code fails in its own task, as one after the other
+                return 0
+
         # Largest first (the most parameters: the slowest fits), so that the two workers end together.
-        order = sorted(range(len(codes)), key=lambda i: -len(_archetype(codes[i]).params))
+        order = sorted(range(len(codes)), key=lambda i: -size(codes[i]))
         pool = None
         try:
             pool = _worker_pool(min(cfg.workers, len(codes)))
