@@ -79,6 +79,7 @@ class MeasureConfig(StageConfig):
     require_features: bool = option(True, "Choosing among the candidates, leave out those whose measured parameters do not show the features that tell their archetype from its neighbours (the catalog's sampling predicate: bulges, domes, tapers of at least max(3 mm, 2%)), unless none does.")
     feature_release_mm: float = option(1.0, "With require_features, the candidates whose features do not show are left out only when one that shows them fits within this much of the best fit (its residual weighed as in the choice, in mm of profile residual): a fit worse by more than that says the features are there, measured under the catalog's size.", min=0.0, max=100.0)
     feature_scale: float = option(1.0, "With require_features, the share of the catalog's visible size (max(3 mm, 2% of the largest size)) a measured feature must reach: below 1 leaves a margin for measurement error.", min=0.0, max=2.0)
+    min_candidate_p: float = option(0.01, "Choosing among the candidates, the classifier's probability of a candidate counts as at least this much: its odds are a prior, not a veto (a tube whose top outline passed the rotational test got p = 0 outside families 04/05, yet fit 0.15 mm RMS against 0.33 for the best bottle). At 0.01 a candidate the classifier ruled out needs a profile residual better by 0.23 mm than a candidate of probability 1 to win.", min=1e-6, max=0.5)
     workers: int = option(2, "Candidate archetypes measured side by side in this many worker processes (1: one after the other in the stage's own process). The fits are interpreted Python over numpy, which threads would not run side by side.", min=1, max=16)
     top_weight_per_mm: float = option(3.0, "The same for the top outline's residual (mm RMS), which is noisier than the profiles' (about 0.1 mm for the right archetype on exact views, 0.4 at worst): a candidate whose top outline cannot be compared takes the worst residual of the others.", min=0.0, max=1000.0)
 
@@ -593,8 +594,8 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     the outline cannot be compared), "rms_mm" (both combined), "parameters" (count)}``, or
     ``{"error": ...}`` when it could not be measured.
 
-    Each measured candidate scores ``ln p - fit_weight_per_mm x profile_rms_mm -
-    top_weight_per_mm x top_rms_mm``: the classifier's odds weighed by how well the archetype's
+    Each measured candidate scores ``ln max(p, min_candidate_p) - fit_weight_per_mm x
+    profile_rms_mm - top_weight_per_mm x top_rms_mm``: the classifier's odds weighed by how well the archetype's
     model fits the silhouettes. The profiles carry the first-level features (where the profiles
     stand, straight or smooth walls) and fit the right archetype to a few hundredths of a mm on
     exact views; the top outline tells sections apart (an ellipse from a rounded rectangle) but
@@ -642,7 +643,7 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     worst_top = worst_top_of(ok)
 
     def score(i: int) -> float:
-        return math.log(max(fits[i].get("p", 0.0), 1e-6)) - misfit(i, worst_top)
+        return math.log(max(fits[i].get("p", 0.0), cfg.min_candidate_p)) - misfit(i, worst_top)
 
     k = max(ok, key=lambda i: (score(i), -fits[i].get("parameters", 0)))
     code = fits[k]["archetype"] or ""

@@ -337,6 +337,13 @@ def test_choose_candidate_weighs_the_classifier_odds_by_the_fit():
     fits[0]["profile_rms_mm"], fits[0]["top_rms_mm"] = 0.030, 0.10 + 0.9 * math.log(0.5 / 0.3) / cfg.top_weight_per_mm
     assert choose_candidate(fits, cfg) == 0
     assert choose_candidate([{"archetype": "x", "error": "cut off"}, fits[2]], cfg) == 1
+    # a candidate the classifier ruled out (p = 0: the tube outside the rotational path's
+    # families) is a prior, not a veto: it wins with a decisively better fit, not a slightly better one
+    tube, bottle = fit("030101", 0.0, 0.154, 0.15, 9), fit("050301", 0.11, 0.334, 0.41, 15)
+    assert choose_candidate([bottle, tube], cfg) == 1
+    tube["profile_rms_mm"] = 0.30
+    assert choose_candidate([bottle, tube], cfg) == 0
+    assert choose_candidate([bottle, dict(tube, profile_rms_mm=0.154)], MeasureConfig(min_candidate_p=1e-6)) == 0
 
 
 def test_shows_features_reads_the_catalog_predicate():
