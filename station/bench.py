@@ -188,6 +188,7 @@ def summarize(entries: list[dict[str, Any]]) -> dict[str, Any]:
         ok = [e for e in es if e["ok"]]
         dev = [e["deviation_mm"] for e in ok if e.get("deviation_mm")]
         errs = [v for e in ok for v in (e.get("param_abs_err_mm") or {}).values()]
+        proc = [e["timings_s"]["total"] for e in ok if "total" in (e.get("timings_s") or {})]  # the stages alone
         s = {
             "products": len(es), "failed": len(es) - len(ok),
             "catalogable": _rate(ok, "catalogable_ok"), "archetype": _rate(ok, "code_ok"),
@@ -202,9 +203,7 @@ def summarize(entries: list[dict[str, Any]]) -> dict[str, Any]:
                                  "count": len(errs)},
             "seconds_total": {"median": _med([e["seconds"] for e in ok]),
                               "max": max((e["seconds"] for e in ok), default=None)},
-            "seconds_processing": {"median": _med([e["timings_s"]["total"] for e in ok if "total" in (e.get("timings_s") or {})]),
-                                   "max": max((e["timings_s"]["total"] for e in ok if "total" in (e.get("timings_s") or {})),
-                                              default=None)},
+            "seconds_processing": {"median": _med(proc), "max": max(proc, default=None)},
             "stage_seconds_median": {st: _med([e["timings_s"][st] for e in ok if st in (e.get("timings_s") or {})])
                                      for st in ("reconstruct", "views", "classify", "measure", "model", "validate")},
             "peak_mb": max((e.get("peak_mb", 0.0) for e in es), default=None),

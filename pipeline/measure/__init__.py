@@ -753,8 +753,8 @@ def measure_candidates(views: dict[str, View], codes: list[str], probs: dict[str
             pool = _worker_pool(min(cfg.workers, len(codes)))
             futs = {i: pool.submit(_candidate_task, views, codes[i], probs.get(codes[i], 0.0), cfg, rotational) for i in order}
             for i, fut in futs.items():
-                out[i] = fut.result()
-        except (BrokenProcessPool, OSError, RuntimeError) as exc:
+                out[i] = fut.result()  # a fault in a fit (not a worker's) is raised here, as in this process
+        except (BrokenProcessPool, OSError) as exc:  # no processes, or a worker that died (BrokenProcessPool)
             if pool is not None:
                 _drop_pool(pool)
             if warn is not None:

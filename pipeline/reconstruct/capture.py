@@ -133,8 +133,11 @@ class ImageCache:
     def _get(self, key: bytes) -> np.ndarray | None:
         with self._lock:
             img = self._items.get(key)
-            if img is not None:
+            if img is None:
+                self.misses += 1
+            else:
                 self._items.move_to_end(key)
+                self.hits += 1
             return img
 
     def _keep(self, key: bytes, img: np.ndarray) -> None:
@@ -152,11 +155,6 @@ class ImageCache:
         data = _read_bytes(Path(path))
         key = self._key(data)
         img = self._get(key)
-        with self._lock:
-            if img is None:
-                self.misses += 1
-            else:
-                self.hits += 1
         if img is None:
             img = _decode_rgb(Path(path), data)
             img.setflags(write=False)
