@@ -282,6 +282,50 @@ def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, var
     return path
 
 
+def render_profiles(spec: ProductSpec, max_tilt_deg: float = 3.0) -> np.ndarray:
+    """The profile curves (`preprocess.profile_curves`) of one product tilted as `render_product`
+    tilts it, from its front and right views alone (a few milliseconds: no top or bottom view,
+    no canvases)."""
+    mesh = build_mesh(spec)
+    m = tilt(mesh, np.random.default_rng(spec.seed + 1), max_tilt_deg)
+    return preprocess.profile_curves(render_silhouettes(m, names=preprocess.PROFILE_VIEWS, coverage=True))
+
+
+def generate_profiles(out_dir: Path, seed: int, per_first_level: int, families: tuple[str, ...],
+                      workers: int = 1, log=print) -> Path:
+    """The profile-curve set of the cascade's profile network: `per_first_level` products of every
+    first-level class of `families` (the plan and split of `generate`, each product tilted once),
+    into ``out_dir/profiles.npz`` (+ ``profiles.json``); returns the npz path."""
+    import time
+
+    t0 = time.time()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    specs = [s for s in plan(seed, per_first_level, 0) if s.code and s.code[:2] in families]
+    if not specs:
+        raise ValueError(f"no catalog products of families {', '.join(families)} to render")
+    split = split_of(specs, seed)
+    if workers > 1:
+        from multiprocessing import get_context
+
+        with get_context("fork").Pool(workers) as pool:
+            curves = []
+            for i, r in enumerate(pool.imap(render_profiles, specs, chunksize=16)):
+                curves.append(r)
+                if log and (i + 1) % 2000 == 0:
+                    log(f"profile curves of {i + 1}/{len(specs)} products")
+    else:
+        curves = [render_profiles(s) for s in specs]
+    path = out_dir / "profiles.npz"
+    np.savez_compressed(path, profiles=np.asarray(curves, np.float32), code=np.array([s.code for s in specs]),
+                        split=np.array([split[s.index] for s in specs]))
+    (out_dir / "profiles.json").write_text(json.dumps({
+        "seed": seed, "per_first_level": per_first_level, "families": list(families), "products": len(specs),
+        "splits": {k: sum(1 for s in specs if split[s.index] == k) for k in SPLITS},
+        "render_seconds": round(time.time() - t0, 1)}, indent=2))
+    return path
+
+
 def load(path: Path) -> dict[str, np.ndarray]:
     d = np.load(path)
     return {k: d[k] for k in d.files}

@@ -35,7 +35,7 @@ def evaluate(cascade: Cascade, data_path: Path, variant: int = 1, seed: int = 12
         feats = preprocess.symmetry_features(cans)
         img = np.stack([preprocess.to_input(cans[v], cascade.size) for v in cascade.views])[None]
         prof = preprocess.condition_profiles(dataset.augment_profiles(data["profiles"][i], rng)[None]) \
-            if cascade.profile else None
+            if cascade.profile or cascade.profile_net else None
         t0 = time.perf_counter()
         lo = cascade.logits_batch(img, feats[None], prof)
         t_net += time.perf_counter() - t0
@@ -227,6 +227,13 @@ OPTION_ROWS = [
     "catalogable right for only 9/16 real scans and the macro family for 5/12: the steps of the 0.5 mm/px "
     "binary views of a 2 mm voxel reconstruction read as slope changes the training curves never had. Hence "
     "the Gaussian smoothing before the slopes and the rounding of widths to random pixel grids in training",
+    "the profile network alone (the shipped architecture, 20 epochs, its training curves augmented every "
+    "batch), trained on 1,400 / 5,600 products of 04/05 from the shipped shared network's training set: "
+    "66.5% / 89.5% on the held-out set (augmented), 68.5% / 91.0% on its exact curves; its training loss "
+    "fell to 0.05 and 0.02, so it was short of products, not of capacity. Rendered for it alone (front and "
+    "right views, 26 ms per product against 180 ms for the shared network's four views and canvases), "
+    "22,400 training products (4,000 per class) gave 96.2% on its validation split and, joined to the shared "
+    "network, 94.5% on the held-out set (code 93.5%)",
 ]
 
 
@@ -234,6 +241,39 @@ def _pct(t: tuple | list | None) -> str:
     if not t or t[2] is None:
         return "-"
     return f"{100 * t[2]:.1f}% ({t[0]}/{t[1]})"
+
+
+def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
+    """classifier.md's lines on the cascade's second network (none without one)."""
+    pn = manifest.get("profile_net")
+    if not pn:
+        return []
+    t = pn["training"]
+    fu = pn.get("fusion", {})
+
+    def pct(x: float | None) -> str:
+        return "-" if x is None else f"{100 * x:.1f}%"
+
+    val = ", ".join(f"{r['weight']:g}: {pct(r['accuracy'])}" for r in fu.get("validation", []))
+    return [
+        f"- Second network, the profile network ({pn['architecture']}; {pn['parameters']:,} parameters; "
+        f"`{pn['model']}`): the first level of the bottle families ({', '.join(pn['classes'])}) from the profile "
+        "curves alone, trained on its own set of",
+        f"  {t['products']} products (data seed {t['data_seed']}, {t['per_first_level']} per class, each tilted once; "
+        f"split {t['split_products']}; the curves augmented every batch as the shared network's are), "
+        f"{t['epochs']} epochs, batch {t['batch']}, {t['seconds'] / 60:.1f} min"
+        + (f" (its curves rendered in {t['render_seconds'] / 60:.1f} min by {t.get('workers', 1)} processes)"
+           if t.get("render_seconds") is not None else "")
+        + f"; validation {pct(pn['accuracy']['val'])}, "
+        f"test {pct(pn['accuracy']['test'])}, temperature {pn['temperature']}.",
+        "  Rendering only the front and right views of a product takes a few milliseconds (the four views and",
+        "  canvases of the shared network's set take a fifth of a second), so this network sees four times as",
+        "  many bottles as the shared one. The shared network keeps the bottles' probability together (boxes and",
+        "  tubes against bottles need the top view); among the bottle classes the two are joined as a product of",
+        f"  experts, P(class) ~ P_shared(class | bottle)^w x P_profile(class), with w = {pn['weight']:g} chosen on the",
+        f"  shared network's validation split (first level of its {fu.get('images', '?')} catalog images: shared network "
+        f"alone {pct(fu.get('shared_alone'))}; by w {val}).",
+    ]
 
 
 def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], figs: dict[str, str],
@@ -280,13 +320,15 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
         ] if prof else []),
         "- One shared backbone with one head per stage instead of one network per stage: one forward pass per",
         "  product for the whole cascade, a third of the training cost of three networks on this machine's two",
-        "  cores. Separate networks per stage were not trained and compared.",
+        "  cores. Separate networks per stage were not trained and compared"
+        + ("; the bottles' first level has a second network of its own (below)." if manifest.get("profile_net") else "."),
         f"- Trained with plain PyTorch on CPU, one thread ({tr['epochs_run']} epochs, batch {tr['batch']}, AdamW, "
         f"warm-up and cosine decay from lr {tr['lr']}), {tr['seconds'] / 60:.1f} min; exported to ONNX "
         f"(`{manifest['model']}`, {next(iter(manifest['files'].values()))['bytes'] / 1e6:.1f} MB), run with "
         "onnxruntime.",
         f"- Temperatures (fitted on the validation split): "
         + ", ".join(f"{h} {s['temperature']}" for h, s in manifest["stages"].items()) + ".",
+        *_profile_net_lines(manifest),
         "",
         "## Training set",
         "",
@@ -325,7 +367,7 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
     ]
     for h, s in manifest["stages"].items():
         a = s["accuracy"]
-        lines.append(f"| {h} | {100 * a['val']:.1f}% | {100 * a['test']:.1f}% |" if a["val"] is not None else f"| {h} | - | - |")
+        lines.append(f"| {h} | " + " | ".join("-" if a[k] is None else f"{100 * a[k]:.1f}%" for k in ("val", "test")) + " |")
     hs = manifest.get("heldout", {})
     lines += [
         "",
@@ -393,21 +435,27 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               f"`benchmarks/classify.py --docs docs` measures the whole cascade per product and classifies the real",
               f"scans of `validation/real-scans` through the simulated rig; it writes [{fig_dir_rel}/benchmark.md]"
               f"({fig_dir_rel}/benchmark.md).", ""]
+    pn = manifest.get("profile_net")
     cmd = (f"station train --out /tmp/train --per-class {tr['per_first_level']} --negatives {tr['negatives']} "
            f"--epochs {tr['epochs']}" + (f" --time-limit {tr['time_limit_s']:.0f}" if tr.get("time_limit_s") else "")
-           + ("" if prof else " --no-profiles") + " --docs docs --install")
+           + ("" if prof else " --no-profiles")
+           + (f" --profile-per-class {pn['training']['per_first_level']} --profile-epochs {pn['training']['epochs']}"
+              if pn else " --profile-per-class 0") + " --docs docs --install")
+    files = " and ".join(f"`{f}`" for f in manifest["files"])
     lines += ["## Reproducing", "",
               "    pip install -e '.[train]'      # torch 2.13 (CPU build) and onnx",
               f"    {cmd}   # the shipped run",
               "",
-              "renders both sets, trains, evaluates the exported ONNX model on the held-out set with onnxruntime,",
-              "writes this page and its plots, and copies `cascade.onnx` and `MANIFEST.json` into",
+              "renders the data sets, trains, evaluates the exported ONNX models on the held-out set with",
+              f"onnxruntime, writes this page and its plots, and copies {files} and `MANIFEST.json` into",
               "`pipeline/classify/models` (the station refuses a model whose sha256 differs from the manifest's).",
               "The run is deterministic: one seed fixes the initial weights, the batch order and every",
               "augmentation, the learning-rate schedule depends on the step count alone, and training runs on",
-              "one thread with torch's deterministic kernels, so the command gives the same `cascade.onnx`, byte",
+              "one thread with torch's deterministic kernels, so the command gives the same model files, byte",
               "for byte (the manifest's sha256), on the same software (`tests/classify/test_train.py` checks it on",
-              "a small run).",
+              "small runs). A run folder whose `models` already hold the shared network trained with the same",
+              "settings reuses it (and rendered data sets are reused too): the shipped profile network was",
+              "trained so, beside the shared network of the recorded run below.",
               f"Recorded run: training {tr['seconds'] / 60:.1f} min"
               + (f" (limited to {tr['time_limit_s'] / 60:.0f} min of training)" if tr.get("time_limit_s") else "")
               + (f", {tr['run_seconds'] / 60:.1f} min for the whole run (data sets rendered by "
@@ -424,15 +472,18 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "  the operator sees one; the model stage revolves the measured profile for such products.",
               "- The not-catalogable class is only as wide as the shape generators (blobs, handles, spouts,",
               "  sprayers, figurines, animals, tools); an unseen kind of asymmetric product may pass stage 1.",
-              "- The cascade alone is below the issue's targets on the held-out set: 98.5% for the first level",
-              "  of families 04/05, 95% for the six-digit code. The errors left are profile counts (3 against 4",
-              "  and 4 against 5) and linear against curved bottles at the same count. The station's",
-              "  choice (above) meets them on exact views of the held-out set (99.0% and 98.8%), and nearly",
-              "  on a fresh seed (97.5% and 97.0%): the measurement tells the counts apart, and the",
-              "  cascade's job is to hold the truth among its candidates. More training products (1000",
-              "  instead of 700 per class) did not raise the held-out first level: 85.0%, against 86.2% and",
-              "  81.5% for two runs with 700 per class. Training curves from the rig's visual hulls are not",
-              "  built (the real scans through the rig read worse than the same meshes rendered directly).",
+              f"- The cascade alone is below the issue's targets on the held-out set: {_pct(m['first_level_04_05'])} "
+              "against 98.5% for the first level",
+              f"  of families 04/05, {_pct(m['code'])} against 95% for the six-digit code (the shared network alone: "
+              "85.0% and 87.2%). The errors left are",
+              "  profile counts (4 against 5) and linear against curved bottles at the same count. The station's",
+              "  choice (above) met them on exact views of the held-out set with the shared network's candidates",
+              "  alone (99.0% and 98.8%), and nearly on a fresh seed (97.5% and 97.0%): the measurement tells the",
+              "  counts apart, and the cascade's job is to hold the truth among its candidates. More training",
+              "  products for the shared network (1000 instead of 700 per class) did not raise its held-out first",
+              "  level (85.0%, against 86.2% and 81.5% for two runs with 700 per class); more products for the",
+              "  profile network did (see the input options above). Training curves from the rig's visual hulls",
+              "  are not built (the real scans through the rig read worse than the same meshes rendered directly).",
               "- `--time-limit` stops training at the end of the epoch in which the limit falls, before the",
               "  learning rate has decayed: the manifest marks such a model `stopped_early`, and it is not what",
               "  the command reproduces (before, the schedule followed the wall clock, and three runs of the",

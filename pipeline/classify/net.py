@@ -145,3 +145,20 @@ class MobileNetV3Small(nn.Module):
         if self.profile is not None:
             x = torch.cat([x, self.profile(profiles)], 1)
         return tuple(h(x) for h in self.heads)
+
+
+class ProfileNet(nn.Module):
+    """(profiles (n, C, L)) -> logits (n, classes): the cascade's second network, `ProfileBranch`
+    and one linear head over the profile curves alone. It reads the first level of the bottle
+    families (how many profiles stand along the height, straight or smooth between them), which
+    the shared network's 64-pixel views and its branch trained beside them read less well:
+    trained on its own, it can see many more products (profile curves render in a few
+    milliseconds, the four views in a fifth of a second)."""
+
+    def __init__(self, channels: int, samples: int, classes: int, width: int = 48, out: int = 128):
+        super().__init__()
+        self.branch = ProfileBranch(channels, samples, width=width, out=out)
+        self.head = nn.Linear(out, classes)
+
+    def forward(self, profiles):
+        return self.head(self.branch(profiles))

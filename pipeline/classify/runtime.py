@@ -5,6 +5,9 @@
 
 The network reads the standardised silhouettes, the PCA symmetry measures and (models whose
 manifest has a ``profile`` entry) the silhouettes' profile curves (`preprocess.profile_curves`).
+A manifest with a ``profile_net`` entry adds the cascade's second network, which reads the
+profile curves alone and gives the first level of the bottle families; `fuse_first_level`
+joins its odds to the shared network's.
 Stages (paper, section 3.3): (1) catalogable or not, from the silhouettes and the PCA
 symmetry measures; (2) macro family and first-level features; (3) second-level features,
 among the codes the catalog holds under the chosen first level. Products whose top and
@@ -105,6 +108,26 @@ def profile_neighbours(code: str, codes: tuple[str, ...] | list[str]) -> list[st
     return out
 
 
+def fuse_first_level(p_fl: np.ndarray, fl_classes: list[str] | tuple[str, ...], p_profile: np.ndarray,
+                     profile_classes: list[str] | tuple[str, ...], weight: float) -> np.ndarray:
+    """The shared network's first-level probabilities with the profile network's read in: the
+    shared network keeps the probability of the profile network's classes together (the bottle
+    families, against boxes and tubes, which the profile curves alone do not tell apart); within
+    them P(class) is proportional to P_shared(class | bottle)^weight x P_profile(class) (a
+    product of experts; weight 0: the profile network alone decides among its classes)."""
+    p = np.array(p_fl, np.float64, copy=True)
+    idx = np.array([list(fl_classes).index(c) for c in profile_classes])
+    mass = float(p[idx].sum())
+    if mass <= 0:
+        return p
+    cond = np.clip(p[idx] / mass, 1e-12, None)
+    q = np.clip(np.asarray(p_profile, np.float64), 1e-12, None)
+    lg = weight * np.log(cond) + np.log(q)
+    f = np.exp(lg - lg.max())
+    p[idx] = mass * f / f.sum()
+    return p
+
+
 class Cascade:
     """The shipped classifier (an ONNX model with one output per stage) and its manifest."""
 
@@ -135,6 +158,16 @@ class Cascade:
         so.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(self.dir / manifest["model"]), so, providers=["CPUExecutionProvider"])
         self.outputs = [o.name for o in self.session.get_outputs()]
+        # the second network (manifest ``profile_net``): the bottles' first level from the profile curves
+        self.profile_net = manifest.get("profile_net")
+        self.profile_session = None
+        if self.profile_net:
+            unknown = [c for c in self.profile_net["classes"] if c not in self.stages["first_level"]["classes"]]
+            if unknown:
+                raise ModelError(f"{self.dir / MANIFEST}: the profile network's classes {', '.join(unknown)} are not "
+                                 f"first-level classes of the cascade")
+            self.profile_session = ort.InferenceSession(str(self.dir / self.profile_net["model"]), so,
+                                                        providers=["CPUExecutionProvider"])
 
     @classmethod
     def load(cls, models_dir: Path = MODELS_DIR, **kw: Any) -> "Cascade":
@@ -157,7 +190,8 @@ class Cascade:
                 raise ViewsInputError(f"the {v} silhouette is empty: no product in that view")
         cans, feats = preprocess.product_inputs(sils)
         img = np.stack([preprocess.to_input(cans[v], self.size) for v in self.views])[None].astype(np.float32)
-        prof = preprocess.condition_profiles(preprocess.profile_curves(sils)[None]) if self.profile else None
+        prof = preprocess.condition_profiles(preprocess.profile_curves(sils)[None]) \
+            if self.profile or self.profile_net else None
         return img, feats[None].astype(np.float32), prof, cans
 
     def logits_batch(self, images: np.ndarray, feats: np.ndarray, profiles: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -166,8 +200,13 @@ class Cascade:
             if profiles is None:
                 raise ValueError("this model reads the profile curves as well: pass `profiles`")
             feeds["profiles"] = np.asarray(profiles, np.float32)
-        out = self.session.run(self.outputs, feeds)
-        return dict(zip(self.outputs, out))
+        out = dict(zip(self.outputs, self.session.run(self.outputs, feeds)))
+        if self.profile_session is not None:
+            if profiles is None:
+                raise ValueError("this cascade's profile network reads the profile curves: pass `profiles`")
+            name = self.profile_net["output"]
+            out[name] = self.profile_session.run([name], {"profiles": np.asarray(profiles, np.float32)})[0]
+        return out
 
     # -- the cascade ---------------------------------------------------------------------
     def decide(self, logits: dict[str, np.ndarray], cans: dict[str, np.ndarray] | None = None,
@@ -182,6 +221,10 @@ class Cascade:
         rotational = min(rot_top, rot_bot) >= self.rotational_iou
         fl_classes = st["first_level"]["classes"]
         p_fl = softmax(logits["first_level"], st["first_level"]["temperature"])
+        pn = self.profile_net
+        if pn and pn["output"] in logits:
+            p_fl = fuse_first_level(p_fl, fl_classes, softmax(logits[pn["output"]], pn["temperature"]),
+                                    pn["classes"], pn["weight"])
         if rotational:  # the rotational path: only families with circular sections
             mask = np.array([c[:2] in ROTATIONAL_FAMILIES for c in fl_classes], float)
             p_fl = p_fl * mask

@@ -81,6 +81,12 @@ def make_batch(images: np.ndarray, rng: np.random.Generator | None, size: int,
     return X, F, P
 
 
+def _lr_at(lr: float, p: float) -> float:
+    """Warm-up over the first 8% of the steps, then cosine decay (a function of the step count alone)."""
+    cur = lr * (p / 0.08 if p < 0.08 else 0.5 * (1 + np.cos(np.pi * (p - 0.08) / 0.92)))
+    return max(cur, lr * 1e-3)
+
+
 def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
     """The temperature minimising the validation negative log-likelihood (grid, then refine)."""
     from pipeline.classify.runtime import softmax
@@ -161,11 +167,10 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
             if p >= 1.0:
                 done = True
                 break
-            # warm-up over the first 8% of the steps, then cosine decay: the schedule depends on
-            # the step count alone, never on the wall clock, so that a rerun is the same run
-            cur = lr * (p / 0.08 if p < 0.08 else 0.5 * (1 + np.cos(np.pi * (p - 0.08) / 0.92)))
+            # the schedule depends on the step count alone, never on the wall clock, so that a
+            # rerun is the same run
             for g in opt.param_groups:
-                g["lr"] = max(cur, lr * 1e-3)
+                g["lr"] = _lr_at(lr, p)
             idx = order[b:b + batch]
             if len(idx) < 2:  # batch norm needs two samples
                 continue
@@ -240,6 +245,152 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
     return manifest
 
 
+PROFILE_MODEL = "profile.onnx"
+PROFILE_OUTPUT = "bottle_first_level"
+
+
+def profile_classes() -> tuple[str, ...]:
+    """The profile network's classes: the first levels of the bottle families."""
+    from pipeline.classify.runtime import PROFILE_FAMILIES
+
+    return tuple(c for c in labels.first_levels() if c[:2] in PROFILE_FAMILIES)
+
+
+def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 20, batch: int = 64,
+                      lr: float = 3e-3, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Train the profile network on ``data_path`` (from `dataset.generate_profiles`), every batch's
+    curves augmented as the shared network's are; write ``profile.onnx`` into ``out_dir``; return
+    its manifest entry (classes, temperature fitted on the validation split, accuracy)."""
+    torch = _torch()
+    from torch import nn
+
+    from pipeline.classify.net import ProfileNet
+
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
+    rng = np.random.default_rng(seed)
+    d = np.load(data_path)
+    PR, codes, split = d["profiles"], d["code"], d["split"]
+    meta = json.loads((Path(data_path).parent / "profiles.json").read_text())
+    classes = profile_classes()
+    y = np.array([classes.index(str(c)[:4]) for c in codes], np.int64)
+    tr, va, te = (np.flatnonzero(split == k) for k in dataset.SPLITS)
+    if len(tr) < 2 or len(va) == 0:
+        raise ValueError(f"{data_path} has {len(tr)} training and {len(va)} validation products: the profile network "
+                         f"needs at least 2 and 1 (at least 3 products per class)")
+    C, L = preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES
+    if PR.shape[1:] != (C, L):
+        raise ValueError(f"{data_path} holds profile curves of {PR.shape[1:]}, this station computes {(C, L)}: "
+                         f"render the set again")
+    model = ProfileNet(C, L, len(classes))
+    loss_fn = nn.CrossEntropyLoss()
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    steps = epochs * int(np.ceil(len(tr) / batch))
+
+    def augmented(idx: np.ndarray, r: np.random.Generator) -> np.ndarray:
+        return preprocess.condition_profiles(np.stack([dataset.augment_profiles(PR[i], r) for i in idx]))
+
+    def logits(P: np.ndarray) -> np.ndarray:
+        model.eval()
+        with torch.no_grad():
+            out = np.concatenate([model(torch.from_numpy(P[b:b + 512])).numpy() for b in range(0, len(P), 512)])
+        model.train()
+        return out
+
+    Pva = augmented(va, np.random.default_rng(seed + 1))
+    t_start = time.time()
+    step, history = 0, []
+    for ep in range(epochs):
+        t0 = time.time()
+        order = rng.permutation(tr)
+        tot, seen = 0.0, 0
+        for b in range(0, len(order), batch):
+            idx = order[b:b + batch]
+            if len(idx) < 2:  # batch norm needs two samples
+                continue
+            for g in opt.param_groups:
+                g["lr"] = _lr_at(lr, min(step / steps, 1.0))
+            loss = loss_fn(model(torch.from_numpy(augmented(idx, rng))), torch.from_numpy(y[idx]))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+            tot += float(loss.detach()) * len(idx)
+            seen += len(idx)
+        acc = round(float(np.mean(np.argmax(logits(Pva), 1) == y[va])), 4)
+        history.append({"epoch": ep + 1, "loss": round(tot / max(seen, 1), 4), "val": acc,
+                        "seconds": round(time.time() - t0, 1)})
+        log(f"profile network, epoch {ep + 1}/{epochs}: loss {tot / max(seen, 1):.4f}, validation {acc}, "
+            f"{time.time() - t0:.0f} s")
+    lv = logits(Pva)
+    temperature = fit_temperature(lv, y[va])
+    acc_test = None
+    if len(te):
+        Pte = augmented(te, np.random.default_rng(seed + 2))
+        acc_test = round(float(np.mean(np.argmax(logits(Pte), 1) == y[te])), 4)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / PROFILE_MODEL
+    model.eval()
+    torch.onnx.export(model, (torch.zeros(2, C, L),), str(path), input_names=["profiles"],
+                      output_names=[PROFILE_OUTPUT], dynamic_axes={"profiles": {0: "n"}, PROFILE_OUTPUT: {0: "n"}},
+                      opset_version=17, dynamo=False)
+    return {
+        "model": path.name,
+        "output": PROFILE_OUTPUT,
+        "architecture": "1-D MobileNet-style CNN over the profile curves (the shared network's profile branch) "
+                        "and one linear head",
+        "parameters": int(sum(p.numel() for p in model.parameters())),
+        "classes": list(classes),
+        "temperature": round(temperature, 4),
+        "accuracy": {"val": history[-1]["val"] if history else None, "test": acc_test},
+        "training": {"data_seed": meta["seed"], "torch_seed": seed, "per_first_level": meta["per_first_level"],
+                     "products": meta["products"], "split_products": meta["splits"], "epochs": epochs,
+                     "batch": batch, "lr": lr, "steps": step, "seconds": round(time.time() - t_start, 1),
+                     "history": history},
+        "sha256": sha256(path), "bytes": path.stat().st_size,
+    }
+
+
+FUSION_WEIGHTS = (0.0, 0.25, 0.5, 1.0)
+
+
+def choose_fusion_weight(models_dir: Path, data_path: Path, seed: int = 0,
+                         weights: tuple[float, ...] = FUSION_WEIGHTS) -> dict[str, Any]:
+    """The weight of the shared network's first-level odds beside the profile network's
+    (`runtime.fuse_first_level`) that classifies the validation split of the shared network's
+    training set best (augmented as its training validated; ties go to the lower negative
+    log-likelihood). Needs ``models_dir`` to hold both networks (manifest ``profile_net``)."""
+    from pipeline.classify.runtime import Cascade, fuse_first_level, load_manifest, softmax
+
+    man = load_manifest(models_dir)
+    pn = man.get("profile_net")
+    if not pn:
+        raise ValueError(f"{models_dir} has no profile network to weigh")
+    cas = Cascade(Path(models_dir), {**man, "profile_net": {**pn, "weight": 0.0}})
+    data = dataset.load(data_path)
+    split = data["split"][data["product"]]
+    y = targets(data)["first_level"]
+    va = np.flatnonzero((split == "val") & (y >= 0))
+    if len(va) == 0:
+        raise ValueError(f"{data_path} has no catalog products in its validation split to weigh the networks on")
+    X, F, P = make_batch(data["images"][va], np.random.default_rng(seed + 1), cas.size, data["profiles"][va])
+    lo = cas.logits_batch(X, F, P)
+    st = man["stages"]["first_level"]
+    classes = st["classes"]
+    p_fl = softmax(lo["first_level"], st["temperature"])
+    p_pr = softmax(lo[pn["output"]], pn["temperature"])
+    rows = []
+    for w in weights:
+        fused = np.array([fuse_first_level(a, classes, b, pn["classes"], w) for a, b in zip(p_fl, p_pr)])
+        acc = float(np.mean(np.argmax(fused, 1) == y[va]))
+        nll = float(-np.mean(np.log(np.clip(fused[np.arange(len(va)), y[va]], 1e-12, None))))
+        rows.append({"weight": w, "accuracy": round(acc, 4), "nll": round(nll, 4)})
+    shared = round(float(np.mean(np.argmax(p_fl, 1) == y[va])), 4)
+    best = max(rows, key=lambda r: (r["accuracy"], -r["nll"]))
+    return {"weight": best["weight"], "validation": rows, "shared_alone": shared, "images": int(len(va))}
+
+
 def predict(model, X: np.ndarray, F: np.ndarray, P: np.ndarray | None = None, batch: int = 128) -> dict[str, np.ndarray]:
     torch = _torch()
     model.eval()
@@ -281,9 +432,15 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
                  epochs: int = 40, size: int = 64, width: float = 0.5, workers: int = 2,
                  time_limit_s: float | None = None, docs_dir: Path | None = None, install_dir: Path | None = None,
                  log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None,
-                 profiles: bool = True) -> dict[str, Any]:
+                 profiles: bool = True, profile_per_first_level: int = 4000, profile_epochs: int = 20) -> dict[str, Any]:
     """The whole of `station train`: training set, training, held-out evaluation with the
-    exported ONNX model (onnxruntime), confusion matrices and ``classifier.md``."""
+    exported ONNX model (onnxruntime), confusion matrices and ``classifier.md``.
+
+    With `profiles` (and `profile_per_first_level` > 0) the cascade gets its second network, the
+    profile network (`train_profile_net`), trained on its own set of profile curves (seed
+    ``seed + 1``, `profile_per_first_level` products per first level of the bottle families).
+    A run folder whose ``models`` already hold the shared network trained with the same settings
+    (an interrupted or extended run) reuses it."""
     if heldout_seed == seed:
         raise ValueError(f"the held-out seed must differ from the training seed ({seed})")
     out = Path(out)
@@ -301,19 +458,73 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     t_data = time.time() - t0
     reused = [json.loads((p.parent / "dataset.json").read_text()).get("render_seconds") for p in (train_npz, held_npz)]
     models = out / "models"
-    manifest = train(train_npz, models, epochs=epochs, size=size, width=width, log=log, time_limit_s=time_limit_s,
-                     profiles=profiles)
-    manifest["training"]["data_seconds"] = round(t_data, 1)
-    manifest["training"]["workers"] = workers
-    if t_data < 1 and all(r is not None for r in reused):  # both sets found rendered: record what rendering took
-        manifest["training"]["data_reused"] = True
-        manifest["training"]["data_seconds"] = round(float(sum(reused)), 1)
-    (models / "MANIFEST.json").write_text(json.dumps(manifest, indent=2) + "\n")
-    manifest["training"]["run_seconds"] = round(time.time() - t0, 1)  # data, training, export (not the evaluation)
+    manifest = _trained_shared(models, seed, per_first_level, negatives, variants, epochs, size, width, profiles,
+                               time_limit_s)
+    reused_shared = manifest is not None
+    if reused_shared:
+        log(f"reusing the shared network in {models} (trained with the same data and settings)")
+    else:
+        manifest = train(train_npz, models, epochs=epochs, size=size, width=width, log=log,
+                         time_limit_s=time_limit_s, profiles=profiles)
+    manifest.pop("profile_net", None)
+    manifest["files"] = {manifest["model"]: manifest["files"][manifest["model"]]}
+    t_profile = time.time()
+    if profiles and profile_per_first_level > 0:
+        from pipeline.classify.runtime import PROFILE_FAMILIES
+
+        prof_npz = out / "profiles" / "profiles.npz"
+        if not prof_npz.is_file():
+            log(f"rendering the profile curves (seed {seed + 1}) into {prof_npz.parent}")
+            dataset.generate_profiles(prof_npz.parent, seed + 1, profile_per_first_level, PROFILE_FAMILIES,
+                                      workers=workers, log=log)
+        entry = train_profile_net(prof_npz, models, epochs=profile_epochs, log=log)
+        entry["training"]["render_seconds"] = json.loads((prof_npz.parent / "profiles.json").read_text())["render_seconds"]
+        entry["training"]["workers"] = workers
+        manifest["files"][entry["model"]] = {"sha256": entry.pop("sha256"), "bytes": entry.pop("bytes")}
+        manifest["profile_net"] = {**entry, "weight": 1.0}
+        (models / "MANIFEST.json").write_text(json.dumps(manifest, indent=2) + "\n")
+        fusion = choose_fusion_weight(models, train_npz)
+        manifest["profile_net"]["weight"] = fusion["weight"]
+        manifest["profile_net"]["fusion"] = fusion
+        log(f"profile network: weight of the shared network's odds {fusion['weight']} "
+            f"(validation first level {fusion['validation']}, shared network alone {fusion['shared_alone']})")
+    if "profile_net" in manifest:  # rendering its curves, training, export, the fusion weight
+        manifest["profile_net"]["training"]["run_seconds"] = round(time.time() - t_profile, 1)
+    # a reused shared network's record (its data, training and run times) stays that of the run that trained it
+    if not reused_shared:
+        manifest["training"]["data_seconds"] = round(t_data, 1)
+        manifest["training"]["workers"] = workers
+        if t_data < 1 and all(r is not None for r in reused):  # both sets found rendered: record what rendering took
+            manifest["training"]["data_reused"] = True
+            manifest["training"]["data_seconds"] = round(float(sum(reused)), 1)
+        # data, training, export (not the evaluation)
+        manifest["training"]["run_seconds"] = round(time.time() - t0, 1)
     (models / "MANIFEST.json").write_text(json.dumps(manifest, indent=2) + "\n")
     res = finish(out, heldout_seed, docs_dir, install_dir, log, extra_report)
     log(f"done in {(time.time() - t0) / 60:.1f} min: held-out {res['metrics']}")
     return json.loads((out / "models" / "MANIFEST.json").read_text())
+
+
+def _trained_shared(models: Path, seed: int, per_first_level: int, negatives: int, variants: int, epochs: int,
+                    size: int, width: float, profiles: bool, time_limit_s: float | None) -> dict[str, Any] | None:
+    """The manifest of ``models``' shared network when it was trained, whole and checksums right,
+    with these settings (None otherwise: it is trained again)."""
+    from pipeline.classify.errors import ModelError
+    from pipeline.classify.runtime import load_manifest
+
+    if time_limit_s or not (models / MANIFEST).is_file():
+        return None
+    try:
+        man = load_manifest(models)
+    except ModelError:
+        return None
+    t = man.get("training", {})
+    same = (t.get("data_seed") == seed and t.get("per_first_level") == per_first_level
+            and t.get("negatives") == negatives and t.get("variants") == variants and t.get("epochs") == epochs
+            and not t.get("stopped_early") and man.get("input") == size
+            and man.get("architecture", "").startswith(f"MobileNetV3-small, width {width},")
+            and bool(man.get("profile")) == profiles)
+    return man if same else None
 
 
 def finish(out: Path, heldout_seed: int, docs_dir: Path | None = None, install_dir: Path | None = None,
@@ -341,7 +552,7 @@ def finish(out: Path, heldout_seed: int, docs_dir: Path | None = None, install_d
     if install_dir is not None:
         install_dir = Path(install_dir)
         install_dir.mkdir(parents=True, exist_ok=True)
-        for f in (manifest["model"], "MANIFEST.json"):
+        for f in [*manifest["files"], "MANIFEST.json"]:
             shutil.copy2(models / f, install_dir / f)
         log(f"installed the models into {install_dir}")
     return res

@@ -63,3 +63,115 @@ def test_training_is_reproducible(tmp_path):
     assert [h["loss"] for h in a["training"]["history"]] == [h["loss"] for h in b["training"]["history"]]
     # and the seed matters: another seed is another network
     assert c["files"]["cascade.onnx"]["sha256"] != a["files"]["cascade.onnx"]["sha256"]
+
+
+def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
+    """The cascade's second network: trained on its own profile curves, exported, verified by
+    checksum, and read into the first-level probabilities of the bottle classes only."""
+    import shutil
+
+    import onnxruntime as ort
+
+    from pipeline.classify import dataset, preprocess, train
+    from pipeline.classify.net import ProfileNet
+    from pipeline.classify.runtime import Cascade, ModelChecksumError, softmax
+
+    prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
+    d = np.load(prof)
+    assert d["profiles"].shape == (24, preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES)
+    assert {str(c)[:2] for c in d["code"]} == {"04", "05"} and set(d["split"]) <= {"train", "val", "test"}
+    # the curves are those of the shared network's renderings of the same product (front and right views)
+    spec = next(s for s in dataset.plan(5, 3, 0) if s.code and s.code[:2] == "04")
+    full = dataset.render_product(spec, 1, upright_first=False)[0]["profiles"]
+    np.testing.assert_allclose(d["profiles"][0], full, atol=1e-6)
+    entry = train.train_profile_net(prof, tmp_path / "models", epochs=1, batch=4, log=lambda m: None)
+    assert entry["classes"] == list(train.profile_classes()) and entry["temperature"] > 0
+    again = train.train_profile_net(prof, tmp_path / "again", epochs=1, batch=4, log=lambda m: None)
+    assert again["sha256"] == entry["sha256"]  # deterministic
+    # onnxruntime and torch agree on the exported network
+    net = ProfileNet(preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES, 8).eval()
+    P = preprocess.condition_profiles(d["profiles"][:3])
+    path = tmp_path / "check.onnx"
+    torch.onnx.export(net, (torch.from_numpy(P),), str(path), input_names=["profiles"], output_names=["out"],
+                      dynamic_axes={"profiles": {0: "n"}}, opset_version=17, dynamo=False)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(P)).numpy()
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"profiles": P})[0]
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    # joined to a shared network: the cascade runs both
+    npz = dataset.generate(tmp_path / "data", seed=3, per_first_level=3, negatives=7, variants=1, log=None)
+    man = train.train(npz, tmp_path / "models", epochs=1, size=32, width=0.25, batch=16, log=lambda m: None)
+    man["files"][entry["model"]] = {"sha256": entry.pop("sha256"), "bytes": entry.pop("bytes")}
+    man["profile_net"] = {**entry, "weight": 0.0}
+    (tmp_path / "models" / "MANIFEST.json").write_text(json.dumps(man))
+    fusion = train.choose_fusion_weight(tmp_path / "models", npz)
+    assert fusion["weight"] in train.FUSION_WEIGHTS and len(fusion["validation"]) == len(train.FUSION_WEIGHTS)
+    cas = Cascade.load(tmp_path / "models")
+    X, F, Pb = train.make_batch(dataset.load(npz)["images"][:2], None, 32, dataset.load(npz)["profiles"][:2])
+    lo = cas.logits_batch(X, F, Pb)
+    assert lo[entry["output"]].shape == (2, 8)
+    with pytest.raises(ValueError, match="profile"):
+        cas.logits_batch(X, F, None)
+    res = cas.decide({k: v[0] for k, v in lo.items()})
+    p = res.probabilities["first_level"]
+    shared = softmax(lo["first_level"][0], man["stages"]["first_level"]["temperature"])
+    classes = man["stages"]["first_level"]["classes"]
+    bottles = [i for i, c in enumerate(classes) if c[:2] in ("04", "05")]
+    # the shared network's bottle mass is kept; within it, weight 0: the profile network's odds
+    assert abs(sum(p[classes[i]] for i in bottles) - shared[bottles].sum()) < 2e-3
+    q = softmax(lo[entry["output"]][0], entry["temperature"])
+    for k, i in enumerate(bottles):
+        assert abs(p[classes[i]] - shared[bottles].sum() * q[k]) < 2e-3
+    for i, c in enumerate(classes):
+        if i not in bottles:
+            assert abs(p[c] - shared[i]) < 1e-3
+    # a tampered profile network is refused
+    shutil.copy(tmp_path / "models" / "MANIFEST.json", tmp_path / "m.json")
+    with open(tmp_path / "models" / entry["model"], "ab") as fh:
+        fh.write(b"\0")
+    with pytest.raises(ModelChecksumError, match="profile.onnx"):
+        Cascade.load(tmp_path / "models")
+
+
+def test_fuse_first_level_keeps_the_bottle_mass_and_weighs_the_experts():
+    from pipeline.classify.runtime import fuse_first_level
+
+    classes = ["0201", "0401", "0402", "0501"]
+    p = np.array([0.4, 0.3, 0.2, 0.1])
+    q = np.array([0.1, 0.1, 0.8])
+    f0 = fuse_first_level(p, classes, q, ["0401", "0402", "0501"], 0.0)
+    np.testing.assert_allclose(f0, [0.4, 0.06, 0.06, 0.48])
+    f1 = fuse_first_level(p, classes, q, ["0401", "0402", "0501"], 1.0)
+    w = np.array([0.3 * 0.1, 0.2 * 0.1, 0.1 * 0.8])
+    np.testing.assert_allclose(f1, np.r_[0.4, 0.6 * w / w.sum()])
+    assert abs(f1.sum() - 1) < 1e-12
+
+
+def test_station_train_runs_both_networks_and_resumes_a_trained_shared_network(tmp_path):
+    """`station train` end to end on a tiny run: the shared network, the profile network, the
+    fusion weight, the held-out evaluation, classifier.md and the installed models; a second run
+    in the same folder reuses the shared network and trains the same profile network."""
+    from pipeline.classify import train
+    from pipeline.classify.runtime import Cascade, load_manifest
+
+    kw = dict(seed=3, per_first_level=3, negatives=7, heldout_seed=4, heldout_per_first_level=1, heldout_negatives=3,
+              epochs=1, size=32, width=0.25, workers=1, profile_per_first_level=3, profile_epochs=1)
+    logs: list[str] = []
+    man = train.run_training(tmp_path / "run", install_dir=tmp_path / "installed", log=logs.append, **kw)
+    assert set(man["files"]) == {"cascade.onnx", "profile.onnx"}
+    assert man["profile_net"]["weight"] in train.FUSION_WEIGHTS and man["heldout"]["products"] == 12 + 3
+    assert not any("reusing" in m for m in logs)
+    inst = load_manifest(tmp_path / "installed")  # both files installed, checksums right
+    assert inst["files"] == man["files"]
+    Cascade.load(tmp_path / "installed")
+    report = (tmp_path / "run" / "docs" / "classifier.md").read_text()
+    assert "the profile network" in report and "P_profile(class)" in report
+    logs.clear()
+    again = train.run_training(tmp_path / "run", log=logs.append, **kw)
+    assert any("reusing the shared network" in m for m in logs)
+    assert again["files"] == man["files"]
+    # other settings train the shared network again
+    logs.clear()
+    train.run_training(tmp_path / "run", log=logs.append, **{**kw, "epochs": 2, "profile_per_first_level": 0})
+    assert not any("reusing" in m for m in logs)
+    assert set(load_manifest(tmp_path / "run" / "models")["files"]) == {"cascade.onnx"}
