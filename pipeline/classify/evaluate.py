@@ -259,7 +259,7 @@ def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
         f"- Second network, the profile network ({pn['architecture']}; {pn['parameters']:,} parameters; "
         f"`{pn['model']}`): the first level of the bottle families ({', '.join(pn['classes'])}) from the profile "
         "curves alone, trained on its own set of",
-        f"  {t['products']} products (data seed {t['data_seed']}, {t['per_first_level']} per class, each tilted once; "
+        f"  {t['products']:,} products (data seed {t['data_seed']}, {t['per_first_level']:,} per class, each tilted once; "
         f"split {t['split_products']}; the curves augmented every batch as the shared network's are), "
         f"{t['epochs']} epochs, batch {t['batch']}, {t['seconds'] / 60:.1f} min"
         + (f" (its curves rendered in {t['render_seconds'] / 60:.1f} min by {t.get('workers', 1)} processes)"
@@ -267,7 +267,8 @@ def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
         + f"; validation {pct(pn['accuracy']['val'])}, "
         f"test {pct(pn['accuracy']['test'])}, temperature {pn['temperature']}.",
         "  Rendering only the front and right views of a product takes a few milliseconds (the four views and",
-        "  canvases of the shared network's set take a fifth of a second), so this network sees four times as",
+        "  canvases of the shared network's set take a fifth of a second), so this network sees "
+        f"{t['per_first_level'] / manifest['training']['per_first_level']:g} times as",
         "  many bottles as the shared one. The shared network keeps the bottles' probability together (boxes and",
         "  tubes against bottles need the top view); among the bottle classes the two are joined as a product of",
         f"  experts, P(class) ~ P_shared(class | bottle)^w x P_profile(class), with w = {pn['weight']:g} chosen on the",
@@ -476,7 +477,8 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "against 98.5% for the first level",
               f"  of families 04/05, {_pct(m['code'])} against 95% for the six-digit code (the shared network alone: "
               "85.0% and 87.2%). The errors left are",
-              "  profile counts (4 against 5) and linear against curved bottles at the same count. The station's",
+              "  profile counts (most of them curved bottles, 5 taken for 4 profiles), one-profile bottles against",
+              "  boxes (the shared network's choice between the families), and tubes taken for bottles. The station's",
               "  choice (above) met them on exact views of the held-out set with the shared network's candidates",
               "  alone (99.0% and 98.8%), and nearly on a fresh seed (97.5% and 97.0%): the measurement tells the",
               "  counts apart, and the cascade's job is to hold the truth among its candidates. More training",
