@@ -154,6 +154,7 @@ VERIFY_ROWS = [
     "| the same 400 with the profile-count neighbours of the first two candidates measured too: first level / code | 330 / 328 | 398 / 398 of 400 (99.5% / 99.5%) |",
     "| seed 4242 with the neighbours | 172 / 169 | 198 / 198 of 200 (99.0% / 99.0%) |",
     "| seed 31337 (fresh), 200 products, without / with the neighbours: first level / code | 169 / 165 | 200 / 199 and 200 / 199 of 200 |",
+    "| seed 31337 with the neighbours, this cascade (with its profile network): first level / code | 192 / 187 | 198 / 197 of 200 (99.0% / 98.5%) |",
 ]
 VERIFY_NOTES = [
     "The weights were chosen on the previous model's candidates: on the first 25 products per class of",
@@ -212,6 +213,14 @@ VERIFY_NOTES = [
     "this model and the new rule; for 19 with `require_features` as well. These also carry the measurement's new",
     "roof handling: below a cap or a tapered lid, and under a millimetre. Before `require_features`,",
     "three boxes were taken for bulging boxes there: a hull's tents read as 0.3-1.8 mm bulges.",
+    "All rows of the table but its last, and the figures above, are the shared network's candidates",
+    "(before the profile network). With the profile network (last row), the cascade's own first choice at",
+    "seed 31337 rose from 169 to 192 first levels and from 165 to 187 codes of 200, while the station's",
+    "choice lost two products (200 to 198 first levels, 199 to 197 codes; the truth among the candidates",
+    "for 99.5%): one 0502 and one 0503 bottle went to another candidate. On the real scans",
+    "(`station bench --real`) catalogable and family stayed 15/16 and 11/12; two chosen archetypes changed",
+    "(a shower gel 050201 to 050301, the fizzy tablets 040401 to 040402), their mean deviations 0.05 and",
+    "0.11 mm worse.",
 ]
 OPTION_ROWS = [
     "image branch alone (64 x 64 silhouettes, no predicate; the previous model): 24.2% on the whole cascade",
