@@ -162,6 +162,10 @@ class Cascade:
         self.profile_net = manifest.get("profile_net")
         self.profile_session = None
         if self.profile_net:
+            lacking = [k for k in ("model", "output", "classes", "temperature", "weight") if k not in self.profile_net]
+            if lacking:
+                raise ModelError(f"{self.dir / MANIFEST}: its profile_net entry lacks {', '.join(lacking)} "
+                                 f"(expected the record `station train` writes)")
             unknown = [c for c in self.profile_net["classes"] if c not in self.stages["first_level"]["classes"]]
             if unknown:
                 raise ModelError(f"{self.dir / MANIFEST}: the profile network's classes {', '.join(unknown)} are not "

@@ -193,3 +193,41 @@ def test_profile_neighbours_join_the_candidates(fresh_products):
         for c in firsts:
             assert set(profile_neighbours(c, codes)) <= set(listed)
         assert wide.archetype == plain.archetype and wide.confidence == plain.confidence
+
+
+def test_profile_network_joins_the_shipped_cascade(cascade, fresh_products, tmp_path):
+    """The shipped second network: its output read into the bottles' first level only, the shared
+    network's bottle mass kept; a tampered file or an incomplete manifest entry refused."""
+    from pipeline.classify.runtime import fuse_first_level
+
+    pn = cascade.profile_net
+    assert pn and pn["model"] in cascade.manifest["files"] and 0.5 < pn["accuracy"]["val"] <= 1.0
+    fl = cascade.stages["first_level"]["classes"]
+    assert set(pn["classes"]) == {c for c in fl if c[:2] in ("04", "05")}
+    for _, sils in fresh_products[:6]:
+        img, feats, prof, cans = cascade.inputs(sils)
+        lo = cascade.logits_batch(img, feats, prof)
+        assert lo[pn["output"]].shape == (1, len(pn["classes"]))
+        res = cascade.decide({k: v[0] for k, v in lo.items()}, cans, feats)
+        shared = softmax(lo["first_level"][0], cascade.stages["first_level"]["temperature"])
+        if not res.rotational:
+            want = fuse_first_level(shared, fl, softmax(lo[pn["output"]][0], pn["temperature"]), pn["classes"],
+                                    pn["weight"])
+            got = np.array([res.probabilities["first_level"][c] for c in fl])
+            np.testing.assert_allclose(got, want, atol=1e-4)
+            bottles = [i for i, c in enumerate(fl) if c in pn["classes"]]
+            assert abs(got[bottles].sum() - shared[bottles].sum()) < 1e-3
+    d = tmp_path / "models"
+    shutil.copytree(MODELS_DIR, d)
+    f = d / pn["model"]
+    b = bytearray(f.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    f.write_bytes(bytes(b))
+    with pytest.raises(ModelChecksumError, match="profile.onnx"):
+        Cascade.load(d)
+    shutil.copy(MODELS_DIR / pn["model"], f)
+    man = json.loads((d / "MANIFEST.json").read_text())
+    del man["profile_net"]["weight"]
+    (d / "MANIFEST.json").write_text(json.dumps(man))
+    with pytest.raises(ModelError, match="lacks weight"):
+        Cascade.load(d)
