@@ -233,6 +233,28 @@ def _render_args(args: tuple) -> list[dict]:
     return render_product(*args)
 
 
+def _render_all(fn, items: list, workers: int, log, chunksize: int, every: int, what: str) -> list:
+    """``[fn(x) for x in items]``, in order, by ``workers`` forked processes when more than one;
+    ``log`` told ``what`` (a format with one field: "i/n") every ``every`` items."""
+    out: list = []
+
+    def done(r) -> None:
+        out.append(r)
+        if log and len(out) % every == 0:
+            log(what.format(f"{len(out)}/{len(items)}"))
+
+    if workers > 1:
+        from multiprocessing import get_context
+
+        with get_context("fork").Pool(workers) as pool:
+            for r in pool.imap(fn, items, chunksize=chunksize):
+                done(r)
+    else:
+        for x in items:
+            done(fn(x))
+    return out
+
+
 # ---- the dataset on disk -------------------------------------------------------------
 
 def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, variants: int = 2,
@@ -245,21 +267,8 @@ def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, var
     out_dir.mkdir(parents=True, exist_ok=True)
     specs = plan(seed, per_first_level, negatives)
     split = split_of(specs, seed)
-    if workers > 1:
-        from multiprocessing import get_context
-
-        rendered = []
-        with get_context("fork").Pool(workers) as pool:
-            for i, r in enumerate(pool.imap(_render_args, [(s, variants, 3.0, upright_first) for s in specs], chunksize=4)):
-                rendered.append(r)
-                if log and (i + 1) % 100 == 0:
-                    log(f"rendered {i + 1}/{len(specs)} products")
-    else:
-        rendered = []
-        for i, s in enumerate(specs):
-            rendered.append(render_product(s, variants, 3.0, upright_first))
-            if log and (i + 1) % 100 == 0:
-                log(f"rendered {i + 1}/{len(specs)} products")
+    rendered = _render_all(_render_args, [(s, variants, 3.0, upright_first) for s in specs], workers, log,
+                           chunksize=4, every=100, what="rendered {} products")
     names = ("front", "right", "top", "bottom")
     X, F, Pr, prod = [], [], [], []
     for s, rs in zip(specs, rendered):
@@ -305,17 +314,8 @@ def generate_profiles(out_dir: Path, seed: int, per_first_level: int, families: 
     if not specs:
         raise ValueError(f"no catalog products of families {', '.join(families)} to render")
     split = split_of(specs, seed)
-    if workers > 1:
-        from multiprocessing import get_context
-
-        with get_context("fork").Pool(workers) as pool:
-            curves = []
-            for i, r in enumerate(pool.imap(render_profiles, specs, chunksize=16)):
-                curves.append(r)
-                if log and (i + 1) % 2000 == 0:
-                    log(f"profile curves of {i + 1}/{len(specs)} products")
-    else:
-        curves = [render_profiles(s) for s in specs]
+    curves = _render_all(render_profiles, specs, workers, log, chunksize=16, every=2000,
+                         what="profile curves of {} products")
     path = out_dir / "profiles.npz"
     np.savez_compressed(path, profiles=np.asarray(curves, np.float32), code=np.array([s.code for s in specs]),
                         split=np.array([split[s.index] for s in specs]))

@@ -36,14 +36,17 @@ def test_manifest_records_training_and_checksums():
     assert set(man["codes"]) == set(labels.all_codes())
 
 
+def _flip_a_byte(f) -> None:
+    b = bytearray(f.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    f.write_bytes(bytes(b))
+
+
 def test_checksum_mismatch_is_refused(tmp_path):
     d = tmp_path / "models"
     shutil.copytree(MODELS_DIR, d)
     man = json.loads((d / "MANIFEST.json").read_text())
-    f = d / man["model"]
-    b = bytearray(f.read_bytes())
-    b[len(b) // 2] ^= 0xFF
-    f.write_bytes(bytes(b))
+    _flip_a_byte(d / man["model"])
     with pytest.raises(ModelChecksumError, match="sha256"):
         Cascade.load(d)
     with pytest.raises(ModelChecksumError):
@@ -219,13 +222,10 @@ def test_profile_network_joins_the_shipped_cascade(cascade, fresh_products, tmp_
             assert abs(got[bottles].sum() - shared[bottles].sum()) < 1e-3
     d = tmp_path / "models"
     shutil.copytree(MODELS_DIR, d)
-    f = d / pn["model"]
-    b = bytearray(f.read_bytes())
-    b[len(b) // 2] ^= 0xFF
-    f.write_bytes(bytes(b))
+    _flip_a_byte(d / pn["model"])
     with pytest.raises(ModelChecksumError, match="profile.onnx"):
         Cascade.load(d)
-    shutil.copy(MODELS_DIR / pn["model"], f)
+    shutil.copy(MODELS_DIR / pn["model"], d / pn["model"])
     man = json.loads((d / "MANIFEST.json").read_text())
     del man["profile_net"]["weight"]
     (d / "MANIFEST.json").write_text(json.dumps(man))

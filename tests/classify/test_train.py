@@ -68,8 +68,6 @@ def test_training_is_reproducible(tmp_path):
 def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
     """The cascade's second network: trained on its own profile curves, exported, verified by
     checksum, and read into the first-level probabilities of the bottle classes only."""
-    import shutil
-
     import onnxruntime as ort
 
     from pipeline.classify import dataset, preprocess, train
@@ -107,7 +105,8 @@ def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
     fusion = train.choose_fusion_weight(tmp_path / "models", npz)
     assert fusion["weight"] in train.FUSION_WEIGHTS and len(fusion["validation"]) == len(train.FUSION_WEIGHTS)
     cas = Cascade.load(tmp_path / "models")
-    X, F, Pb = train.make_batch(dataset.load(npz)["images"][:2], None, 32, dataset.load(npz)["profiles"][:2])
+    data = dataset.load(npz)
+    X, F, Pb = train.make_batch(data["images"][:2], None, 32, data["profiles"][:2])
     lo = cas.logits_batch(X, F, Pb)
     assert lo[entry["output"]].shape == (2, 8)
     with pytest.raises(ValueError, match="profile"):
@@ -126,7 +125,6 @@ def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
         if i not in bottles:
             assert abs(p[c] - shared[i]) < 1e-3
     # a tampered profile network is refused
-    shutil.copy(tmp_path / "models" / "MANIFEST.json", tmp_path / "m.json")
     with open(tmp_path / "models" / entry["model"], "ab") as fh:
         fh.write(b"\0")
     with pytest.raises(ModelChecksumError, match="profile.onnx"):
