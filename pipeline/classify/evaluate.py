@@ -271,6 +271,9 @@ def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
         f"  {t['products']:,} products (data seed {t['data_seed']}, {t['per_first_level']:,} per class, each tilted once; "
         f"split {t['split_products']}; the curves augmented every batch as the shared network's are), "
         f"{t['epochs']} epochs, batch {t['batch']}, {t['seconds'] / 60:.1f} min"
+        + (f" ({pn['members']} networks from torch seeds {', '.join(str(m['torch_seed']) for m in t['members'])}, "
+           f"{t.get('processes', 1)} at a time; validation of each alone "
+           f"{', '.join(pct(m['val']) for m in t['members'])})" if pn.get("members", 1) > 1 else "")
         + (f" (its curves rendered in {t['render_seconds'] / 60:.1f} min by {t.get('workers', 1)} processes)"
            if t.get("render_seconds") is not None else "")
         + f"; validation {pct(pn['accuracy']['val'])}, "
@@ -450,6 +453,7 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
            f"--epochs {tr['epochs']}" + (f" --time-limit {tr['time_limit_s']:.0f}" if tr.get("time_limit_s") else "")
            + ("" if prof else " --no-profiles")
            + (f" --profile-per-class {pn['training']['per_first_level']} --profile-epochs {pn['training']['epochs']}"
+              + (f" --profile-members {pn['members']}" if pn.get("members", 1) > 1 else "")
               if pn else " --profile-per-class 0") + " --docs docs --install")
     files = " and ".join(f"`{f}`" for f in manifest["files"])
     lines += ["## Reproducing", "",

@@ -162,3 +162,16 @@ class ProfileNet(nn.Module):
 
     def forward(self, profiles):
         return self.head(self.branch(profiles))
+
+
+class ProfileEnsemble(nn.Module):
+    """(profiles (n, C, L)) -> logits: the mean of several `ProfileNet` members' logits (the same
+    data, other seeds). Averaging members that overfit differently lowers the variance that a
+    single network trained on a finite set keeps; exported and run as one ONNX model."""
+
+    def __init__(self, members: list[nn.Module]):
+        super().__init__()
+        self.members = nn.ModuleList(members)
+
+    def forward(self, profiles):
+        return torch.stack([m(profiles) for m in self.members]).mean(0)

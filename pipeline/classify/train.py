@@ -256,48 +256,58 @@ def profile_classes() -> tuple[str, ...]:
     return tuple(c for c in labels.first_levels() if c[:2] in PROFILE_FAMILIES)
 
 
-def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 20, batch: int = 64,
-                      lr: float = 3e-3, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Train the profile network on ``data_path`` (from `dataset.generate_profiles`), every batch's
-    curves augmented as the shared network's are; write ``profile.onnx`` into ``out_dir``; return
-    its manifest entry (classes, temperature fitted on the validation split, accuracy)."""
-    torch = _torch()
-    from torch import nn
-
-    from pipeline.classify.net import ProfileNet
-
-    torch.manual_seed(seed)
-    torch.use_deterministic_algorithms(True)
-    rng = np.random.default_rng(seed)
+def _profile_data(data_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    """A profile set's curves, class indices (`profile_classes`), split and record, checked."""
     d = np.load(data_path)
     PR, codes, split = d["profiles"], d["code"], d["split"]
     meta = json.loads((Path(data_path).parent / "profiles.json").read_text())
     classes = profile_classes()
     y = np.array([classes.index(str(c)[:4]) for c in codes], np.int64)
-    tr, va, te = (np.flatnonzero(split == k) for k in dataset.SPLITS)
-    if len(tr) < 2 or len(va) == 0:
-        raise ValueError(f"{data_path} has {len(tr)} training and {len(va)} validation products: the profile network "
+    n_tr, n_va = int(np.sum(split == "train")), int(np.sum(split == "val"))
+    if n_tr < 2 or n_va == 0:
+        raise ValueError(f"{data_path} has {n_tr} training and {n_va} validation products: the profile network "
                          f"needs at least 2 and 1 (at least 3 products per class)")
     C, L = preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES
     if PR.shape[1:] != (C, L):
         raise ValueError(f"{data_path} holds profile curves of {PR.shape[1:]}, this station computes {(C, L)}: "
                          f"render the set again")
-    model = ProfileNet(C, L, len(classes))
+    return PR, y, split, meta
+
+
+def _augmented(PR: np.ndarray, idx: np.ndarray, r: np.random.Generator) -> np.ndarray:
+    return preprocess.condition_profiles(np.stack([dataset.augment_profiles(PR[i], r) for i in idx]))
+
+
+def _net_logits(model, P: np.ndarray) -> np.ndarray:
+    import torch
+
+    model.eval()
+    with torch.no_grad():
+        out = np.concatenate([model(torch.from_numpy(P[b:b + 512])).numpy() for b in range(0, len(P), 512)])
+    model.train()
+    return out
+
+
+def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, lr: float,
+                          log: Callable[[str], None] | None, tag: str = "") -> dict[str, Any]:
+    """One profile network trained on ``data_path`` from torch seed `seed` (deterministic: one
+    thread, deterministic kernels, a schedule of the step count); its weights as numpy arrays."""
+    torch = _torch()
+    from torch import nn
+
+    from pipeline.classify.net import ProfileNet
+
+    log = log or print
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
+    rng = np.random.default_rng(seed)
+    PR, y, split, _ = _profile_data(data_path)
+    tr, va = np.flatnonzero(split == "train"), np.flatnonzero(split == "val")
+    model = ProfileNet(preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES, len(profile_classes()))
     loss_fn = nn.CrossEntropyLoss()
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr) / batch))
-
-    def augmented(idx: np.ndarray, r: np.random.Generator) -> np.ndarray:
-        return preprocess.condition_profiles(np.stack([dataset.augment_profiles(PR[i], r) for i in idx]))
-
-    def logits(P: np.ndarray) -> np.ndarray:
-        model.eval()
-        with torch.no_grad():
-            out = np.concatenate([model(torch.from_numpy(P[b:b + 512])).numpy() for b in range(0, len(P), 512)])
-        model.train()
-        return out
-
-    Pva = augmented(va, np.random.default_rng(seed + 1))
+    Pva = _augmented(PR, va, np.random.default_rng(seed + 1))
     t_start = time.time()
     step, history = 0, []
     for ep in range(epochs):
@@ -310,24 +320,81 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
                 continue
             for g in opt.param_groups:
                 g["lr"] = _lr_at(lr, min(step / steps, 1.0))
-            loss = loss_fn(model(torch.from_numpy(augmented(idx, rng))), torch.from_numpy(y[idx]))
+            loss = loss_fn(model(torch.from_numpy(_augmented(PR, idx, rng))), torch.from_numpy(y[idx]))
             opt.zero_grad()
             loss.backward()
             opt.step()
             step += 1
             tot += float(loss.detach()) * len(idx)
             seen += len(idx)
-        acc = round(float(np.mean(np.argmax(logits(Pva), 1) == y[va])), 4)
+        acc = round(float(np.mean(np.argmax(_net_logits(model, Pva), 1) == y[va])), 4)
         history.append({"epoch": ep + 1, "loss": round(tot / max(seen, 1), 4), "val": acc,
                         "seconds": round(time.time() - t0, 1)})
-        log(f"profile network, epoch {ep + 1}/{epochs}: loss {tot / max(seen, 1):.4f}, validation {acc}, "
+        log(f"profile network{tag}, epoch {ep + 1}/{epochs}: loss {tot / max(seen, 1):.4f}, validation {acc}, "
             f"{time.time() - t0:.0f} s")
-    lv = logits(Pva)
+    return {"torch_seed": seed, "steps": step, "seconds": round(time.time() - t_start, 1), "history": history,
+            "val": history[-1]["val"] if history else None,
+            "state": {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}}
+
+
+def _member_job(args: tuple) -> dict[str, Any]:
+    data_path, seed, epochs, batch, lr, quiet, tag = args
+    return _train_profile_member(data_path, seed, epochs, batch, lr, (lambda m: None) if quiet else print, tag)
+
+
+def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 20, batch: int = 64,
+                      lr: float = 3e-3, members: int = 1, workers: int = 1,
+                      log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Train the profile network on ``data_path`` (from `dataset.generate_profiles`), every batch's
+    curves augmented as the shared network's are; write ``profile.onnx`` into ``out_dir``; return
+    its manifest entry (classes, temperature fitted on the validation split, accuracy).
+
+    With `members` > 1 it is an ensemble (`net.ProfileEnsemble`): that many networks from torch
+    seeds ``seed``, ``seed + 1``, ... on the same curves, their logits averaged, trained by up to
+    `workers` processes at once (each on one thread, so the result does not depend on
+    `workers`)."""
+    torch = _torch()
+
+    from pipeline.classify.net import ProfileEnsemble, ProfileNet
+
+    if members < 1:
+        raise ValueError(f"members must be at least 1, not {members}")
+    PR, y, split, meta = _profile_data(data_path)
+    classes = profile_classes()
+    C, L = preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES
+    t_start = time.time()
+    jobs = [(Path(data_path), seed + k, epochs, batch, lr, log is None, f" {k + 1}/{members}" if members > 1 else "")
+            for k in range(members)]
+    n_proc = max(1, min(workers, members))
+    if n_proc > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        # forked, as torch's data loaders fork their workers (each then trains on one thread)
+        quiet = [(*j[:5], True, j[6]) for j in jobs]
+        log(f"training {members} profile networks, {n_proc} at a time")
+        with ProcessPoolExecutor(n_proc, mp_context=get_context("fork")) as pool:
+            done = list(pool.map(_member_job, quiet))
+        for d in done:
+            for h in d["history"]:
+                log(f"profile network (torch seed {d['torch_seed']}), epoch {h['epoch']}/{epochs}: loss {h['loss']}, "
+                    f"validation {h['val']}, {h['seconds']:.0f} s")
+    else:
+        done = [_train_profile_member(*j[:5], log, j[6]) for j in jobs]
+    nets = []
+    for d in done:
+        net = ProfileNet(C, L, len(classes))
+        net.load_state_dict({k: torch.from_numpy(v) for k, v in d.pop("state").items()})
+        nets.append(net.eval())
+    model = nets[0] if members == 1 else ProfileEnsemble(nets)
+    va, te = np.flatnonzero(split == "val"), np.flatnonzero(split == "test")
+    lv = _net_logits(model, _augmented(PR, va, np.random.default_rng(seed + 1)))
     temperature = fit_temperature(lv, y[va])
+    acc_val = round(float(np.mean(np.argmax(lv, 1) == y[va])), 4)
     acc_test = None
     if len(te):
-        Pte = augmented(te, np.random.default_rng(seed + 2))
-        acc_test = round(float(np.mean(np.argmax(logits(Pte), 1) == y[te])), 4)
+        acc_test = round(float(np.mean(np.argmax(_net_logits(model, _augmented(PR, te, np.random.default_rng(seed + 2))), 1)
+                                       == y[te])), 4)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / PROFILE_MODEL
@@ -335,19 +402,23 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
     torch.onnx.export(model, (torch.zeros(2, C, L),), str(path), input_names=["profiles"],
                       output_names=[PROFILE_OUTPUT], dynamic_axes={"profiles": {0: "n"}, PROFILE_OUTPUT: {0: "n"}},
                       opset_version=17, dynamo=False)
+    arch = ("1-D MobileNet-style CNN over the profile curves (the shared network's profile branch) "
+            "and one linear head")
+    if members > 1:
+        arch = f"ensemble of {members} networks, their logits averaged, each a {arch}"
     return {
         "model": path.name,
         "output": PROFILE_OUTPUT,
-        "architecture": "1-D MobileNet-style CNN over the profile curves (the shared network's profile branch) "
-                        "and one linear head",
+        "architecture": arch,
+        "members": members,
         "parameters": int(sum(p.numel() for p in model.parameters())),
         "classes": list(classes),
         "temperature": round(temperature, 4),
-        "accuracy": {"val": history[-1]["val"] if history else None, "test": acc_test},
+        "accuracy": {"val": acc_val, "test": acc_test},
         "training": {"data_seed": meta["seed"], "torch_seed": seed, "per_first_level": meta["per_first_level"],
                      "products": meta["products"], "split_products": meta["splits"], "epochs": epochs,
-                     "batch": batch, "lr": lr, "steps": step, "seconds": round(time.time() - t_start, 1),
-                     "history": history},
+                     "batch": batch, "lr": lr, "steps": done[0]["steps"], "seconds": round(time.time() - t_start, 1),
+                     "processes": n_proc, "members": done},
         "sha256": sha256(path), "bytes": path.stat().st_size,
     }
 
@@ -432,13 +503,15 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
                  epochs: int = 40, size: int = 64, width: float = 0.5, workers: int = 2,
                  time_limit_s: float | None = None, docs_dir: Path | None = None, install_dir: Path | None = None,
                  log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None,
-                 profiles: bool = True, profile_per_first_level: int = 4000, profile_epochs: int = 20) -> dict[str, Any]:
+                 profiles: bool = True, profile_per_first_level: int = 4000, profile_epochs: int = 20,
+                 profile_members: int = 1) -> dict[str, Any]:
     """The whole of `station train`: training set, training, held-out evaluation with the
     exported ONNX model (onnxruntime), confusion matrices and ``classifier.md``.
 
     With `profiles` (and `profile_per_first_level` > 0) the cascade gets its second network, the
-    profile network (`train_profile_net`), trained on its own set of profile curves (seed
-    ``seed + 1``, `profile_per_first_level` products per first level of the bottle families).
+    profile network (`train_profile_net`; `profile_members` networks averaged, trained by up to
+    `workers` processes at once), trained on its own set of profile curves (seed ``seed + 1``,
+    `profile_per_first_level` products per first level of the bottle families).
     A run folder whose ``models`` already hold the shared network trained with the same settings
     (an interrupted or extended run) reuses it."""
     if heldout_seed == seed:
@@ -477,7 +550,8 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
             log(f"rendering the profile curves (seed {seed + 1}) into {prof_npz.parent}")
             dataset.generate_profiles(prof_npz.parent, seed + 1, profile_per_first_level, PROFILE_FAMILIES,
                                       workers=workers, log=log)
-        entry = train_profile_net(prof_npz, models, epochs=profile_epochs, log=log)
+        entry = train_profile_net(prof_npz, models, epochs=profile_epochs, members=profile_members,
+                                  workers=workers, log=log)
         entry["training"]["render_seconds"] = json.loads((prof_npz.parent / "profiles.json").read_text())["render_seconds"]
         entry["training"]["workers"] = workers
         manifest["files"][entry["model"]] = {"sha256": entry.pop("sha256"), "bytes": entry.pop("bytes")}

@@ -23,13 +23,16 @@ def train(
     epochs: int = typer.Option(40, "--epochs", min=1, help="Training epochs."),
     size: int = typer.Option(64, "--size", min=32, max=224, help="Network input side, pixels."),
     width: float = typer.Option(0.5, "--width", min=0.25, max=1.5, help="MobileNetV3 width multiplier."),
-    workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the data sets."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the data sets (and training the "
+                                "profile networks)."),
     profiles: bool = typer.Option(True, "--profiles/--no-profiles", help="Second input branch: a 1-D CNN over the "
                                   "front and right silhouettes' profile curves (widths, slopes, centres)."),
     profile_per_class: int = typer.Option(4000, "--profile-per-class", min=0, help="Products per first level of the "
                                           "bottle families for the profile network, the cascade's second network "
                                           "(profile curves alone; 0: none)."),
     profile_epochs: int = typer.Option(20, "--profile-epochs", min=1, help="Training epochs of the profile network."),
+    profile_members: int = typer.Option(1, "--profile-members", min=1, help="Profile networks trained from other "
+                                        "seeds on the same curves, their logits averaged (up to --workers at once)."),
     time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Stop training at the end of the epoch in "
                                                "which this many seconds are spent (the schedule does not follow it: "
                                                "such a model is marked stopped_early and is not the reproducible run)."),
@@ -53,6 +56,7 @@ def train(
                        heldout_negatives=max(3, round(heldout_per_class * 2.1)), epochs=epochs, size=size,
                        width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs, profiles=profiles,
                        profile_per_first_level=profile_per_class, profile_epochs=profile_epochs,
+                       profile_members=profile_members,
                        install_dir=MODELS_DIR if install else None,
                        log=(lambda m: None) if json_out else typer.echo)
     if json_out:

@@ -131,6 +131,32 @@ def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
         Cascade.load(tmp_path / "models")
 
 
+def test_profile_ensemble_averages_its_members_and_does_not_depend_on_the_processes(tmp_path):
+    import onnxruntime as ort
+
+    from pipeline.classify import dataset, preprocess, train
+
+    prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
+    one = train.train_profile_net(prof, tmp_path / "one", epochs=1, batch=4, log=lambda m: None)
+    two = train.train_profile_net(prof, tmp_path / "two", epochs=1, batch=4, members=2, workers=2, log=lambda m: None)
+    seq = train.train_profile_net(prof, tmp_path / "seq", epochs=1, batch=4, members=2, workers=1, log=lambda m: None)
+    assert two["sha256"] == seq["sha256"]  # the same networks whether trained side by side or one after the other
+    assert two["members"] == 2 and two["parameters"] == 2 * one["parameters"]
+    assert two["training"]["processes"] == 2 and [m["torch_seed"] for m in two["training"]["members"]] == [0, 1]
+    # the first member is the single network of the same seed; the ensemble's logits are the members' mean
+    losses = lambda e, k: [(h["loss"], h["val"]) for h in e["training"]["members"][k]["history"]]
+    assert losses(two, 0) == losses(one, 0)
+    P = preprocess.condition_profiles(np.load(prof)["profiles"][:5])
+    run = lambda d: ort.InferenceSession(str(d / "profile.onnx"), providers=["CPUExecutionProvider"]).run(
+        None, {"profiles": P})[0]
+    got, first = run(tmp_path / "two"), run(tmp_path / "one")
+    second = train.train_profile_net(prof, tmp_path / "s1", seed=1, epochs=1, batch=4, log=lambda m: None)
+    assert losses(second, 0) == losses(two, 1)
+    np.testing.assert_allclose(got, (first + run(tmp_path / "s1")) / 2, atol=1e-5)
+    with pytest.raises(ValueError, match="members"):
+        train.train_profile_net(prof, tmp_path / "none", members=0, log=lambda m: None)
+
+
 def test_fuse_first_level_keeps_the_bottle_mass_and_weighs_the_experts():
     from pipeline.classify.runtime import fuse_first_level
 
