@@ -338,8 +338,8 @@ def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, l
 
 
 def _member_job(args: tuple) -> dict[str, Any]:
-    data_path, seed, epochs, batch, lr, quiet, tag = args
-    return _train_profile_member(data_path, seed, epochs, batch, lr, (lambda m: None) if quiet else print, tag)
+    data_path, seed, epochs, batch, lr, tag, queue = args  # progress lines go back through the queue
+    return _train_profile_member(data_path, seed, epochs, batch, lr, queue.put, tag)
 
 
 def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 20, batch: int = 64,
@@ -363,24 +363,29 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
     classes = profile_classes()
     C, L = preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES
     t_start = time.time()
-    jobs = [(Path(data_path), seed + k, epochs, batch, lr, log is None, f" {k + 1}/{members}" if members > 1 else "")
+    jobs = [(Path(data_path), seed + k, epochs, batch, lr, f" {k + 1}/{members}" if members > 1 else "")
             for k in range(members)]
     n_proc = max(1, min(workers, members))
     if n_proc > 1:
+        import queue as queue_mod
         from concurrent.futures import ProcessPoolExecutor
         from multiprocessing import get_context
 
         # forked, as torch's data loaders fork their workers (each then trains on one thread)
-        quiet = [(*j[:5], True, j[6]) for j in jobs]
+        ctx = get_context("fork")
         log(f"training {members} profile networks, {n_proc} at a time")
-        with ProcessPoolExecutor(n_proc, mp_context=get_context("fork")) as pool:
-            done = list(pool.map(_member_job, quiet))
-        for d in done:
-            for h in d["history"]:
-                log(f"profile network (torch seed {d['torch_seed']}), epoch {h['epoch']}/{epochs}: loss {h['loss']}, "
-                    f"validation {h['val']}, {h['seconds']:.0f} s")
+        with ctx.Manager() as manager:
+            q = manager.Queue()
+            with ProcessPoolExecutor(n_proc, mp_context=ctx) as pool:
+                futures = [pool.submit(_member_job, (*j, q)) for j in jobs]
+                while not all(f.done() for f in futures) or not q.empty():
+                    try:
+                        log(q.get(timeout=0.5))
+                    except queue_mod.Empty:
+                        pass
+                done = [f.result() for f in futures]
     else:
-        done = [_train_profile_member(*j[:5], log, j[6]) for j in jobs]
+        done = [_train_profile_member(*j[:5], log, j[5]) for j in jobs]
     nets = []
     for d in done:
         net = ProfileNet(C, L, len(classes))

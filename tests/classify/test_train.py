@@ -138,7 +138,10 @@ def test_profile_ensemble_averages_its_members_and_does_not_depend_on_the_proces
 
     prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
     one = train.train_profile_net(prof, tmp_path / "one", epochs=1, batch=4, log=lambda m: None)
-    two = train.train_profile_net(prof, tmp_path / "two", epochs=1, batch=4, members=2, workers=2, log=lambda m: None)
+    lines: list[str] = []
+    two = train.train_profile_net(prof, tmp_path / "two", epochs=1, batch=4, members=2, workers=2, log=lines.append)
+    # the side-by-side networks' progress comes back to the caller's log
+    assert any("profile network 1/2, epoch 1/1" in m for m in lines) and any("2/2, epoch 1/1" in m for m in lines)
     seq = train.train_profile_net(prof, tmp_path / "seq", epochs=1, batch=4, members=2, workers=1, log=lambda m: None)
     assert two["sha256"] == seq["sha256"]  # the same networks whether trained side by side or one after the other
     assert two["members"] == 2 and two["parameters"] == 2 * one["parameters"]
