@@ -41,7 +41,7 @@ class ClassifyConfig(StageConfig):
     rotational_iou: float = option(0.95, "Overlap of the top and bottom silhouettes with a circle above which "
                                    "the product takes the rotational path.", min=0.5, max=1.0)
     models_dir: str = option("", "Folder of the classifier models and MANIFEST.json (empty: the shipped models).")
-    candidates: int = option(5, "Most likely archetypes listed as candidates (the measurement stage fits each and keeps the best; on the default rig's reconstructions the truth is the first candidate for 57% of products, among 3 for 86%, among 5 for 92%).", min=1, max=40)
+    candidates: int = option(5, "Most likely archetypes listed as candidates (the measurement stage fits each and keeps the best; docs/classifier.md gives how often the truth is among them, `benchmarks/classify_verify.py` measures it).", min=1, max=40)
     family_candidates: bool = option(True, "Also list the most likely archetype of every macro family the first candidates leave out (a box taken for a bottle can still be fitted as a box).")
     neighbour_candidates: int = option(2, "Also list, for this many of the first candidates, the archetypes one first-level step away in the same family with the same second level (a bottle's profile count off by one, the cascade's commonest error).", min=0, max=10)
 
