@@ -154,7 +154,7 @@ VERIFY_ROWS = [
     "| the same 400 with the profile-count neighbours of the first two candidates measured too: first level / code | 330 / 328 | 398 / 398 of 400 (99.5% / 99.5%) |",
     "| seed 4242 with the neighbours | 172 / 169 | 198 / 198 of 200 (99.0% / 99.0%) |",
     "| seed 31337 (fresh), 200 products, without / with the neighbours: first level / code | 169 / 165 | 200 / 199 and 200 / 199 of 200 |",
-    "| seed 31337 with the neighbours, this cascade (with its profile network): first level / code | 192 / 187 | 198 / 197 of 200 (99.0% / 98.5%) |",
+    "| seed 31337 with the neighbours, the cascade with its first profile network (8,000 bottles per class, one network): first level / code | 192 / 187 | 198 / 197 of 200 (99.0% / 98.5%) |",
 ]
 VERIFY_NOTES = [
     "The weights were chosen on the previous model's candidates: on the first 25 products per class of",
@@ -214,7 +214,7 @@ VERIFY_NOTES = [
     "roof handling: below a cap or a tapered lid, and under a millimetre. Before `require_features`,",
     "three boxes were taken for bulging boxes there: a hull's tents read as 0.3-1.8 mm bulges.",
     "All rows of the table but its last, and the figures above, are the shared network's candidates",
-    "(before the profile network). With the profile network (last row), the cascade's own first choice at",
+    "(before the profile network). With the first profile network (last row), the cascade's own first choice at",
     "seed 31337 rose from 169 to 192 first levels and from 165 to 187 codes of 200, while the station's",
     "choice lost two products (200 to 198 first levels, 199 to 197 codes; the truth among the candidates",
     "for 99.5%): one 0502 and one 0503 bottle went to another candidate. On the real scans",
@@ -243,7 +243,15 @@ OPTION_ROWS = [
     "right views, 26 ms per product against 180 ms for the shared network's four views and canvases), "
     "22,400 training products (4,000 per class) gave 96.2% on its validation split and, joined to the shared "
     "network, 94.5% on the held-out set (code 93.5%)",
+    "the profile network with 44,800 training products (8,000 per class), one network: 97.9% on its validation "
+    "split (test 97.5%); joined to the shared network, 95.2% on the held-out set (code 94.0%). With 89,600 "
+    "(16,000 per class) each network alone reached 98.5% and 98.7% (torch seeds 0 and 1), and the two averaged "
+    "98.8% (the shipped network)",
 ]
+
+
+def _met(t: tuple | list | None, target: float) -> str:
+    return "not measured" if not t or t[2] is None else ("met" if t[2] >= target else "not met")
 
 
 def _pct(t: tuple | list | None) -> str:
@@ -271,8 +279,8 @@ def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
         f"  {t['products']:,} products (data seed {t['data_seed']}, {t['per_first_level']:,} per class, each tilted once; "
         f"split {t['split_products']}; the curves augmented every batch as the shared network's are), "
         f"{t['epochs']} epochs, batch {t['batch']}, {t['seconds'] / 60:.1f} min"
-        + (f" ({pn['members']} networks from torch seeds {', '.join(str(m['torch_seed']) for m in t['members'])}, "
-           f"{t.get('processes', 1)} at a time; validation of each alone "
+        + (f" ({pn['members']} networks, torch seeds {', '.join(str(m['torch_seed']) for m in t['members'])}, "
+           f"trained {t.get('processes', 1)} at a time; validation of each alone "
            f"{', '.join(pct(m['val']) for m in t['members'])})" if pn.get("members", 1) > 1 else "")
         + (f" (its curves rendered in {t['render_seconds'] / 60:.1f} min by {t.get('workers', 1)} processes)"
            if t.get("render_seconds") is not None else "")
@@ -486,10 +494,10 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "  the operator sees one; the model stage revolves the measured profile for such products.",
               "- The not-catalogable class is only as wide as the shape generators (blobs, handles, spouts,",
               "  sprayers, figurines, animals, tools); an unseen kind of asymmetric product may pass stage 1.",
-              f"- The cascade alone is below the issue's targets on the held-out set: {_pct(m['first_level_04_05'])} "
-              "against 98.5% for the first level",
-              f"  of families 04/05, {_pct(m['code'])} against 95% for the six-digit code (the shared network alone: "
-              "85.0% and 87.2%). The errors left are",
+              f"- On the held-out set the cascade alone gives {_pct(m['first_level_04_05'])} for the first level of "
+              f"families 04/05 (the issue's target 98.5%: {_met(m['first_level_04_05'], 0.985)})",
+              f"  and {_pct(m['code'])} for the six-digit code (target 95%: {_met(m['code'], 0.95)}; the shared "
+              "network alone: 85.0% and 87.2%). The errors left are",
               "  profile counts (most of them curved bottles, 5 taken for 4 profiles), one-profile bottles against",
               "  boxes (the shared network's choice between the families), and tubes taken for bottles. The station's",
               "  choice (above) met them on exact views of the held-out set with the shared network's candidates",
