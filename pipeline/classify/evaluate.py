@@ -155,6 +155,7 @@ VERIFY_ROWS = [
     "| seed 4242 with the neighbours | 172 / 169 | 198 / 198 of 200 (99.0% / 99.0%) |",
     "| seed 31337 (fresh), 200 products, without / with the neighbours: first level / code | 169 / 165 | 200 / 199 and 200 / 199 of 200 |",
     "| seed 31337 with the neighbours, the cascade with its first profile network (8,000 bottles per class, one network): first level / code | 192 / 187 | 198 / 197 of 200 (99.0% / 98.5%) |",
+    "| seed 31337 with the neighbours, this cascade (its profile network: 16,000 bottles per class, two networks averaged): first level / code | 197 / 192 | 198 / 197 of 200 (99.0% / 98.5%) |",
 ]
 VERIFY_NOTES = [
     "The weights were chosen on the previous model's candidates: on the first 25 products per class of",
@@ -214,13 +215,19 @@ VERIFY_NOTES = [
     "roof handling: below a cap or a tapered lid, and under a millimetre. Before `require_features`,",
     "three boxes were taken for bulging boxes there: a hull's tents read as 0.3-1.8 mm bulges.",
     "All rows of the table but its last, and the figures above, are the shared network's candidates",
-    "(before the profile network). With the first profile network (last row), the cascade's own first choice at",
+    "(before the profile network). With the first profile network (the row before the last), the cascade's own first choice at",
     "seed 31337 rose from 169 to 192 first levels and from 165 to 187 codes of 200, while the station's",
     "choice lost two products (200 to 198 first levels, 199 to 197 codes; the truth among the candidates",
     "for 99.5%): one 0502 and one 0503 bottle went to another candidate. On the real scans",
     "(`station bench --real`) catalogable and family stayed 15/16 and 11/12; two chosen archetypes changed",
     "(a shower gel 050201 to 050301, the fizzy tablets 040401 to 040402), their mean deviations 0.05 and",
-    "0.11 mm worse.",
+    "0.11 mm worse. With the shipped profile network (last row) the cascade's own first choice rose again,",
+    "to 197 first levels and 192 codes of 200 (exact upright views, so above its held-out figures), and the",
+    "station's choice stayed at 198 / 197 (truth among the candidates 99.5%; 10.6 s of verification per",
+    "product while other work shared the cores). `station bench --real`: catalogable 15/16 and family",
+    "11/12 again, median of medians 0.946 mm and median of means 1.256 mm unchanged; two chosen codes",
+    "changed, the large coke bottle 040502 to 050201 (revolved either way: the same deviation) and the",
+    "bath detergent 040102 to 040402 (mean deviation 1.388 to 1.321 mm).",
 ]
 OPTION_ROWS = [
     "image branch alone (64 x 64 silhouettes, no predicate; the previous model): 24.2% on the whole cascade",
