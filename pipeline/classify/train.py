@@ -289,7 +289,7 @@ def _net_logits(model, P: np.ndarray) -> np.ndarray:
 
 
 def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, lr: float,
-                          log: Callable[[str], None] | None, tag: str = "") -> dict[str, Any]:
+                          log: Callable[[str], None], tag: str = "") -> dict[str, Any]:
     """One profile network trained on ``data_path`` from torch seed `seed` (deterministic: one
     thread, deterministic kernels, a schedule of the step count); its weights as numpy arrays."""
     torch = _torch()
@@ -297,7 +297,6 @@ def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, l
 
     from pipeline.classify.net import ProfileNet
 
-    log = log or print
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
     rng = np.random.default_rng(seed)
@@ -398,8 +397,8 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
     acc_val = round(float(np.mean(np.argmax(lv, 1) == y[va])), 4)
     acc_test = None
     if len(te):
-        acc_test = round(float(np.mean(np.argmax(_net_logits(model, _augmented(PR, te, np.random.default_rng(seed + 2))), 1)
-                                       == y[te])), 4)
+        lt = _net_logits(model, _augmented(PR, te, np.random.default_rng(seed + 2)))
+        acc_test = round(float(np.mean(np.argmax(lt, 1) == y[te])), 4)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / PROFILE_MODEL
