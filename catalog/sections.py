@@ -50,6 +50,10 @@ class Ellipse:
     def area(self) -> float:
         return math.pi * self.a * self.b
 
+    def support(self, theta: np.ndarray) -> np.ndarray:
+        """Support function h(theta): the section's extent along the direction at angle theta, mm."""
+        return np.hypot(self.a * np.cos(theta), self.b * np.sin(theta))
+
 
 @dataclass(frozen=True)
 class SuperEllipse:
@@ -94,6 +98,14 @@ class SuperEllipse:
 
     def scaled(self, sx: float, sy: float | None = None) -> "SuperEllipse":
         return SuperEllipse(self.a * sx, self.b * (sx if sy is None else sy), self.n, self.spline)
+
+    def support(self, theta: np.ndarray) -> np.ndarray:
+        """Support function h(theta), mm: (|a cos|^q + |b sin|^q)^(1/q) with the dual exponent
+        q = n / (n - 1) (the curve is convex for n >= 1)."""
+        if self.n <= 1.0:
+            raise ValueError(f"a superellipse of exponent {self.n} is not convex: no support function")
+        q = self.n / (self.n - 1.0)
+        return (np.abs(self.a * np.cos(theta)) ** q + np.abs(self.b * np.sin(theta)) ** q) ** (1.0 / q)
 
     def edges(self, z: float):
         if self._is_ellipse():
@@ -153,6 +165,10 @@ class RoundedRect:
     def area(self) -> float:
         return 4 * self.a * self.b - (4 - math.pi) * self.r**2
 
+    def support(self, theta: np.ndarray) -> np.ndarray:
+        """Support function h(theta), mm: the inner rectangle's plus the corner radius."""
+        return (self.a - self.r) * np.abs(np.cos(theta)) + (self.b - self.r) * np.abs(np.sin(theta)) + self.r
+
 
 @dataclass(frozen=True)
 class Rect:
@@ -174,6 +190,10 @@ class Rect:
 
         pts = [cq.Vector(float(x), float(y), z) for x, y in self.points()]
         return cq.Wire.makePolygon(pts, close=True).Edges()
+
+    def support(self, theta: np.ndarray) -> np.ndarray:
+        """Support function h(theta), mm."""
+        return self.a * np.abs(np.cos(theta)) + self.b * np.abs(np.sin(theta))
 
 
 @dataclass(frozen=True)
@@ -242,3 +262,14 @@ class BulgedRect:
                                cq.Edge.makeThreePointArc(V(mids[i]), V(q1), V(p1))])
         flat = [e for side in pieces for e in side]
         return flat[1:] + flat[:1]  # start at the +X side's middle
+
+
+SUPPORT_SAMPLES = 1440  # directions over the full turn at which `convex_distance` compares sections
+
+
+def convex_distance(s1, s2, samples: int = SUPPORT_SAMPLES) -> float:
+    """Hausdorff distance (mm) between two convex sections in place (both centred on the Z
+    axis, as the catalog builds them): the largest difference of their support functions over
+    all directions, exact up to the direction sampling (Schneider, "Convex Bodies", 1.8)."""
+    theta = np.linspace(0.0, 2 * np.pi, samples, endpoint=False)
+    return float(np.max(np.abs(s1.support(theta) - s2.support(theta))))
