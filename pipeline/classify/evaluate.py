@@ -484,7 +484,9 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "for byte (the manifest's sha256), on the same software (`tests/classify/test_train.py` checks it on",
               "small runs). A run folder whose `models` already hold the shared network trained with the same",
               "settings reuses it (and rendered data sets are reused too): the shipped profile network was",
-              "trained so, beside the shared network of the recorded run below.",
+              "trained so, beside the shared network of the recorded run below. Each profile network trained is",
+              "kept in the run's `models/profile_member_<seed>.npz` (its weights, which the ONNX export folds, and",
+              "its record): a later run on the same curves with more `--profile-members` trains only the new ones.",
               f"Recorded run: training {tr['seconds'] / 60:.1f} min"
               + (f" (limited to {tr['time_limit_s'] / 60:.0f} min of training)" if tr.get("time_limit_s") else "")
               + (f", {tr['run_seconds'] / 60:.1f} min for the whole run (data sets rendered by "

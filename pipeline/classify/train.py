@@ -341,6 +341,43 @@ def _member_job(args: tuple) -> dict[str, Any]:
     return _train_profile_member(data_path, seed, epochs, batch, lr, queue.put, tag)
 
 
+MEMBER_FILE = "profile_member_{seed}.npz"
+"""A trained member's weights and record, kept beside ``profile.onnx`` in the run's models folder
+(not installed): the export folds the batch norms, so the ONNX file cannot give them back."""
+
+
+def _member_key(meta: dict[str, Any], seed: int, epochs: int, batch: int, lr: float) -> str:
+    """What a kept member was trained from: the profile set's record (its rendering time aside)
+    and the training settings."""
+    data = {k: v for k, v in meta.items() if k != "render_seconds"}
+    return json.dumps({"data": data, "torch_seed": seed, "epochs": epochs, "batch": batch, "lr": lr,
+                       "channels": preprocess.PROFILE_CHANNELS, "samples": preprocess.PROFILE_SAMPLES},
+                      sort_keys=True)
+
+
+def _save_member(path: Path, key: str, member: dict[str, Any]) -> None:
+    rec = {k: v for k, v in member.items() if k != "state"}
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, __key__=np.array(key), __record__=np.array(json.dumps(rec)),
+             **{f"state/{k}": v for k, v in member["state"].items()})
+    tmp.replace(path)
+
+
+def _load_member(path: Path, key: str) -> dict[str, Any] | None:
+    """The member kept at ``path`` when it was trained from ``key`` (None otherwise)."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as d:
+            if str(d["__key__"]) != key:
+                return None
+            rec = json.loads(str(d["__record__"]))
+            rec["state"] = {k[len("state/"):]: d[k].copy() for k in d.files if k.startswith("state/")}
+    except (OSError, ValueError, KeyError):
+        return None  # unreadable or from another version: trained again
+    return rec
+
+
 def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 20, batch: int = 64,
                       lr: float = 3e-3, members: int = 1, workers: int = 1,
                       log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -362,9 +399,18 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
     classes = profile_classes()
     C, L = preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES
     t_start = time.time()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    keys = [_member_key(meta, seed + k, epochs, batch, lr) for k in range(members)]
+    files = [out_dir / MEMBER_FILE.format(seed=seed + k) for k in range(members)]
+    kept = [_load_member(f, key) for f, key in zip(files, keys)]
+    for k, m in enumerate(kept):
+        if m is not None:
+            m["reused"] = True
+            log(f"profile network {k + 1}/{members}: reusing {files[k]} (trained from the same curves and settings)")
     jobs = [(Path(data_path), seed + k, epochs, batch, lr, f" {k + 1}/{members}" if members > 1 else "")
-            for k in range(members)]
-    n_proc = max(1, min(workers, members))
+            for k in range(members) if kept[k] is None]
+    n_proc = max(1, min(workers, len(jobs)))
     if n_proc > 1:
         import queue as queue_mod
         from concurrent.futures import ProcessPoolExecutor
@@ -372,7 +418,7 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
 
         # forked, as torch's data loaders fork their workers (each then trains on one thread)
         ctx = get_context("fork")
-        log(f"training {members} profile networks, {n_proc} at a time")
+        log(f"training {len(jobs)} profile networks, {n_proc} at a time")
         with ctx.Manager() as manager:
             q = manager.Queue()
             with ProcessPoolExecutor(n_proc, mp_context=ctx) as pool:
@@ -382,9 +428,15 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
                         log(q.get(timeout=0.5))
                     except queue_mod.Empty:
                         pass
-                done = [f.result() for f in futures]
+                trained = [f.result() for f in futures]
     else:
-        done = [_train_profile_member(*j[:5], log, j[5]) for j in jobs]
+        trained = [_train_profile_member(*j[:5], log, j[5]) for j in jobs]
+    done = []
+    for k in range(members):
+        if kept[k] is None:
+            kept[k] = trained.pop(0)
+            _save_member(files[k], keys[k], kept[k])
+        done.append(kept[k])
     nets = []
     for d in done:
         net = ProfileNet(C, L, len(classes))
@@ -399,8 +451,6 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
     if len(te):
         lt = _net_logits(model, _augmented(PR, te, np.random.default_rng(seed + 2)))
         acc_test = round(float(np.mean(np.argmax(lt, 1) == y[te])), 4)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / PROFILE_MODEL
     model.eval()
     torch.onnx.export(model, (torch.zeros(2, C, L),), str(path), input_names=["profiles"],

@@ -160,6 +160,33 @@ def test_profile_ensemble_averages_its_members_and_does_not_depend_on_the_proces
         train.train_profile_net(prof, tmp_path / "none", members=0, log=lambda m: None)
 
 
+def test_profile_members_are_kept_and_a_later_run_adds_to_them(tmp_path):
+    from pipeline.classify import dataset, train
+
+    prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
+    quiet = lambda m: None  # noqa: E731
+    train.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=2, log=quiet)
+    assert sorted(p.name for p in (tmp_path / "run").glob("profile_member_*.npz")) == [
+        "profile_member_0.npz", "profile_member_1.npz"]
+    lines: list[str] = []
+    three = train.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=3, log=lines.append)
+    assert sum("reusing" in m for m in lines) == 2 and any("profile network 3/3, epoch 1/1" in m for m in lines)
+    assert not any("profile network 1/3, epoch" in m for m in lines)
+    assert [bool(m.get("reused")) for m in three["training"]["members"]] == [True, True, False]
+    # the same ONNX model as three networks trained from scratch
+    fresh = train.train_profile_net(prof, tmp_path / "fresh", epochs=1, batch=4, members=3, log=quiet)
+    assert fresh["sha256"] == three["sha256"]
+    # other settings, or a damaged file, train the member again
+    lines.clear()
+    (tmp_path / "run" / "profile_member_1.npz").write_bytes(b"not an npz")
+    again = train.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=2, log=lines.append)
+    assert sum("reusing" in m for m in lines) == 1 and any("profile network 2/2, epoch 1/1" in m for m in lines)
+    assert again["training"]["members"][1]["history"] == fresh["training"]["members"][1]["history"]
+    lines.clear()
+    train.train_profile_net(prof, tmp_path / "run", epochs=2, batch=4, members=2, log=lines.append)
+    assert not any("reusing" in m for m in lines)
+
+
 def test_fuse_first_level_keeps_the_bottle_mass_and_weighs_the_experts():
     from pipeline.classify.runtime import fuse_first_level
 
