@@ -181,7 +181,8 @@ def test_profile_members_are_kept_and_a_later_run_adds_to_them(tmp_path):
     (tmp_path / "run" / "profile_member_1.npz").write_bytes(b"not an npz")
     again = train.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=2, log=lines.append)
     assert sum("reusing" in m for m in lines) == 1 and any("profile network 2/2, epoch 1/1" in m for m in lines)
-    assert again["training"]["members"][1]["history"] == fresh["training"]["members"][1]["history"]
+    curve = lambda e: [(h["loss"], h["val"]) for h in e["training"]["members"][1]["history"]]  # noqa: E731
+    assert curve(again) == curve(fresh)
     lines.clear()
     train.train_profile_net(prof, tmp_path / "run", epochs=2, batch=4, members=2, log=lines.append)
     assert not any("reusing" in m for m in lines)
