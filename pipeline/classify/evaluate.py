@@ -253,7 +253,13 @@ OPTION_ROWS = [
     "the profile network with 44,800 training products (8,000 per class), one network: 97.9% on its validation "
     "split (test 97.5%); joined to the shared network, 95.2% on the held-out set (code 94.0%). With 89,600 "
     "(16,000 per class) each network alone reached 98.5% and 98.7% (torch seeds 0 and 1), and the two averaged "
-    "98.8% (the shipped network)",
+    "98.8% (the previous network; held-out first level 97.8%, 391/400, code 95.7%)",
+    "the profile network with 179,200 training products (32,000 per class, 12 epochs): each network alone 98.9%, "
+    "99.0% and 99.0% on its validation split (torch seeds 0, 1, 2); the first two averaged 99.2% (test 99.2%), "
+    "held-out first level 98.25% (393/400, code 96.0%); all three averaged 99.22% (test 99.18%, the shipped "
+    "network, chosen on validation), held-out 98.25% (393/400) again, code 96.0%. The first level's seven "
+    "errors left: three one-profile flat-top bottles taken for rounded-edge boxes (see the limits below) and "
+    "four 5-profile curved bottles taken for 4",
 ]
 
 
