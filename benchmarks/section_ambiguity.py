@@ -29,33 +29,31 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import catalog  # noqa: E402
 from catalog.params import visible_mm  # noqa: E402
-from catalog.sections import SUPPORT_SAMPLES  # noqa: E402
+from catalog.sections import Rect, RoundedRect, SuperEllipse, convex_distance  # noqa: E402
 from pipeline.classify import preprocess  # noqa: E402
 
-THETA = np.linspace(0.0, 2 * np.pi, SUPPORT_SAMPLES, endpoint=False)
-C, S = np.abs(np.cos(THETA)), np.abs(np.sin(THETA))
+LINEAR_EXPONENTS = (2.0, 5.0)  # the squareness range of the one-profile linear bottles
 
 
-def _h_superellipse(a: float, b: float, n: np.ndarray) -> np.ndarray:
-    q = (n / (n - 1.0))[:, None]
-    return ((a * C) ** q + (b * S) ** q) ** (1.0 / q)
+def _nearest(distance, lo: float, hi: float) -> float:
+    """The least of ``distance(x)`` over [lo, hi] (bounded Brent; the distance to the rounded
+    rectangles is convex in the radius, the max of |affine| functions of it)."""
+    from scipy.optimize import minimize_scalar
 
-
-def _h_rounded(a: float, b: float, r: np.ndarray) -> np.ndarray:
-    r = r[:, None]
-    return (a - r) * C + (b - r) * S + r
+    res = minimize_scalar(distance, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
+    return float(min(res.fun, distance(lo), distance(hi)))
 
 
 def to_boxes(a: float, b: float, n: float) -> float:
     """Distance of the superellipse (a, b, n) to the nearest rectangle of corner radius 0..min(a, b)."""
-    h = _h_superellipse(a, b, np.array([n]))
-    return float(np.abs(_h_rounded(a, b, np.linspace(0.0, min(a, b), 801)) - h).max(axis=1).min())
+    own = SuperEllipse(a, b, n)
+    return _nearest(lambda r: convex_distance(own, RoundedRect(a, b, r) if r > 0 else Rect(a, b)), 0.0, min(a, b))
 
 
 def to_bottles(a: float, b: float, r: float) -> float:
     """Distance of the rounded rectangle (a, b, r) to the nearest superellipse of exponent 2..5."""
-    h = _h_rounded(a, b, np.array([r]))
-    return float(np.abs(_h_superellipse(a, b, np.linspace(2.0, 5.0, 601)) - h).max(axis=1).min())
+    own = RoundedRect(a, b, r) if r > 0 else Rect(a, b)
+    return _nearest(lambda n: convex_distance(own, SuperEllipse(a, b, n)), *LINEAR_EXPONENTS)
 
 
 def survey(code: str, n: int, seed: int) -> dict:
