@@ -156,7 +156,8 @@ VERIFY_ROWS = [
     "| seed 31337 (fresh), 200 products, without / with the neighbours: first level / code | 169 / 165 | 200 / 199 and 200 / 199 of 200 |",
     "| seed 31337 with the neighbours, the cascade with its first profile network (8,000 bottles per class, one network): first level / code | 192 / 187 | 198 / 197 of 200 (99.0% / 98.5%) |",
     "| seed 31337 with the neighbours, the cascade with its second profile network (16,000 bottles per class, two networks averaged): first level / code | 197 / 192 | 198 / 197 of 200 (99.0% / 98.5%) |",
-    "| seed 31337 with the neighbours, this cascade (its profile network: 32,000 bottles per class, three networks averaged): first level / code | 199 / 194 | 198 / 197 of 200 (99.0% / 98.5%) |",
+    "| seed 31337 with the neighbours, the cascade with its third profile network (32,000 bottles per class, three networks averaged): first level / code | 199 / 194 | 198 / 197 of 200 (99.0% / 98.5%) |",
+    "| seed 31337 with the neighbours, this cascade (its profile network: 32,000 bottles per class, five networks averaged): first level / code | 200 / 195 | 198 / 197 of 200 (99.0% / 98.5%) |",
 ]
 VERIFY_NOTES = [
     "The weights were chosen on the previous model's candidates: on the first 25 products per class of",
@@ -215,21 +216,21 @@ VERIFY_NOTES = [
     "this model and the new rule; for 19 with `require_features` as well. These also carry the measurement's new",
     "roof handling: below a cap or a tapered lid, and under a millimetre. Before `require_features`,",
     "three boxes were taken for bulging boxes there: a hull's tents read as 0.3-1.8 mm bulges.",
-    "All rows of the table but its last, and the figures above, are the shared network's candidates",
-    "(before the profile network). With the first profile network (the row before the last), the cascade's own first choice at",
+    "All rows of the table but the last four, and the figures above, are the shared network's candidates",
+    "(before the profile network). With the first profile network (8,000 bottles per class), the cascade's own first choice at",
     "seed 31337 rose from 169 to 192 first levels and from 165 to 187 codes of 200, while the station's",
     "choice lost two products (200 to 198 first levels, 199 to 197 codes; the truth among the candidates",
     "for 99.5%): one 0502 and one 0503 bottle went to another candidate. On the real scans",
     "(`station bench --real`) catalogable and family stayed 15/16 and 11/12; two chosen archetypes changed",
     "(a shower gel 050201 to 050301, the fizzy tablets 040401 to 040402), their mean deviations 0.05 and",
-    "0.11 mm worse. With the second profile network (the row before the last) the cascade's own first choice rose again,",
+    "0.11 mm worse. With the second profile network (16,000 bottles per class) the cascade's own first choice rose again,",
     "to 197 first levels and 192 codes of 200 (exact upright views, so above its held-out figures), and the",
     "station's choice stayed at 198 / 197 (truth among the candidates 99.5%; 10.6 s of verification per",
     "product while other work shared the cores). `station bench --real`: catalogable 15/16 and family",
     "11/12 again, median of medians 0.946 mm and median of means 1.256 mm unchanged; two chosen codes",
     "changed, the large coke bottle 040502 to 050201 (revolved either way: the same deviation) and the",
-    "bath detergent 040102 to 040402 (mean deviation 1.388 to 1.321 mm). With the shipped profile network",
-    "(last row) the cascade's own first choice reached 199 first levels and 194 codes of 200, above the",
+    "bath detergent 040102 to 040402 (mean deviation 1.388 to 1.321 mm). With the third profile network",
+    "(three networks averaged) the cascade's own first choice reached 199 first levels and 194 codes of 200, above the",
     "station's choice for the first level (198, unchanged, as the code at 197; truth among the candidates",
     "99.5%; verification median 3.8 s per product). `station bench --real` on the same captures as with the",
     "previous model: catalogable 15/16, family 11/12, median of medians 0.946 mm and median of means",
@@ -237,7 +238,9 @@ VERIFY_NOTES = [
     "either way, the same deviation). The cascade alone through the default rig (`benchmarks/classify.py",
     "--rig default`, previous model): catalogable 14/16 and family 9/12, as through the ci rig; the same",
     "three boxes miss (two bulged, slightly tapered cartons taken for curved bottles, and one whose",
-    "scanned top is nearly round taken for 040101).",
+    "scanned top is nearly round taken for 040101). With the shipped one (five networks, last row) the cascade's",
+    "own first choice gave all 200 first levels and 195 codes; the station's choice stayed at 198 / 197",
+    "(truth among the candidates 99.5%; verification median 4.2 s per product).",
 ]
 OPTION_ROWS = [
     "image branch alone (64 x 64 silhouettes, no predicate; the previous model): 24.2% on the whole cascade",
@@ -266,10 +269,18 @@ OPTION_ROWS = [
     "98.8% (the previous network; held-out first level 97.8%, 391/400, code 95.7%)",
     "the profile network with 179,200 training products (32,000 per class, 12 epochs): each network alone 98.9%, "
     "99.0% and 99.0% on its validation split (torch seeds 0, 1, 2); the first two averaged 99.2% (test 99.2%), "
-    "held-out first level 98.25% (393/400, code 96.0%); all three averaged 99.22% (test 99.18%, the shipped "
-    "network, chosen on validation), held-out 98.25% (393/400) again, code 96.0%. The first level's seven "
-    "errors left: three one-profile flat-top bottles taken for rounded-edge boxes (see the limits below) and "
-    "four 5-profile curved bottles taken for 4",
+    "held-out first level 98.25% (393/400, code 96.0%); all three averaged 99.22% (test 99.18%, the previous "
+    "network), held-out 98.25% (393/400) again, code 96.0%. Its seven first-level errors: three one-profile "
+    "flat-top bottles taken for rounded-edge boxes (see the limits below) and four 5-profile curved bottles "
+    "taken for 4",
+    "the same three and two more (torch seeds 3 and 4, alone 99.0% and 98.9%): four averaged 99.27% on "
+    "validation (test 99.25%), five 99.29% (test 99.31%; the shipped network, chosen on validation). Held-out "
+    "first level 98.0% (392/400, code 95.8%): the same seven errors and one linear 4-profile bottle taken for "
+    "a curved one at 0.51. Averaging the curves' mirror image in as well (centre offsets negated) gave 99.30% "
+    "on validation and 99.29% on test with five networks, 99.20% / 99.19% with three: not used. The four "
+    "curved bottles each lie within 1.9-2.2 mm (half width or depth) of the closest smooth body through 4 "
+    "profiles, under their visible size of 3.0-3.6 mm; so do 6 of the first 10 such products of the held-out "
+    "plan, which both models get right",
 ]
 
 
@@ -281,6 +292,12 @@ def _pct(t: tuple | list | None) -> str:
     if not t or t[2] is None:
         return "-"
     return f"{100 * t[2]:.1f}% ({t[0]}/{t[1]})"
+
+
+def _minutes_range(seconds: list[float]) -> str:
+    """'35 min' or '34-38 min' for a list of durations in seconds."""
+    lo, hi = round(min(seconds) / 60), round(max(seconds) / 60)
+    return f"{lo} min" if lo == hi else f"{lo}-{hi} min"
 
 
 def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
@@ -301,10 +318,11 @@ def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
         "curves alone, trained on its own set of",
         f"  {t['products']:,} products (data seed {t['data_seed']}, {t['per_first_level']:,} per class, each tilted once; "
         f"split {t['split_products']}; the curves augmented every batch as the shared network's are), "
-        f"{t['epochs']} epochs, batch {t['batch']}, {t['seconds'] / 60:.1f} min"
-        + (f" ({pn['members']} networks, torch seeds {', '.join(str(m['torch_seed']) for m in t['members'])}, "
-           f"trained {t.get('processes', 1)} at a time; validation of each alone "
-           f"{', '.join(pct(m['val']) for m in t['members'])})" if pn.get("members", 1) > 1 else "")
+        f"{t['epochs']} epochs, batch {t['batch']}, "
+        + (f"{pn['members']} networks (torch seeds {', '.join(str(m['torch_seed']) for m in t['members'])}), "
+           f"each trained in {_minutes_range([m['seconds'] for m in t['members']])} on one thread; validation of each "
+           f"alone {', '.join(pct(m['val']) for m in t['members'])}" if pn.get("members", 1) > 1
+           else f"{t['seconds'] / 60:.1f} min")
         + (f" (its curves rendered in {t['render_seconds'] / 60:.1f} min by {t.get('workers', 1)} processes)"
            if t.get("render_seconds") is not None else "")
         + f"; validation {pct(pn['accuracy']['val'])}, "
