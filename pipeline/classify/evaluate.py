@@ -52,6 +52,19 @@ def _frac(a: list[bool]) -> tuple[int, int, float | None]:
     return int(sum(a)), len(a), (round(float(np.mean(a)), 4) if a else None)
 
 
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a share of `k` successes in `n` trials (95% for z = 1.96): how far
+    a figure measured on a finite test set can lie from the rate the classifier would show on
+    endlessly many products of the same kind."""
+    if n <= 0 or not 0 <= k <= n:
+        raise ValueError(f"a share needs 0 <= k <= n and n > 0, got k = {k}, n = {n}")
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return float(max(0.0, c - h)), float(min(1.0, c + h))
+
+
 def metrics(rows: list[dict[str, Any]]) -> dict[str, Any]:
     cat = [r for r in rows if r["truth"]]
     fam45 = [r for r in cat if r["truth"][:2] in ("04", "05")]
@@ -338,6 +351,34 @@ def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
     ]
 
 
+HELDOUT_RESULT_GLOB = "heldout-*.json"  # `benchmarks/classify_heldout.py --docs`: larger held-out sets
+
+
+def _interval(t: tuple | list) -> str:
+    lo, hi = wilson_interval(int(t[0]), int(t[1]))
+    return f"{100 * lo:.1f}-{100 * hi:.1f}%"
+
+
+def larger_heldout_lines(fig_dir: Path, manifest: dict[str, Any]) -> list[str]:
+    """Table rows of the held-out sets `benchmarks/classify_heldout.py` measured these very models on
+    (its results in ``fig_dir``, kept only where their files' checksums are the manifest's)."""
+    files = {name: rec["sha256"] for name, rec in manifest.get("files", {}).items()}
+    rows = []
+    for f in sorted(Path(fig_dir).glob(HELDOUT_RESULT_GLOB)):
+        try:
+            r = json.loads(f.read_text())
+            if r.get("files") != files:
+                continue
+            m = r["metrics"]
+            rows.append(f"| seed {r['seed']}, {r['per_class']} per class, augmentation seed {r['aug_seed']} "
+                        f"([{f.stem}.md]({Path(fig_dir).name}/{f.stem}.md)) | {_pct(m['first_level_04_05'])}, "
+                        f"{_interval(m['first_level_04_05'])} | {_pct(m['code'])}, {_interval(m['code'])} | "
+                        f"{_pct(m['catalogable'])} | {_pct(m['family'])} |")
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # a result of another format is not these models' figure
+    return rows
+
+
 def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], figs: dict[str, str],
                  fig_dir_rel: str, extra: dict[str, Any] | None = None) -> None:
     """``classifier.md``: the dataset, the network, per-stage accuracy and the confusion matrices."""
@@ -448,7 +489,18 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
         f"| right when not sent to review | {_pct(m['right_when_not_review'])} |",
         f"| truth among the 3 candidates when sent to review | {_pct(m['truth_in_candidates_when_review'])} |",
         "",
+        f"On 400 bottles one product is a quarter of a point: the 95% intervals (Wilson) of the first level of "
+        f"families 04/05 and of the six-digit code are {_interval(m['first_level_04_05'])} and {_interval(m['code'])}. "
+        "Larger held-out sets, rendered and augmented the same way from other unseen seeds, measure these models "
+        "more closely (`benchmarks/classify_heldout.py`; the sets it has measured these very files on):",
+        "",
     ]
+    more = larger_heldout_lines(Path(path).parent / fig_dir_rel, manifest)
+    if more:
+        lines += ["| held-out set | first level, 04/05 (95% interval) | six-digit code (95% interval) | catalogable "
+                  "| macro family |", "| --- | --- | --- | --- | --- |", *more, ""]
+    else:
+        lines += ["(none measured yet for these models)", ""]
     for name, f in figs.items():
         lines += [f"![{name}]({fig_dir_rel}/{f})", ""]
     lines += ["## Design measurements", "",
@@ -540,7 +592,8 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               f"- On the held-out set the cascade alone gives {_pct(m['first_level_04_05'])} for the first level of "
               f"families 04/05 (the issue's target 98.5%: {_met(m['first_level_04_05'], 0.985)})",
               f"  and {_pct(m['code'])} for the six-digit code (target 95%: {_met(m['code'], 0.95)}; the shared "
-              "network alone: 85.0% and 87.2%). The errors left are",
+              "network alone: 85.0% and 87.2%); the larger held-out sets above, where measured, are the closer",
+              "  figures. The errors left are",
               "  profile counts (most of them curved bottles, 5 taken for 4 profiles), one-profile bottles against",
               "  boxes (the shared network's choice between the families), and tubes taken for bottles. The station's",
               "  choice (above) met them on exact views of the held-out set with the shared network's candidates",

@@ -1,0 +1,109 @@
+"""The shipped cascade on a held-out set of any seed and size, with confidence intervals.
+
+    .venv/bin/python benchmarks/classify_heldout.py [--seed 20261214] [--per-class 50] [--negatives N]
+                                                    [--work /tmp/classify-heldout] [--workers 2]
+                                                    [--aug-seed 12345] [--models DIR] [--docs docs]
+
+`station train` measures its models on 50 products per first-level class (seed 20261214, the
+issue's test). At that size one product of the 400 bottles is a quarter of a point, and the
+95% interval of a figure near 98% spans about three points. This renders another held-out set
+the same way (`dataset.generate`: one tilted rendering per product, seeds drawn from --seed,
+which must differ from the models' training seeds), runs the shipped cascade on it exactly as
+`station train`'s evaluation does (`evaluate.evaluate`: one fixed augmentation per product from
+--aug-seed) and prints, with Wilson 95% intervals: first level of families 04/05, six-digit
+code, catalogable or not, macro family; then every first-level error of families 04/05 with
+its confidence. The rendered set is kept under --work (keyed by seed and size) for reruns.
+With --docs, the same is written to DOCS/classifier/heldout-<seed>-<per-class>.md, and the figures
+with the models' checksums to the .json beside it, which `station train`'s report
+(docs/classifier.md) lists while its models are those files.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipeline.classify import dataset, evaluate  # noqa: E402
+from pipeline.classify.runtime import MODELS_DIR, Cascade, load_manifest  # noqa: E402
+
+FIGURES = (("first_level_04_05", "first level, families 04/05"), ("code", "six-digit code"),
+           ("catalogable", "catalogable or not"), ("family", "macro family"))
+
+
+def training_seeds(manifest: dict) -> set[int]:
+    """Data seeds the models were trained on (the shared network's and the profile network's)."""
+    seeds = set()
+    for rec in (manifest.get("training") or {}, (manifest.get("profile_net") or {}).get("training") or {}):
+        if "data_seed" in rec:
+            seeds.add(int(rec["data_seed"]))
+    return seeds
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seed", type=int, default=20261214, help="held-out data seed (not a training seed)")
+    ap.add_argument("--per-class", type=int, default=50, help="products per first-level class")
+    ap.add_argument("--negatives", type=int, default=None, help="not-catalogable products (default 2.1 x --per-class)")
+    ap.add_argument("--aug-seed", type=int, default=12345, help="seed of the one augmentation per product")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/classify-heldout"))
+    ap.add_argument("--models", type=Path, default=MODELS_DIR)
+    ap.add_argument("--docs", type=Path, help="write DOCS/classifier/heldout-<seed>-<per-class>.md")
+    args = ap.parse_args()
+    if args.per_class < 1:
+        ap.error(f"--per-class must be at least 1, got {args.per_class}")
+    negatives = args.negatives if args.negatives is not None else max(3, round(2.1 * args.per_class))
+    manifest = load_manifest(args.models, verify=True)
+    used = training_seeds(manifest)
+    if args.seed in used:
+        ap.error(f"--seed {args.seed} is a training data seed of {args.models} ({sorted(used)}): a held-out set must be unseen")
+    folder = args.work / f"seed{args.seed}-{args.per_class}-{negatives}"
+    npz = folder / "dataset.npz"
+    if not npz.is_file():
+        t0 = time.time()
+        dataset.generate(folder, args.seed, args.per_class, negatives, 1, workers=args.workers,
+                         log=lambda s: print(s, flush=True), upright_first=False)
+        print(f"rendered {folder} in {time.time() - t0:.0f} s", flush=True)
+    res = evaluate.evaluate(Cascade.load(args.models), npz, seed=args.aug_seed)
+    m = res["metrics"]
+    lines = [f"Held-out set: seed {args.seed}, {args.per_class} products per first-level class and {negatives} not "
+             f"catalogable ({m['products']} products), one tilted rendering each, augmentation seed {args.aug_seed}; "
+             "models " + ", ".join(f"{name} ({rec['sha256'][:12]})" for name, rec in sorted(manifest["files"].items()))
+             + f", trained on data seeds {', '.join(map(str, sorted(used)))}.", "",
+             "| figure | right | share | 95% interval (Wilson) |", "| --- | --- | --- | --- |"]
+    for key, label in FIGURES:
+        k, n, share = m[key]
+        lo, hi = evaluate.wilson_interval(k, n)
+        lines.append(f"| {label} | {k} / {n} | {100 * share:.2f}% | {100 * lo:.2f}-{100 * hi:.2f}% |")
+    errors = [r for r in res["rows"] if r["truth"] and r["truth"][:2] in ("04", "05") and r["first_level"] != r["truth"][:4]]
+    pairs: dict[str, int] = {}
+    for r in errors:
+        key = f"{r['truth'][:4]} -> {r['first_level'] or 'not catalogable'}"
+        pairs[key] = pairs.get(key, 0) + 1
+    lines += ["", f"First-level errors of families 04/05 ({len(errors)}): "
+              + (", ".join(f"{k} x {v}" for k, v in sorted(pairs.items(), key=lambda t: -t[1])) or "none") + ".", ""]
+    if errors:
+        lines += ["| product | truth | result | first-level confidence | sent to review |", "| --- | --- | --- | --- | --- |"]
+        for r in errors:
+            lines.append(f"| {r['product']} | {r['truth']} | {r['archetype'] or 'not catalogable'} | "
+                         f"{r['confidence'].get('first_level', '-')} | {'yes' if r['needs_review'] else 'no'} |")
+    text = "\n".join(lines)
+    print(text)
+    if args.docs:
+        out = args.docs / "classifier" / f"heldout-{args.seed}-{args.per_class}.md"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(f"# Classifier on a held-out set\n\nWritten by `benchmarks/classify_heldout.py --seed {args.seed} "
+                       f"--per-class {args.per_class}`.\n\n{text}\n")
+        out.with_suffix(".json").write_text(json.dumps({
+            "seed": args.seed, "per_class": args.per_class, "negatives": negatives, "aug_seed": args.aug_seed,
+            "files": {name: rec["sha256"] for name, rec in manifest["files"].items()}, "metrics": m}, indent=1) + "\n")
+        print(f"wrote {out} and {out.with_suffix('.json').name}")
+    (folder / f"result-aug{args.aug_seed}.json").write_text(json.dumps({"metrics": m, "errors": errors}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
