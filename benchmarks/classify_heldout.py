@@ -47,7 +47,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=20261214, help="held-out data seed (not a training seed)")
     ap.add_argument("--per-class", type=int, default=50, help="products per first-level class")
-    ap.add_argument("--negatives", type=int, default=None, help="not-catalogable products (default 2.1 x --per-class)")
+    ap.add_argument("--negatives", type=int, default=None, help="not-catalogable products (default dataset.heldout_negatives: 2.1 x --per-class)")
     ap.add_argument("--aug-seed", type=int, default=12345, help="seed of the one augmentation per product")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--work", type=Path, default=Path("/tmp/classify-heldout"))
@@ -56,7 +56,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.per_class < 1:
         ap.error(f"--per-class must be at least 1, got {args.per_class}")
-    negatives = args.negatives if args.negatives is not None else max(3, round(2.1 * args.per_class))
+    negatives = args.negatives if args.negatives is not None else dataset.heldout_negatives(args.per_class)
     manifest = load_manifest(args.models, verify=True)
     used = training_seeds(manifest)
     if args.seed in used:
@@ -65,8 +65,8 @@ def main() -> None:
     npz = folder / "dataset.npz"
     if not npz.is_file():
         t0 = time.time()
-        dataset.generate(folder, args.seed, args.per_class, negatives, 1, workers=args.workers,
-                         log=lambda s: print(s, flush=True), upright_first=False)
+        dataset.generate_heldout(folder, args.seed, args.per_class, negatives, workers=args.workers,
+                                 log=lambda s: print(s, flush=True))
         print(f"rendered {folder} in {time.time() - t0:.0f} s", flush=True)
     res = evaluate.evaluate(Cascade.load(args.models), npz, seed=args.aug_seed)
     m = res["metrics"]
@@ -102,7 +102,6 @@ def main() -> None:
             "seed": args.seed, "per_class": args.per_class, "negatives": negatives, "aug_seed": args.aug_seed,
             "files": {name: rec["sha256"] for name, rec in manifest["files"].items()}, "metrics": m}, indent=1) + "\n")
         print(f"wrote {out} and {out.with_suffix('.json').name}")
-    (folder / f"result-aug{args.aug_seed}.json").write_text(json.dumps({"metrics": m, "errors": errors}, indent=1))
 
 
 if __name__ == "__main__":

@@ -291,6 +291,20 @@ def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, var
     return path
 
 
+def heldout_negatives(per_first_level: int) -> int:
+    """Not-catalogable products of a held-out set of `per_first_level` products per first-level
+    class (the issue's set: 105 for 50)."""
+    return max(3, round(2.1 * per_first_level))
+
+
+def generate_heldout(out_dir: Path, seed: int, per_first_level: int, negatives: int | None = None,
+                     workers: int = 1, log=print) -> Path:
+    """A held-out test set (`generate`): one tilted rendering per product, none upright, as every
+    evaluation of the shipped models reads it; ``negatives`` by default `heldout_negatives`."""
+    n_neg = heldout_negatives(per_first_level) if negatives is None else negatives
+    return generate(out_dir, seed, per_first_level, n_neg, 1, workers=workers, log=log, upright_first=False)
+
+
 def render_profiles(spec: ProductSpec, max_tilt_deg: float = 3.0) -> np.ndarray:
     """The profile curves (`preprocess.profile_curves`) of one product tilted as `render_product`
     tilts it, from its front and right views alone (a few milliseconds: no top or bottom view,

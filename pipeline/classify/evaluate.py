@@ -489,7 +489,8 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
         f"| right when not sent to review | {_pct(m['right_when_not_review'])} |",
         f"| truth among the 3 candidates when sent to review | {_pct(m['truth_in_candidates_when_review'])} |",
         "",
-        f"On 400 bottles one product is a quarter of a point: the 95% intervals (Wilson) of the first level of "
+        f"On {m['first_level_04_05'][1]} bottles one product is {100 / max(m['first_level_04_05'][1], 1):.2g} of a point: "
+        "the 95% intervals (Wilson) of the first level of "
         f"families 04/05 and of the six-digit code are {_interval(m['first_level_04_05'])} and {_interval(m['code'])}. "
         "Larger held-out sets, rendered and augmented the same way from other unseen seeds, measure these models "
         "more closely (`benchmarks/classify_heldout.py`; the sets it has measured these very files on):",

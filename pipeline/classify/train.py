@@ -580,8 +580,8 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     held_npz = out / "heldout" / "dataset.npz"
     if not held_npz.is_file():
         log(f"rendering the held-out set (seed {heldout_seed}) into {held_npz.parent}")
-        dataset.generate(held_npz.parent, heldout_seed, heldout_per_first_level, heldout_negatives, 1,
-                         workers=workers, log=log, upright_first=False)
+        dataset.generate_heldout(held_npz.parent, heldout_seed, heldout_per_first_level, heldout_negatives,
+                                 workers=workers, log=log)
     t_data = time.time() - t0
     reused = [json.loads((p.parent / "dataset.json").read_text()).get("render_seconds") for p in (train_npz, held_npz)]
     models = out / "models"

@@ -49,11 +49,12 @@ def train(
     except ImportError:
         fail("station train needs PyTorch: install the 'train' extra (pip install -e '.[train]')")
     from pipeline.classify.runtime import MODELS_DIR
+    from pipeline.classify.dataset import heldout_negatives
     from pipeline.classify.train import run_training
 
     man = run_training(out, seed=seed, per_first_level=per_class, negatives=negatives,
                        variants=variants, heldout_seed=heldout_seed, heldout_per_first_level=heldout_per_class,
-                       heldout_negatives=max(3, round(heldout_per_class * 2.1)), epochs=epochs, size=size,
+                       heldout_negatives=heldout_negatives(heldout_per_class), epochs=epochs, size=size,
                        width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs, profiles=profiles,
                        profile_per_first_level=profile_per_class, profile_epochs=profile_epochs,
                        profile_members=profile_members,
