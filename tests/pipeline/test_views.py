@@ -69,6 +69,28 @@ def test_pose_recovers_yaw_and_offset_of_a_box():
         assert np.allclose(est[:3, 2], [0, 0, 1])
 
 
+def test_pose_turns_a_flat_crimp_to_the_front_when_the_outline_from_above_is_a_circle():
+    import catalog
+    from pipeline.views.orient import ISOTROPY, footprint
+
+    a = catalog.get("030101")
+    p = dict(a.schema.defaults())
+    p.update(body_diameter=40.0, crimp_width=40.0, crimp_thickness=3.0)  # the crimp hides inside the body's circle
+    prod = synth.on_plate(a.build(p).mesh)
+    fp, _ = footprint(prod)
+    ys, xs = np.nonzero(fp)
+    ev = np.linalg.eigvalsh(np.cov(np.stack([xs, ys]).astype(float)))
+    assert ev[1] < ISOTROPY * ev[0]  # the footprint alone gives no yaw
+    for yaw in (0.0, 37.0, 101.0):
+        m_rig, pose = synth.place(prod, yaw, 5.0, 3.0)
+        est = product_pose(m_rig)
+        # the crimp's plane (product X in the catalog) faces the front view again
+        assert abs(est[:2, 0] @ pose[:2, 0]) > np.cos(np.radians(2.0)), yaw
+    # a solid of revolution keeps the footprint's rectangle sides (any yaw is as good)
+    cyl = synth.on_plate(trimesh.creation.cylinder(radius=25.0, height=90.0, sections=96))
+    assert np.allclose(product_pose(cyl)[:3, 2], [0, 0, 1])
+
+
 def test_front_view_is_the_same_at_any_yaw(tmp_path, rig):
     prod = synth.on_plate(_asymmetric_product())
     views = {}
