@@ -35,9 +35,11 @@ FIGURES = (("first_level_04_05", "first level, families 04/05"), ("code", "six-d
 
 
 def training_seeds(manifest: dict) -> set[int]:
-    """Data seeds the models were trained on (the shared network's and the profile network's)."""
+    """Data seeds the models were trained on (the shared network's, the profile network's and the
+    section cue's calibration)."""
     seeds = set()
-    for rec in (manifest.get("training") or {}, (manifest.get("profile_net") or {}).get("training") or {}):
+    for rec in (manifest.get("training") or {}, (manifest.get("profile_net") or {}).get("training") or {},
+                manifest.get("section") or {}):
         if "data_seed" in rec:
             seeds.add(int(rec["data_seed"]))
     return seeds

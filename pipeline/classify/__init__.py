@@ -21,6 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.classify import preprocess
 from pipeline.classify.errors import ClassifyError, ModelChecksumError, ModelError, ViewsInputError
 from pipeline.classify.runtime import MODELS_DIR, Cascade, Classification, load_manifest
 from pipeline.stage import StageConfig, open_stage, option, read_stage, write_json
@@ -40,6 +41,9 @@ class ClassifyConfig(StageConfig):
                               min=0.0, max=1.0)
     rotational_iou: float = option(0.95, "Overlap of the top and bottom silhouettes with a circle above which "
                                    "the product takes the rotational path.", min=0.5, max=1.0)
+    rotational_spread: float = option(preprocess.ROTATIONAL_SPREAD, "Difference of the front and side silhouettes' widths "
+                                      "(75th percentile over heights, in units of the larger width) up to which a product "
+                                      "with circular top and bottom silhouettes takes the rotational path.", min=0.0, max=1.0)
     models_dir: str = option("", "Folder of the classifier models and MANIFEST.json (empty: the shipped models).")
     candidates: int = option(5, "Most likely archetypes listed as candidates (the measurement stage fits each and keeps the best; docs/classifier.md gives how often the truth is among them, `benchmarks/classify_verify.py` measures it).", min=1, max=40)
     family_candidates: bool = option(True, "Also list the most likely archetype of every macro family the first candidates leave out (a box taken for a bottle can still be fitted as a box).")
@@ -48,9 +52,11 @@ class ClassifyConfig(StageConfig):
 
 def cascade_for(cfg: ClassifyConfig) -> Cascade:
     d = str(Path(cfg.models_dir) if cfg.models_dir else MODELS_DIR)
-    key = (d, cfg.threshold, cfg.rotational_iou, cfg.candidates, cfg.family_candidates, cfg.neighbour_candidates)
+    key = (d, cfg.threshold, cfg.rotational_iou, cfg.rotational_spread, cfg.candidates, cfg.family_candidates,
+           cfg.neighbour_candidates)
     if key not in _CACHE:
         _CACHE[key] = Cascade.load(Path(d), threshold=cfg.threshold, rotational_iou=cfg.rotational_iou,
+                                   rotational_spread=cfg.rotational_spread,
                                    candidates=cfg.candidates, family_candidates=cfg.family_candidates,
                                    neighbour_candidates=cfg.neighbour_candidates)
     return _CACHE[key]
@@ -79,6 +85,23 @@ def read_silhouettes(views_dir: Path, names: tuple[str, ...] = ("front", "right"
     return out
 
 
+def views_scale(views_dir: Path, name: str) -> float:
+    """mm per pixel of view `name` in the views stage's views.json (its default where none is recorded)."""
+    from pipeline.classify.section import MM_PER_PX
+
+    doc_path = Path(views_dir) / "views.json"
+    if not doc_path.is_file():
+        return MM_PER_PX
+    try:
+        v = json.loads(doc_path.read_text()).get("views", {}).get(name, {}).get("mm_per_px", MM_PER_PX)
+        scale = float(v)
+    except (ValueError, TypeError, AttributeError) as exc:
+        raise ViewsInputError(f"{doc_path}: the {name} view's mm_per_px is not a number: {exc}") from exc
+    if not scale > 0:
+        raise ViewsInputError(f"{doc_path}: the {name} view's mm_per_px is {scale}, expected a positive scale")
+    return scale
+
+
 def classify_silhouettes(sils: dict[str, np.ndarray], config: ClassifyConfig | None = None) -> Classification:
     cfg = config or ClassifyConfig()
     cfg.validate()
@@ -96,8 +119,9 @@ def classify(job_dir: Path, config: ClassifyConfig | None = None) -> dict[str, A
             cascade = cascade_for(cfg)
         with st.timed("read"):
             sils = read_silhouettes(views_dir)
+            scale = views_scale(views_dir, "top")
         with st.timed("cascade"):
-            res = cascade.classify(sils)
+            res = cascade.classify(sils, scale)
         doc = res.to_json()
         doc["models"] = {"manifest": str(cascade.dir / "MANIFEST.json"),
                          "sha256": {k: v["sha256"] for k, v in cascade.manifest["files"].items()}}

@@ -5,7 +5,8 @@ and those a real station meets (small tilts of the product on the plate, slight
 perspective, noisy reconstruction edges).
 
 Views are rendered as the views stage renders a perfect reconstruction: the product is
-placed by the same `product_pose` (footprint principal axes, long axis along X) and drawn on
+placed by the same `product_pose` (footprint principal axes, long axis along X; the surface's
+where the footprint has none) and drawn on
 the same orthographic pixel grid (with OpenCV's polygon fill, `fill_silhouette`; the profile
 curves of the second input branch come from the covered share of each pixel). Random
 products follow the catalog's sampling predicate (their distinguishing features visible).
@@ -146,6 +147,13 @@ def render_silhouettes(mesh: trimesh.Trimesh, names: Iterable[str] = ("front", "
     """Orthographic silhouettes of a plate-frame mesh as the views stage makes them (same
     product frame, same pixel grid; drawn by `fill_silhouette`); with `coverage`, the covered
     share of every pixel (float) instead."""
+    m = posed(mesh)
+    mm_per_px = float(max(m.extents)) / px
+    return {n: fill_silhouette(m, n, mm_per_px, 2 * mm_per_px, coverage) for n in names}
+
+
+def posed(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A plate-frame mesh moved into its product frame (`product_pose`)."""
     from pipeline.views.orient import product_pose
 
     # the pose is scale-free but for the origin: find it on a mesh scaled to a small
@@ -157,13 +165,22 @@ def render_silhouettes(mesh: trimesh.Trimesh, names: Iterable[str] = ("front", "
     pose[:3, 3] /= k
     m = mesh.copy()
     m.apply_transform(np.linalg.inv(pose))
-    mm_per_px = float(max(m.extents)) / px
-    return {n: fill_silhouette(m, n, mm_per_px, 2 * mm_per_px, coverage) for n in names}
+    return m
 
 
-def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, upright_first: bool = True) -> list[dict]:
+def top_support(mesh_product: trimesh.Trimesh) -> np.ndarray:
+    """The section cue's support function (`section.support_function`, pixels) of a product-frame
+    mesh's top silhouette at the views stage's scale, as that stage draws it (bool)."""
+    from pipeline.classify import section
+
+    return section.support_function(fill_silhouette(mesh_product, "top", section.MM_PER_PX, 2 * section.MM_PER_PX))
+
+
+def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, upright_first: bool = True,
+                   support: bool = False) -> list[dict]:
     """`variants` renderings (the first upright unless not `upright_first`, the others tilted)
-    as canvases + features."""
+    as canvases + features; with `support`, the section cue's support function of each too
+    (`top_support`)."""
     mesh = build_mesh(spec)
     rng = np.random.default_rng(spec.seed + 1)
     out = []
@@ -173,8 +190,26 @@ def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, 
         cans, feats = preprocess.product_inputs({n: c >= FILL_THRESHOLD for n, c in cov.items()})
         # profile curves from the covered shares: sub-pixel widths, as the views stage's 0.2 mm/px
         # silhouettes give them
-        out.append({"canvases": cans, "features": feats, "profiles": preprocess.profile_curves(cov)})
+        r = {"canvases": cans, "features": feats, "profiles": preprocess.profile_curves(cov)}
+        if support:
+            r["support"] = top_support(posed(m))
+        out.append(r)
     return out
+
+
+def _section_features(spec: ProductSpec) -> np.ndarray:
+    from pipeline.classify import section
+
+    rng = np.random.default_rng(spec.seed + 1)
+    m = tilt(build_mesh(spec), rng, 3.0)
+    return section.features(section.augment(top_support(posed(m)), rng))
+
+
+def section_features_all(specs: list[ProductSpec], workers: int = 1, log=print) -> list[np.ndarray]:
+    """The section cue's features (`section.features`) of each product, tilted once as
+    `render_product` tilts it, its outline roughened once (`section.augment`)."""
+    return _render_all(_section_features, specs, workers, log, chunksize=4, every=200,
+                       what="section features of {} products")
 
 
 # ---- 2-D augmentation (online, per epoch) -------------------------------------------
@@ -258,8 +293,9 @@ def _render_all(fn, items: list, workers: int, log, chunksize: int, every: int, 
 # ---- the dataset on disk -------------------------------------------------------------
 
 def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, variants: int = 2,
-             workers: int = 1, log=print, upright_first: bool = True) -> Path:
-    """Render the dataset into ``out_dir/dataset.npz`` (+ ``dataset.json``); returns the npz path."""
+             workers: int = 1, log=print, upright_first: bool = True, support: bool = False) -> Path:
+    """Render the dataset into ``out_dir/dataset.npz`` (+ ``dataset.json``); returns the npz path.
+    With `support`, each image's section-cue support function too (``support``, (n, DIRECTIONS))."""
     import time
 
     t0 = time.time()
@@ -267,19 +303,22 @@ def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, var
     out_dir.mkdir(parents=True, exist_ok=True)
     specs = plan(seed, per_first_level, negatives)
     split = split_of(specs, seed)
-    rendered = _render_all(_render_args, [(s, variants, 3.0, upright_first) for s in specs], workers, log,
+    rendered = _render_all(_render_args, [(s, variants, 3.0, upright_first, support) for s in specs], workers, log,
                            chunksize=4, every=100, what="rendered {} products")
     names = ("front", "right", "top", "bottom")
-    X, F, Pr, prod = [], [], [], []
+    X, F, Pr, Sp, prod = [], [], [], [], []
     for s, rs in zip(specs, rendered):
         for r in rs:
             X.append(np.stack([r["canvases"][n] for n in names]))
             F.append(r["features"])
             Pr.append(r["profiles"])
+            if support:
+                Sp.append(r["support"])
             prod.append(s.index)
     path = out_dir / "dataset.npz"
+    extra = {"support": np.asarray(Sp, np.float32)} if support else {}
     np.savez_compressed(
-        path, images=np.asarray(X, np.uint8), features=np.asarray(F, np.float32),
+        path, **extra, images=np.asarray(X, np.uint8), features=np.asarray(F, np.float32),
         profiles=np.asarray(Pr, np.float32), product=np.asarray(prod, np.int32),
         code=np.array([s.code or "" for s in specs]), kind=np.array([s.kind for s in specs]),
         split=np.array([split[s.index] for s in specs]), views=np.array(names))
@@ -299,10 +338,12 @@ def heldout_negatives(per_first_level: int) -> int:
 
 def generate_heldout(out_dir: Path, seed: int, per_first_level: int, negatives: int | None = None,
                      workers: int = 1, log=print) -> Path:
-    """A held-out test set (`generate`): one tilted rendering per product, none upright, as every
-    evaluation of the shipped models reads it; ``negatives`` by default `heldout_negatives`."""
+    """A held-out test set (`generate`): one tilted rendering per product, none upright, with the
+    section cue's support functions, as every evaluation of the shipped models reads it;
+    ``negatives`` by default `heldout_negatives`."""
     n_neg = heldout_negatives(per_first_level) if negatives is None else negatives
-    return generate(out_dir, seed, per_first_level, n_neg, 1, workers=workers, log=log, upright_first=False)
+    return generate(out_dir, seed, per_first_level, n_neg, 1, workers=workers, log=log, upright_first=False,
+                    support=True)
 
 
 def render_profiles(spec: ProductSpec, max_tilt_deg: float = 3.0) -> np.ndarray:

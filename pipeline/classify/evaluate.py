@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.classify import dataset, labels, preprocess
+from pipeline.classify import dataset, labels, preprocess, section
 from pipeline.classify.runtime import Cascade
 
 VIEWS = ("front", "right", "top", "bottom")
@@ -22,6 +22,7 @@ def evaluate(cascade: Cascade, data_path: Path, variant: int = 1, seed: int = 12
     scaled and noisy)."""
     data = dataset.load(data_path)
     rng = np.random.default_rng(seed)
+    rng_section = np.random.default_rng([seed, 1])  # its own stream: the other augmentations as before
     prod = data["product"]
     rows = []
     t_net = 0.0
@@ -34,12 +35,13 @@ def evaluate(cascade: Cascade, data_path: Path, variant: int = 1, seed: int = 12
             cans[v] = c if c.any() else data["images"][i, k]
         feats = preprocess.symmetry_features(cans)
         img = np.stack([preprocess.to_input(cans[v], cascade.size) for v in cascade.views])[None]
-        prof = preprocess.condition_profiles(dataset.augment_profiles(data["profiles"][i], rng)[None]) \
-            if cascade.profile or cascade.profile_net else None
+        prof = preprocess.condition_profiles(dataset.augment_profiles(data["profiles"][i], rng)[None])
         t0 = time.perf_counter()
         lo = cascade.logits_batch(img, feats[None], prof)
         t_net += time.perf_counter() - t0
-        res = cascade.decide({k: v[0] for k, v in lo.items()}, cans, feats)
+        # the top view's support function as a rougher outline gives it (an older set has none)
+        sup = section.augment(data["support"][i], rng_section) if "support" in data else None
+        res = cascade.decide({k: v[0] for k, v in lo.items()}, cans, feats, prof[0], sup)
         truth = str(data["code"][p]) or None
         rows.append({"product": p, "truth": truth, "kind": str(data["kind"][p]), "catalogable": res.catalogable,
                      "archetype": res.archetype, "first_level": res.first_level, "rotational": res.rotational,
@@ -313,6 +315,32 @@ def _minutes_range(seconds: list[float]) -> str:
     return f"{lo} min" if lo == hi else f"{lo}-{hi} min"
 
 
+def _section_lines(manifest: dict[str, Any]) -> list[str]:
+    """classifier.md's lines on the section cue (none without one)."""
+    sc = manifest.get("section")
+    if not sc:
+        return []
+    return [
+        "- The section cue (`pipeline/classify/section.py`): a one-profile bottle (0401, a superellipse of",
+        "  exponent 2-5 extruded) and a box (0201, a rectangle, sharp or with rounded vertical edges) can differ",
+        "  by under a millimetre round the corners, below one pixel of the networks' input. The cue fits the",
+        "  top view's outline at the views' 0.2 mm per pixel (its width function, the section swept along the",
+        "  product's lean) once with a superellipse and once with a rounded rectangle, and a multinomial",
+        "  logistic model turns the two residuals and the fitted corner radius into probabilities of a",
+        "  superellipse, a rounded and a sharp rectangle; where 0401 and 0201 together hold at least "
+        f"{section.MIN_MASS:g} of",
+        "  the first-level probability they are multiplied into 0401 against 0201 and into the rounded-edge box",
+        "  against the sharp-cornered ones (a product of experts). Calibrated on "
+        f"{3 * sc['per_kind']:,} products of its own (data seed",
+        f"  {sc['data_seed']}, {sc['per_kind']:,} of each kind: {', '.join(sc['codes']['superellipse'])}; "
+        f"{', '.join(sc['codes']['rounded'])}; {', '.join(sc['codes']['sharp'])}), each leaning once, its outline",
+        f"  roughened by a smooth error of up to {section.NOISE_PX:g} px RMS (`section.augment`; the held-out "
+        "evaluation roughens it too): kind right for "
+        f"{100 * sc['accuracy']:.1f}%"
+        + (f", {sc['run_seconds']:.0f} s." if sc.get("run_seconds") is not None else "."),
+    ]
+
+
 def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
     """classifier.md's lines on the cascade's second network (none without one)."""
     pn = manifest.get("profile_net")
@@ -393,8 +421,11 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
         "silhouettes and PCA symmetry measures (mirror overlap about the vertical and principal axes, tilt of the",
         "principal axis, elongation, centroid offset); (2) macro family and first-level features; (3)",
         "second-level features, among the codes the catalog holds under the chosen first level. Products whose",
-        "top and bottom silhouettes overlap a circle by at least 95% take the rotational path (families 04/05",
-        "only; the model stage revolves the measured profile). Confidences are temperature-scaled softmax",
+        "top and bottom silhouettes overlap a circle by at least 95%, and whose front and side silhouettes are",
+        "as wide at every height (`preprocess.front_side_spread` at most 0.15: a tube whose crimp is no wider",
+        "than its body has a circle for its outline from above, but its side view narrows to the crimp), take",
+        "the rotational path (families 04/05 only; the model stage revolves the measured profile).",
+        "Confidences are temperature-scaled softmax",
         "probabilities; below the threshold (0.8) at any stage the product goes to `needs_review` with the three",
         "most likely candidates (the candidates are ranked by P(catalogable) x P(first level) x P(second level)).",
         "",
@@ -432,6 +463,7 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
         f"- Temperatures (fitted on the validation split): "
         + ", ".join(f"{h} {s['temperature']}" for h, s in manifest["stages"].items()) + ".",
         *_profile_net_lines(manifest),
+        *_section_lines(manifest),
         "",
         "## Training set",
         "",
@@ -556,7 +588,9 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
            + ("" if prof else " --no-profiles")
            + (f" --profile-per-class {pn['training']['per_first_level']} --profile-epochs {pn['training']['epochs']}"
               + (f" --profile-members {pn['members']}" if pn.get("members", 1) > 1 else "")
-              if pn else " --profile-per-class 0") + " --docs docs --install")
+              if pn else " --profile-per-class 0")
+           + (f" --section-per-kind {manifest['section']['per_kind']}" if manifest.get("section")
+              else " --section-per-kind 0") + " --docs docs --install")
     files = " and ".join(f"`{f}`" for f in manifest["files"])
     lines += ["## Reproducing", "",
               "    pip install -e '.[train]'      # torch 2.13 (CPU build) and onnx",

@@ -155,6 +155,24 @@ def profile_curves(sils: dict[str, np.ndarray], n: int = PROFILE_SAMPLES) -> np.
     return np.stack(widths + [d[0] for d in ds] + [d[1] for d in ds] + centres).astype(np.float32)
 
 
+ROTATIONAL_SPREAD = 0.15  # `front_side_spread` up to which the front and side views are one outline
+SPREAD_QUANTILE = 75       # percent of the heights `front_side_spread` reads
+
+
+def front_side_spread(prof: np.ndarray) -> float:
+    """How far the front and side silhouettes of one product are from one outline: the
+    SPREAD_QUANTILE-th percentile over heights of |front width - side width|, in units of the
+    larger width. A solid of revolution gives 0 (up to 0.07 from views scaled by 3% each,
+    rounded to a coarse grid, with noisy edges); a tube whose flat crimp faces the front view
+    0.35-0.8, its side view narrowing to the crimp's thickness."""
+    p = np.asarray(prof, np.float32)
+    wf, wr = p[0], p[1]
+    top = float(max(wf.max(), wr.max()))
+    if top <= 0:
+        return 0.0
+    return float(np.percentile(np.abs(wf - wr), SPREAD_QUANTILE)) / top
+
+
 def condition_profiles(prof: np.ndarray) -> np.ndarray:
     """The network's view of `profile_curves` (or a batch of them): widths smoothed by a Gaussian of
     PROFILE_SMOOTH samples (the steps of a pixel grid or of a voxel reconstruction are not slope

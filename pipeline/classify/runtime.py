@@ -11,8 +11,10 @@ joins its odds to the shared network's.
 Stages (paper, section 3.3): (1) catalogable or not, from the silhouettes and the PCA
 symmetry measures; (2) macro family and first-level features; (3) second-level features,
 among the codes the catalog holds under the chosen first level. Products whose top and
-bottom silhouettes are circles take the rotational path: families 04/05 only, modeled by
-revolving the measured profile. Confidences are softmax probabilities after temperature
+bottom silhouettes are circles, and whose front and side silhouettes are as wide at every
+height, take the rotational path: families 04/05 only, modeled by revolving the measured
+profile (a tube whose crimp is no wider than its body has a circle for its top outline too,
+but its side view narrows to the crimp's thickness). Confidences are softmax probabilities after temperature
 scaling (fitted on the validation split); a product whose confidence at any stage falls
 below the threshold is flagged ``needs_review``; every result lists the most likely candidates
 (``candidates``, three by default, five in the classify stage) for the measurement to verify.
@@ -27,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.classify import labels, preprocess
+from pipeline.classify import labels, preprocess, section
 from pipeline.classify.errors import ModelChecksumError, ModelError
 
 MODELS_DIR = Path(__file__).with_name("models")
@@ -133,7 +135,7 @@ class Cascade:
 
     def __init__(self, models_dir: Path, manifest: dict[str, Any], threshold: float = 0.8,
                  rotational_iou: float = 0.95, candidates: int = 3, family_candidates: bool = False,
-                 neighbour_candidates: int = 0):
+                 neighbour_candidates: int = 0, rotational_spread: float = preprocess.ROTATIONAL_SPREAD):
         import onnxruntime as ort
 
         self.n_candidates = candidates
@@ -143,6 +145,7 @@ class Cascade:
         self.manifest = manifest
         self.threshold = threshold
         self.rotational_iou = rotational_iou
+        self.rotational_spread = rotational_spread
         self.size = int(manifest["input"])
         self.views = tuple(manifest["views"])
         self.stages = manifest["stages"]
@@ -173,14 +176,23 @@ class Cascade:
             self.profile_session = ort.InferenceSession(str(self.dir / self.profile_net["model"]), so,
                                                         providers=["CPUExecutionProvider"])
 
+        # the section cue (manifest ``section``): superellipse against rectangle from the top view
+        self.section = None
+        if manifest.get("section"):
+            try:
+                self.section = section.SectionCue.from_manifest(manifest["section"])
+            except (KeyError, ValueError) as exc:
+                raise ModelError(f"{self.dir / MANIFEST}: its section entry is not the record `station train` writes: "
+                                 f"{exc}") from exc
+
     @classmethod
     def load(cls, models_dir: Path = MODELS_DIR, **kw: Any) -> "Cascade":
         return cls(Path(models_dir), load_manifest(models_dir, verify=True), **kw)
 
     # -- raw network ---------------------------------------------------------------------
     def inputs(self, sils: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
-        """(image (1, views, size, size), features (1, F), profile curves (1, C, L) or None when the
-        model has no profile branch, canvases) of one product's silhouettes."""
+        """(image (1, views, size, size), features (1, F), profile curves (1, C, L), canvases) of one
+        product's silhouettes."""
         missing = [v for v in self.views if v not in sils]
         if missing:
             from pipeline.classify.errors import ViewsInputError
@@ -194,8 +206,7 @@ class Cascade:
                 raise ViewsInputError(f"the {v} silhouette is empty: no product in that view")
         cans, feats = preprocess.product_inputs(sils)
         img = np.stack([preprocess.to_input(cans[v], self.size) for v in self.views])[None].astype(np.float32)
-        prof = preprocess.condition_profiles(preprocess.profile_curves(sils)[None]) \
-            if self.profile or self.profile_net else None
+        prof = preprocess.condition_profiles(preprocess.profile_curves(sils)[None])
         return img, feats[None].astype(np.float32), prof, cans
 
     def logits_batch(self, images: np.ndarray, feats: np.ndarray, profiles: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -214,15 +225,21 @@ class Cascade:
 
     # -- the cascade ---------------------------------------------------------------------
     def decide(self, logits: dict[str, np.ndarray], cans: dict[str, np.ndarray] | None = None,
-               feats: np.ndarray | None = None) -> Classification:
-        """Cascade decision for one product from its raw logits (1-D per stage)."""
+               feats: np.ndarray | None = None, profiles: np.ndarray | None = None,
+               support: Any = None) -> Classification:
+        """Cascade decision for one product from its raw logits (1-D per stage); `cans` (the
+        canvases) and `profiles` (its (C, L) profile curves) for the rotational test, which
+        without canvases fails and without profiles reads the top and bottom alone; `support`
+        (the top view's support function, `section.support_function`, or a callable giving it)
+        for the section cue, consulted where 0401 and 0201 together hold `section.MIN_MASS`."""
         st = self.stages
         p_cat = softmax(logits["catalogable"], st["catalogable"]["temperature"])
         cat_classes = st["catalogable"]["classes"]
         p_yes = float(p_cat[cat_classes.index(labels.CATALOGABLE)])
         rot_top = preprocess.circle_iou(cans["top"] > 0) if cans is not None else 0.0
         rot_bot = preprocess.circle_iou(cans["bottom"] > 0) if cans is not None else 0.0
-        rotational = min(rot_top, rot_bot) >= self.rotational_iou
+        spread = preprocess.front_side_spread(profiles) if profiles is not None else 0.0
+        rotational = min(rot_top, rot_bot) >= self.rotational_iou and spread <= self.rotational_spread
         fl_classes = st["first_level"]["classes"]
         p_fl = softmax(logits["first_level"], st["first_level"]["temperature"])
         pn = self.profile_net
@@ -235,15 +252,29 @@ class Cascade:
             p_fl = p_fl / max(p_fl.sum(), 1e-12)
         sl_classes = st["second_level"]["classes"]
         p_sl = softmax(logits["second_level"], st["second_level"]["temperature"])
+        q_section = None
+        if (self.section is not None and support is not None and section.BOTTLE_FIRST_LEVEL in fl_classes
+                and section.BOX_FIRST_LEVEL in fl_classes):
+            box = p_fl[fl_classes.index(section.BOX_FIRST_LEVEL)]
+            pair = p_fl[fl_classes.index(section.BOTTLE_FIRST_LEVEL)] + box
+            if pair >= section.MIN_MASS and box > 1e-6:  # (the rotational path leaves boxes none)
+                h = support() if callable(support) else support
+                sfeat = section.features(np.asarray(h, np.float64))
+                q_section = self.section.probabilities(sfeat)
         # joint candidates: P(code) = P(catalogable) P(first level) P(second level | first level)
         joint: list[tuple[float, str | None]] = [(1 - p_yes, None)]
         cond: dict[str, np.ndarray] = {}
+        valid: dict[str, np.ndarray] = {}
+        for fl in fl_classes:
+            codes_here = [c[4:] for c in self.codes if c[:4] == fl]
+            valid[fl] = np.array([s in codes_here for s in sl_classes], bool)
+            q = p_sl * valid[fl]
+            cond[fl] = q / max(q.sum(), 1e-12)
+        if q_section is not None:
+            p_fl, cond[section.BOX_FIRST_LEVEL] = section.fuse(p_fl, list(fl_classes), cond[section.BOX_FIRST_LEVEL],
+                                                               list(sl_classes), q_section)
         for i, fl in enumerate(fl_classes):
-            valid = [c[4:] for c in self.codes if c[:4] == fl]
-            m = np.array([s in valid for s in sl_classes], float)
-            q = p_sl * m
-            q = q / max(q.sum(), 1e-12)
-            cond[fl] = q
+            q, m = cond[fl], valid[fl]
             for j, s in enumerate(sl_classes):
                 if m[j]:
                     joint.append((p_yes * p_fl[i] * q[j], fl + s))
@@ -284,12 +315,20 @@ class Cascade:
                  "first_level": {c: round(float(p), 4) for c, p in zip(fl_classes, p_fl)},
                  "second_level": {c: round(float(p), 4) for c, p in zip(sl_classes, p_sl)}}
         fdict = {"top_circle_iou": round(rot_top, 4), "bottom_circle_iou": round(rot_bot, 4)}
+        if profiles is not None:
+            fdict["front_side_spread"] = round(float(spread), 4)
+        if q_section is not None:
+            fdict["section"] = {"features": dict(zip(section.FEATURES, (round(float(x), 4) for x in sfeat))),
+                                "p": {k: round(float(x), 4) for k, x in zip(section.KINDS, q_section)}}
         if feats is not None:
             fdict["symmetry"] = [round(float(x), 4) for x in np.ravel(feats)]
         return Classification(catalogable, code, fl, bool(rotational and catalogable), conf, needs_review,
                               candidates, probs, fdict)
 
-    def classify(self, sils: dict[str, np.ndarray]) -> Classification:
+    def classify(self, sils: dict[str, np.ndarray], mm_per_px: float = section.MM_PER_PX) -> Classification:
+        """The cascade on one product's silhouettes (`mm_per_px`: their scale, which the section cue
+        reads the top view at)."""
         img, feats, prof, cans = self.inputs(sils)
         lo = self.logits_batch(img, feats, prof)
-        return self.decide({k: v[0] for k, v in lo.items()}, cans, feats)
+        return self.decide({k: v[0] for k, v in lo.items()}, cans, feats, prof[0],
+                           lambda: section.support_function(sils["top"], mm_per_px))

@@ -28,6 +28,9 @@ THREADS = 1
 2 threads at 2 images/s (the threads wait on each other while other processes hold the cores)."""
 
 
+SECTION_PER_KIND = 1000  # products of each kind of section the section cue is calibrated on
+
+
 def _torch():
     import torch
 
@@ -558,7 +561,7 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
                  time_limit_s: float | None = None, docs_dir: Path | None = None, install_dir: Path | None = None,
                  log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None,
                  profiles: bool = True, profile_per_first_level: int = 4000, profile_epochs: int = 20,
-                 profile_members: int = 1) -> dict[str, Any]:
+                 profile_members: int = 1, section_per_kind: int = SECTION_PER_KIND) -> dict[str, Any]:
     """The whole of `station train`: training set, training, held-out evaluation with the
     exported ONNX model (onnxruntime), confusion matrices and ``classifier.md``.
 
@@ -566,10 +569,13 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     profile network (`train_profile_net`; `profile_members` networks averaged, trained by up to
     `workers` processes at once), trained on its own set of profile curves (seed ``seed + 1``,
     `profile_per_first_level` products per first level of the bottle families).
+    With `section_per_kind` > 0 the section cue (`section`) is calibrated on products of its own
+    seed (``seed + 2``), `section_per_kind` of each kind of section.
     A run folder whose ``models`` already hold the shared network trained with the same settings
     (an interrupted or extended run) reuses it."""
-    if heldout_seed == seed:
-        raise ValueError(f"the held-out seed must differ from the training seed ({seed})")
+    if heldout_seed in (seed, seed + 1, seed + 2):
+        raise ValueError(f"the held-out seed must differ from the training seeds ({seed}; {seed + 1} for the profile "
+                         f"network, {seed + 2} for the section cue), got {heldout_seed}")
     out = Path(out)
     t0 = time.time()
     train_npz = out / "train" / "dataset.npz"
@@ -618,6 +624,9 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
             f"(validation first level {fusion['validation']}, shared network alone {fusion['shared_alone']})")
     if "profile_net" in manifest:  # rendering its curves, training, export, the fusion weight
         manifest["profile_net"]["training"]["run_seconds"] = round(time.time() - t_profile, 1)
+    manifest.pop("section", None)
+    if section_per_kind > 0:
+        manifest["section"] = calibrate_section(seed + 2, section_per_kind, workers, log)
     # a reused shared network's record (its data, training and run times) stays that of the run that trained it
     if not reused_shared:
         manifest["training"]["data_seconds"] = round(t_data, 1)
@@ -631,6 +640,18 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     res = finish(out, heldout_seed, docs_dir, install_dir, log, extra_report)
     log(f"done in {(time.time() - t0) / 60:.1f} min: held-out {res['metrics']}")
     return json.loads((out / "models" / "MANIFEST.json").read_text())
+
+
+def calibrate_section(seed: int, per_kind: int, workers: int = 2, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """The manifest's ``section`` record: `section.calibrate` with its running time."""
+    from pipeline.classify import section
+
+    t0 = time.time()
+    log(f"calibrating the section cue on {3 * per_kind} products (seed {seed})")
+    rec = section.calibrate(seed, per_kind, workers=workers, log=log)
+    rec["run_seconds"] = round(time.time() - t0, 1)
+    log(f"section cue: {rec['accuracy']:.2%} of its calibration products told apart by kind of section")
+    return rec
 
 
 def _trained_shared(models: Path, seed: int, per_first_level: int, negatives: int, variants: int, epochs: int,

@@ -33,6 +33,9 @@ def train(
     profile_epochs: int = typer.Option(20, "--profile-epochs", min=1, help="Training epochs of the profile network."),
     profile_members: int = typer.Option(1, "--profile-members", min=1, help="Profile networks trained from other "
                                         "seeds on the same curves, their logits averaged (up to --workers at once)."),
+    section_per_kind: int = typer.Option(1000, "--section-per-kind", min=0, help="Products of each kind of section "
+                                         "(superellipse, rounded and sharp rectangle) the section cue is calibrated on "
+                                         "(0: no section cue)."),
     time_limit: Optional[float] = typer.Option(None, "--time-limit", help="Stop training at the end of the epoch in "
                                                "which this many seconds are spent (the schedule does not follow it: "
                                                "such a model is marked stopped_early and is not the reproducible run)."),
@@ -42,8 +45,9 @@ def train(
     json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
 ) -> None:
     """Build the training set from the simulated products and train the classifiers (ONNX)."""
-    if heldout_seed == seed:
-        fail(f"--heldout-seed must differ from --seed ({seed}): the test set must be unseen", EXIT_BAD_INPUT)
+    if heldout_seed in (seed, seed + 1, seed + 2):
+        fail(f"--heldout-seed must differ from the training seeds: --seed ({seed}), {seed + 1} (the profile network's "
+             f"curves) and {seed + 2} (the section cue's calibration): the test set must be unseen", EXIT_BAD_INPUT)
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -57,7 +61,7 @@ def train(
                        heldout_negatives=heldout_negatives(heldout_per_class), epochs=epochs, size=size,
                        width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs, profiles=profiles,
                        profile_per_first_level=profile_per_class, profile_epochs=profile_epochs,
-                       profile_members=profile_members,
+                       profile_members=profile_members, section_per_kind=section_per_kind,
                        install_dir=MODELS_DIR if install else None,
                        log=(lambda m: None) if json_out else typer.echo)
     if json_out:

@@ -126,6 +126,39 @@ def test_rotational_path(cascade):
     box = catalog.get("020101").build(None).mesh
     rb = cascade.classify(dataset.render_silhouettes(box))
     assert not rb.rotational and rb.features["top_circle_iou"] < 0.9
+    assert r.features["front_side_spread"] < 0.02
+
+
+def test_a_tube_with_a_circular_outline_from_above_does_not_take_the_rotational_path(cascade):
+    import catalog
+
+    a = catalog.get("030101")
+    p = dict(a.schema.defaults())
+    p.update(body_diameter=40.0, crimp_width=40.0, crimp_thickness=3.0)
+    sils = dataset.render_silhouettes(a.build(p).mesh)
+    prof = preprocess.profile_curves(sils)
+    # the front view keeps the body's width up to the crimp, the side view narrows to 3 mm
+    assert preprocess.front_side_spread(prof) > 0.3
+    r = cascade.classify(sils)
+    assert r.features["top_circle_iou"] > 0.95 and r.features["bottom_circle_iou"] > 0.95
+    assert not r.rotational and r.features["front_side_spread"] > preprocess.ROTATIONAL_SPREAD
+    assert r.archetype == "030101"
+    # with the side-view test switched off, the same silhouettes are forced into families 04/05
+    forced = Cascade.load(rotational_spread=1.0).classify(sils)
+    assert forced.rotational and forced.archetype[:2] in ("04", "05")
+
+
+def test_front_side_spread_reads_the_widths_of_the_two_views():
+    L = preprocess.PROFILE_SAMPLES
+    prof = np.zeros((preprocess.PROFILE_CHANNELS, L), np.float32)
+    prof[0] = prof[1] = 0.4
+    assert preprocess.front_side_spread(prof) == 0.0
+    prof[1, L // 2:] = 0.1  # the side view narrower by 0.3 over the upper half
+    assert preprocess.front_side_spread(prof) == pytest.approx(0.3 / 0.4)
+    prof[1, :] = 0.4
+    prof[1, -L // 8:] = 0.1  # over an eighth of the heights only: below the 75th percentile
+    assert preprocess.front_side_spread(prof) == 0.0
+    assert preprocess.front_side_spread(np.zeros_like(prof)) == 0.0
 
 
 def _write_views(job, mesh):

@@ -209,8 +209,9 @@ def test_station_train_runs_both_networks_and_resumes_a_trained_shared_network(t
     from pipeline.classify import train
     from pipeline.classify.runtime import Cascade, load_manifest
 
-    kw = dict(seed=3, per_first_level=3, negatives=7, heldout_seed=4, heldout_per_first_level=1, heldout_negatives=3,
-              epochs=1, size=32, width=0.25, workers=1, profile_per_first_level=3, profile_epochs=1)
+    kw = dict(seed=3, per_first_level=3, negatives=7, heldout_seed=9, heldout_per_first_level=1, heldout_negatives=3,
+              epochs=1, size=32, width=0.25, workers=1, profile_per_first_level=3, profile_epochs=1,
+              section_per_kind=6)
     logs: list[str] = []
     man = train.run_training(tmp_path / "run", install_dir=tmp_path / "installed", log=logs.append, **kw)
     assert set(man["files"]) == {"cascade.onnx", "profile.onnx"}
@@ -221,6 +222,12 @@ def test_station_train_runs_both_networks_and_resumes_a_trained_shared_network(t
     Cascade.load(tmp_path / "installed")
     report = (tmp_path / "run" / "docs" / "classifier.md").read_text()
     assert "the profile network" in report and "P_profile(class)" in report
+    # the section cue, calibrated on its own seed and recorded in the manifest and the report
+    assert man["section"]["data_seed"] == 5 and man["section"]["per_kind"] == 6
+    assert inst["section"] == man["section"] and Cascade.load(tmp_path / "installed").section is not None
+    assert "The section cue" in report and "--section-per-kind 6" in report
+    with pytest.raises(ValueError, match="section cue"):
+        train.run_training(tmp_path / "other", log=logs.append, **{**kw, "heldout_seed": 5})
     logs.clear()
     again = train.run_training(tmp_path / "run", log=logs.append, **kw)
     assert any("reusing the shared network" in m for m in logs)
