@@ -23,7 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.classify import Cascade, ClassifyConfig, classify_silhouettes, read_silhouettes  # noqa: E402
+from pipeline.classify import Cascade, ClassifyConfig, classify_silhouettes, read_silhouettes, views_scale  # noqa: E402
+from pipeline.classify.section import MM_PER_PX  # noqa: E402
 
 
 MODELS: dict = {}  # ClassifyConfig overrides (--models)
@@ -62,7 +63,8 @@ def real_scans_direct(root: Path) -> dict:
     rows = []
     for it in man["items"]:
         mesh = trimesh.load(root / it["file"], force="mesh")
-        r = classify_silhouettes(dataset.render_silhouettes(mesh), ClassifyConfig(**MODELS))
+        r = classify_silhouettes(dataset.render_silhouettes(mesh, mm_per_px=MM_PER_PX), ClassifyConfig(**MODELS),
+                                 MM_PER_PX)
         fam = r.archetype[:2] if r.archetype else None
         rows.append({"file": it["file"], "archetype": r.archetype, "catalogable": r.catalogable,
                      "rotational": r.rotational, "confidence": r.confidence,
@@ -95,7 +97,8 @@ def real_scans(root: Path, work: Path, rig: str, voxel_mm: float = 2.0, mm_per_p
             reconstruct(job / "capture", job, ReconstructConfig(voxel_mm=voxel_mm))
             make_views(job, ViewsConfig(color=False, mm_per_px=mm_per_px))
             print(f"  {name}: captured, reconstructed and projected in {time.time() - t0:.0f} s", flush=True)
-        r = classify_silhouettes(read_silhouettes(job / "views"), ClassifyConfig(**MODELS))
+        r = classify_silhouettes(read_silhouettes(job / "views"), ClassifyConfig(**MODELS),
+                                 views_scale(job / "views", "top"))
         fam = r.archetype[:2] if r.archetype else None
         rows.append({"file": it["file"], "expected_catalogable": it["catalogable"], "expected_family": it["family"],
                      "expected_rotational": it["rotational"], "catalogable": r.catalogable, "archetype": r.archetype,

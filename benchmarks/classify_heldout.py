@@ -102,7 +102,8 @@ def main() -> None:
                        f"--per-class {args.per_class}`.\n\n{text}\n")
         out.with_suffix(".json").write_text(json.dumps({
             "seed": args.seed, "per_class": args.per_class, "negatives": negatives, "aug_seed": args.aug_seed,
-            "files": {name: rec["sha256"] for name, rec in manifest["files"].items()}, "metrics": m}, indent=1) + "\n")
+            "files": {name: rec["sha256"] for name, rec in manifest["files"].items()},
+            "section": evaluate.section_signature(manifest), "metrics": m}, indent=1) + "\n")
         print(f"wrote {out} and {out.with_suffix('.json').name}")
 
 

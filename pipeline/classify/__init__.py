@@ -26,7 +26,7 @@ from pipeline.classify.errors import ClassifyError, ModelChecksumError, ModelErr
 from pipeline.classify.runtime import MODELS_DIR, Cascade, Classification, load_manifest
 from pipeline.stage import StageConfig, open_stage, option, read_stage, write_json
 
-__all__ = ["ClassifyConfig", "classify", "classify_silhouettes", "read_silhouettes", "Cascade", "Classification",
+__all__ = ["ClassifyConfig", "classify", "classify_silhouettes", "read_silhouettes", "views_scale", "Cascade", "Classification",
            "load_manifest", "ClassifyError", "ModelError", "ModelChecksumError", "ViewsInputError", "MODELS_DIR"]
 
 STAGE = "classify"
@@ -102,10 +102,13 @@ def views_scale(views_dir: Path, name: str) -> float:
     return scale
 
 
-def classify_silhouettes(sils: dict[str, np.ndarray], config: ClassifyConfig | None = None) -> Classification:
+def classify_silhouettes(sils: dict[str, np.ndarray], config: ClassifyConfig | None = None,
+                         mm_per_px: float = 0.2) -> Classification:
+    """The cascade on one product's silhouettes of `mm_per_px` (the scale the section cue reads the
+    top view at)."""
     cfg = config or ClassifyConfig()
     cfg.validate()
-    return cascade_for(cfg).classify(sils)
+    return cascade_for(cfg).classify(sils, mm_per_px)
 
 
 def classify(job_dir: Path, config: ClassifyConfig | None = None) -> dict[str, Any]:

@@ -143,12 +143,14 @@ def fill_silhouette(mesh: trimesh.Trimesh, name: str, mm_per_px: float, margin_m
 
 
 def render_silhouettes(mesh: trimesh.Trimesh, names: Iterable[str] = ("front", "right", "top", "bottom"),
-                       px: int = RENDER_PX, coverage: bool = False) -> dict[str, np.ndarray]:
+                       px: int = RENDER_PX, coverage: bool = False, mm_per_px: float | None = None) -> dict[str, np.ndarray]:
     """Orthographic silhouettes of a plate-frame mesh as the views stage makes them (same
-    product frame, same pixel grid; drawn by `fill_silhouette`); with `coverage`, the covered
-    share of every pixel (float) instead."""
+    product frame, same pixel grid; drawn by `fill_silhouette`), `px` pixels along the largest
+    extent or, given, at `mm_per_px` (the section cue reads the top view at the views' scale);
+    with `coverage`, the covered share of every pixel (float) instead."""
     m = posed(mesh)
-    mm_per_px = float(max(m.extents)) / px
+    if mm_per_px is None:
+        mm_per_px = float(max(m.extents)) / px
     return {n: fill_silhouette(m, n, mm_per_px, 2 * mm_per_px, coverage) for n in names}
 
 

@@ -387,15 +387,28 @@ def _interval(t: tuple | list) -> str:
     return f"{100 * lo:.1f}-{100 * hi:.1f}%"
 
 
+def section_signature(manifest: dict[str, Any]) -> str | None:
+    """sha256 of the section cue's model (its weights, means and scales) in a manifest; None without one."""
+    import hashlib
+
+    sc = manifest.get("section")
+    if not sc:
+        return None
+    key = json.dumps({k: sc.get(k) for k in ("kinds", "features", "weights", "mean", "scale")}, sort_keys=True)
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
 def larger_heldout_lines(fig_dir: Path, manifest: dict[str, Any]) -> list[str]:
     """Table rows of the held-out sets `benchmarks/classify_heldout.py` measured these very models on
-    (its results in ``fig_dir``, kept only where their files' checksums are the manifest's)."""
+    (its results in ``fig_dir``, kept only where their files' checksums and the section cue's
+    signature are the manifest's)."""
     files = {name: rec["sha256"] for name, rec in manifest.get("files", {}).items()}
+    cue = section_signature(manifest)
     rows = []
     for f in sorted(Path(fig_dir).glob(HELDOUT_RESULT_GLOB)):
         try:
             r = json.loads(f.read_text())
-            if r.get("files") != files:
+            if r.get("files") != files or r.get("section") != cue:
                 continue
             m = r["metrics"]
             rows.append(f"| seed {r['seed']}, {r['per_class']} per class, augmentation seed {r['aug_seed']} "
@@ -629,8 +642,11 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               f"  and {_pct(m['code'])} for the six-digit code (target 95%: {_met(m['code'], 0.95)}; the shared "
               "network alone: 85.0% and 87.2%); the larger held-out sets above, where measured, are the closer",
               "  figures. The errors left are",
-              "  profile counts (most of them curved bottles, 5 taken for 4 profiles), one-profile bottles against",
-              "  boxes (the shared network's choice between the families), and tubes taken for bottles. The station's",
+              "  profile counts (most of them curved bottles, 5 taken for 4 profiles), the caps of tubes and the lids",
+              "  of boxes (second levels), and fewer one-profile bottles against boxes than before the section cue",
+              "  (on a held-out set of 200 per class, seed 20261220: 12 of 27 first-level errors of 04/05 without it,",
+              "  2 of 17 with it; tubes forced into 04/05 by a circular outline from above: 35 of 200 before the",
+              "  front-side test, none after). The station's",
               "  choice (above) met them on exact views of the held-out set with the shared network's candidates",
               "  alone (99.0% and 98.8%), and nearly on a fresh seed (97.5% and 97.0%): the measurement tells the",
               "  counts apart, and the cascade's job is to hold the truth among its candidates. More training",
@@ -646,8 +662,10 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "  set's imitated reconstruction noise shifts edges by about 1 mm. A rounded-edge box is within the visible size of",
               "  such a bottle for 91% of random 020102 products (`benchmarks/section_ambiguity.py`). The",
               "  sampling predicates, which make every other feature that names an archetype show by the visible",
-              "  size, cannot do so here without leaving out nearly every 040101 product; the measurement's",
-              "  top outline residual is what tells them apart (both models fit within about a millimetre).",
+              "  size, cannot do so here without leaving out nearly every 040101 product. The section cue reads",
+              "  the difference at the views' 0.2 mm per pixel (above); it holds only for outlines as clean as the",
+              "  views stage's at that scale, a coarser view (0.5 mm per pixel, say) gives it a fifth of the pixels",
+              "  per millimetre it was calibrated on, and the measurement's top outline residual remains the last word.",
               "- `--time-limit` stops training at the end of the epoch in which the limit falls, before the",
               "  learning rate has decayed: the manifest marks such a model `stopped_early`, and it is not what",
               "  the command reproduces (before, the schedule followed the wall clock, and three runs of the",

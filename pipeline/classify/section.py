@@ -23,7 +23,8 @@ difference, so this fits it twice and compares:
 
 `SectionCue` turns the features into probabilities of the three kinds of section (superellipse,
 rounded rectangle, sharp rectangle) with a multinomial logistic model fitted by `calibrate` on
-products the networks trained on; `runtime.Cascade.decide` multiplies them into the first-level
+products of its own data seed (`station train`: the training seed + 2), their outlines roughened
+(`augment`); `runtime.Cascade.decide` multiplies them into the first-level
 probabilities of 0401 against 0201 and the second-level ones of 0201 (rounded 02 against the
 sharp 01, 03, 04), as a second expert beside the networks.
 """
@@ -38,7 +39,7 @@ DIRECTIONS = 360          # directions of the support function over the full tur
 MM_PER_PX = 0.2           # the views stage's default scale: the cue's pixels (calibrated at it)
 SE_EXPONENTS = (2.0, 5.0)  # the one-profile linear bottles' squareness range (catalog)
 KINDS = ("superellipse", "rounded", "sharp")
-#: first-level classes and second levels the cue speaks for: kind -> (first level, second levels)
+# the first-level classes and the second level the cue speaks for
 BOTTLE_FIRST_LEVEL = "0401"
 BOX_FIRST_LEVEL = "0201"
 ROUNDED_SECOND_LEVEL = "02"  # 020102, the rounded-edge box; the other 0201 codes are sharp-cornered

@@ -124,8 +124,11 @@ def test_rotational_path(cascade):
     assert r.features["top_circle_iou"] > 0.97 and r.features["bottom_circle_iou"] > 0.97
     assert r.rotational and r.catalogable and r.archetype[:2] in ("04", "05")
     box = catalog.get("020101").build(None).mesh
-    rb = cascade.classify(dataset.render_silhouettes(box))
+    rb = cascade.classify(dataset.render_silhouettes(box, mm_per_px=0.2), 0.2)
     assert not rb.rotational and rb.features["top_circle_iou"] < 0.9
+    # the section cue read the box's top view at the views' scale: a sharp rectangle, a box
+    # (the lid, flat or arched, is the networks' to tell)
+    assert rb.archetype[:4] == "0201" and rb.archetype != "020102" and rb.features["section"]["p"]["sharp"] > 0.9
     assert r.features["front_side_spread"] < 0.02
 
 

@@ -44,3 +44,23 @@ def test_larger_heldout_rows_only_for_the_manifests_own_files(tmp_path):
     lo, hi = evaluate.wilson_interval(1573, 1600)
     assert f"{100 * lo:.1f}-{100 * hi:.1f}%" in row
     assert f"({tmp_path.name}/heldout-7-200.md)" in row
+
+
+def test_larger_heldout_rows_only_for_the_manifests_own_section_cue(tmp_path):
+    files = {"cascade.onnx": "a" * 64}
+    cue = {"kinds": ["superellipse", "rounded", "sharp"], "features": ["a", "b", "c"],
+           "weights": [[0.0] * 4] * 3, "mean": [0.0] * 3, "scale": [1.0] * 3, "accuracy": 0.99}
+    manifest = {"files": {k: {"sha256": v, "bytes": 1} for k, v in files.items()}, "section": cue}
+    sig = evaluate.section_signature(manifest)
+    assert len(sig) == 64 and evaluate.section_signature({"files": {}}) is None
+    # the figures of another calibration (or of none) are not these models'
+    other = evaluate.section_signature({"section": {**cue, "weights": [[1.0] * 4] * 3}})
+    assert other != sig
+    # its record's own numbers (accuracy, run time) are not part of the model
+    assert evaluate.section_signature({"section": {**cue, "accuracy": 0.5}}) == sig
+    (tmp_path / "heldout-7-200.json").write_text(json.dumps({**_result(files), "section": sig}))
+    (tmp_path / "heldout-8-200.json").write_text(json.dumps({**_result(files, seed=8), "section": other}))
+    (tmp_path / "heldout-9-200.json").write_text(json.dumps(_result(files, seed=9)))
+    rows = evaluate.larger_heldout_lines(tmp_path, manifest)
+    assert len(rows) == 1 and "seed 7, 200 per class" in rows[0]
+    assert len(evaluate.larger_heldout_lines(tmp_path, {"files": manifest["files"]})) == 1  # seed 9: no cue
