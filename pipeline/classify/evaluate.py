@@ -338,6 +338,10 @@ def _section_lines(manifest: dict[str, Any]) -> list[str]:
         "evaluation roughens it too): kind right for "
         f"{100 * sc['accuracy']:.1f}%"
         + (f", {sc['run_seconds']:.0f} s." if sc.get("run_seconds") is not None else "."),
+        "  On the views of products captured by the simulated rig and reconstructed (`benchmarks/section_cue.py`,",
+        "  [classifier/section-cue.md](classifier/section-cue.md)) it named the kind of 23 of 24 products (bottles",
+        "  and sharp boxes 8 of 8 each); a rounded-edge box whose corner radius approaches half its depth is",
+        "  nearly a superellipse there too.",
     ]
 
 
