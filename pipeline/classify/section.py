@@ -206,15 +206,6 @@ def augment(h: np.ndarray, rng: np.random.Generator, noise_px: float = NOISE_PX,
     return (np.asarray(h, np.float64) + err + rng.normal(0.0, white_px, len(_TH))).astype(np.float32)
 
 
-def kind_of(code: str) -> str | None:
-    """The kind of section of a code's body as seen from above, for the codes the cue speaks for."""
-    if code[:4] == BOTTLE_FIRST_LEVEL:
-        return "superellipse"
-    if code[:4] == BOX_FIRST_LEVEL:
-        return "rounded" if code[4:] == ROUNDED_SECOND_LEVEL else "sharp"
-    return None
-
-
 @dataclass
 class SectionCue:
     """A multinomial logistic model over `KINDS` on the standardised features (manifest entry
