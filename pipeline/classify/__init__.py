@@ -21,7 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline.classify import preprocess
+from pipeline.classify import preprocess, section
 from pipeline.classify.errors import ClassifyError, ModelChecksumError, ModelError, ViewsInputError
 from pipeline.classify.runtime import MODELS_DIR, Cascade, Classification, load_manifest
 from pipeline.stage import StageConfig, open_stage, option, read_stage, write_json
@@ -87,13 +87,11 @@ def read_silhouettes(views_dir: Path, names: tuple[str, ...] = ("front", "right"
 
 def views_scale(views_dir: Path, name: str) -> float:
     """mm per pixel of view `name` in the views stage's views.json (its default where none is recorded)."""
-    from pipeline.classify.section import MM_PER_PX
-
     doc_path = Path(views_dir) / "views.json"
     if not doc_path.is_file():
-        return MM_PER_PX
+        return section.MM_PER_PX
     try:
-        v = json.loads(doc_path.read_text()).get("views", {}).get(name, {}).get("mm_per_px", MM_PER_PX)
+        v = json.loads(doc_path.read_text()).get("views", {}).get(name, {}).get("mm_per_px", section.MM_PER_PX)
         scale = float(v)
     except (ValueError, TypeError, AttributeError) as exc:
         raise ViewsInputError(f"{doc_path}: the {name} view's mm_per_px is not a number: {exc}") from exc
@@ -103,7 +101,7 @@ def views_scale(views_dir: Path, name: str) -> float:
 
 
 def classify_silhouettes(sils: dict[str, np.ndarray], config: ClassifyConfig | None = None,
-                         mm_per_px: float = 0.2) -> Classification:
+                         mm_per_px: float = section.MM_PER_PX) -> Classification:
     """The cascade on one product's silhouettes of `mm_per_px` (the scale the section cue reads the
     top view at)."""
     cfg = config or ClassifyConfig()

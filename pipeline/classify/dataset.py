@@ -148,7 +148,12 @@ def render_silhouettes(mesh: trimesh.Trimesh, names: Iterable[str] = ("front", "
     product frame, same pixel grid; drawn by `fill_silhouette`), `px` pixels along the largest
     extent or, given, at `mm_per_px` (the section cue reads the top view at the views' scale);
     with `coverage`, the covered share of every pixel (float) instead."""
-    m = posed(mesh)
+    return render_posed(posed(mesh), names, px, coverage, mm_per_px)
+
+
+def render_posed(m: trimesh.Trimesh, names: Iterable[str] = ("front", "right", "top", "bottom"),
+                 px: int = RENDER_PX, coverage: bool = False, mm_per_px: float | None = None) -> dict[str, np.ndarray]:
+    """`render_silhouettes` of a mesh already in its product frame (`posed`)."""
     if mm_per_px is None:
         mm_per_px = float(max(m.extents)) / px
     return {n: fill_silhouette(m, n, mm_per_px, 2 * mm_per_px, coverage) for n in names}
@@ -187,14 +192,14 @@ def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, 
     rng = np.random.default_rng(spec.seed + 1)
     out = []
     for v in range(variants):
-        m = mesh if (v == 0 and upright_first) else tilt(mesh, rng, max_tilt_deg)
-        cov = render_silhouettes(m, coverage=True)
+        m = posed(mesh if (v == 0 and upright_first) else tilt(mesh, rng, max_tilt_deg))
+        cov = render_posed(m, coverage=True)
         cans, feats = preprocess.product_inputs({n: c >= FILL_THRESHOLD for n, c in cov.items()})
         # profile curves from the covered shares: sub-pixel widths, as the views stage's 0.2 mm/px
         # silhouettes give them
         r = {"canvases": cans, "features": feats, "profiles": preprocess.profile_curves(cov)}
         if support:
-            r["support"] = top_support(posed(m))
+            r["support"] = top_support(m)
         out.append(r)
     return out
 

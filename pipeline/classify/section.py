@@ -270,13 +270,10 @@ def fuse(p_fl: np.ndarray, fl_classes: list[str], cond_box: np.ndarray, sl_class
     p = np.array(p_fl, np.float64, copy=True)
     cb = np.array(cond_box, np.float64, copy=True)
     qe, qr, qs = (float(max(x, 1e-9)) for x in q)
-    j = sl_classes.index(ROUNDED_SECOND_LEVEL)
-    rounded = np.zeros(len(sl_classes), bool)
-    rounded[j] = True
+    rounded = np.array([c == ROUNDED_SECOND_LEVEL for c in sl_classes])
     like_box = float(cb[rounded].sum() * qr + cb[~rounded].sum() * qs)
     if like_box > 0:
-        cb = np.where(rounded, cb * qr, cb * qs)
-        cb = cb / cb.sum()
+        cb = np.where(rounded, cb * qr, cb * qs) / like_box
     ib, ix = fl_classes.index(BOTTLE_FIRST_LEVEL), fl_classes.index(BOX_FIRST_LEVEL)
     mass = p[ib] + p[ix]
     if mass > 0:

@@ -31,6 +31,12 @@ THREADS = 1
 SECTION_PER_KIND = 1000  # products of each kind of section the section cue is calibrated on
 
 
+def training_seeds(seed: int) -> tuple[int, int, int]:
+    """The data seeds `run_training` uses for training seed `seed`: the shared network's set, the
+    profile network's curves (``seed + 1``) and the section cue's calibration (``seed + 2``)."""
+    return seed, seed + 1, seed + 2
+
+
 def _torch():
     import torch
 
@@ -573,7 +579,7 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     seed (``seed + 2``), `section_per_kind` of each kind of section.
     A run folder whose ``models`` already hold the shared network trained with the same settings
     (an interrupted or extended run) reuses it."""
-    if heldout_seed in (seed, seed + 1, seed + 2):
+    if heldout_seed in training_seeds(seed):
         raise ValueError(f"the held-out seed must differ from the training seeds ({seed}; {seed + 1} for the profile "
                          f"network, {seed + 2} for the section cue), got {heldout_seed}")
     out = Path(out)
@@ -626,7 +632,7 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
         manifest["profile_net"]["training"]["run_seconds"] = round(time.time() - t_profile, 1)
     manifest.pop("section", None)
     if section_per_kind > 0:
-        manifest["section"] = calibrate_section(seed + 2, section_per_kind, workers, log)
+        manifest["section"] = calibrate_section(training_seeds(seed)[2], section_per_kind, workers, log)
     # a reused shared network's record (its data, training and run times) stays that of the run that trained it
     if not reused_shared:
         manifest["training"]["data_seconds"] = round(t_data, 1)

@@ -45,9 +45,12 @@ def train(
     json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
 ) -> None:
     """Build the training set from the simulated products and train the classifiers (ONNX)."""
-    if heldout_seed in (seed, seed + 1, seed + 2):
-        fail(f"--heldout-seed must differ from the training seeds: --seed ({seed}), {seed + 1} (the profile network's "
-             f"curves) and {seed + 2} (the section cue's calibration): the test set must be unseen", EXIT_BAD_INPUT)
+    from pipeline.classify.train import training_seeds
+
+    used = training_seeds(seed)
+    if heldout_seed in used:
+        fail(f"--heldout-seed must differ from the training seeds: --seed ({used[0]}), {used[1]} (the profile network's "
+             f"curves) and {used[2]} (the section cue's calibration): the test set must be unseen", EXIT_BAD_INPUT)
     try:
         import torch  # noqa: F401
     except ImportError:

@@ -1,0 +1,16 @@
+"""`station train`'s argument checks (no torch needed: they come before any rendering or training)."""
+from __future__ import annotations
+
+
+def test_station_train_refuses_a_heldout_seed_it_trains_on(tmp_path):
+    from typer.testing import CliRunner
+
+    from station.cli import _load
+    from station.cli.apps import app
+
+    _load()
+    for held in (5, 6, 7):  # --seed 5: the shared network's set, the profile curves, the section cue
+        r = CliRunner().invoke(app, ["train", "--out", str(tmp_path / "run"), "--seed", "5", "--heldout-seed", str(held)])
+        assert r.exit_code == 2, r.output
+        assert "--heldout-seed must differ" in r.output and "section cue" in r.output
+    assert not (tmp_path / "run").exists()
