@@ -25,9 +25,10 @@ import numpy as np
 import trimesh
 from trimesh.transformations import rotation_matrix
 
-from pipeline.classify import labels, preprocess, shapes
+from pipeline.classify import hullview, labels, preprocess, shapes
 
 RENDER_PX = 256  # pixels along the product's largest extent when rendering
+HULL_SHARE = 0.5  # share of the training images whose top and bottom views are the visual hull's (`hullview`)
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.7, 0.2, 0.1)
 ROTATIONAL_SHARE = 0.3  # share of family 04/05 products built with circular sections
@@ -111,25 +112,39 @@ POSE_FOOTPRINT_MM = 40.0  # footprint size at which the product pose is found (s
 
 
 def fill_silhouette(mesh: trimesh.Trimesh, name: str, mm_per_px: float, margin_mm: float,
-                    coverage: bool = False) -> np.ndarray:
+                    coverage: bool = False, hull: "hullview.HullOutline | None" = None) -> np.ndarray:
     """(h, w) bool orthographic silhouette of view `name` on the pixel grid of
     `pipeline.views.render_ortho` (pixel centres inside a projected triangle), drawn with
     OpenCV's polygon fill: triangles filled at `SUPERSAMPLE` x the resolution, reduced by
     area and thresholded at `FILL_THRESHOLD` (above one half: a fill covers every sub-pixel
     its edges touch). About ten times faster than the depth-buffer rasteriser and within a
     tenth of a pixel of it along the outline (measured: 30-40 pixels differ along an outline
-    of 870). With `coverage`, the (h, w) float32 covered share of every pixel instead."""
+    of 870). With `coverage`, the (h, w) float32 covered share of every pixel instead.
+
+    With `hull` (`hullview.outline`) the top and bottom views are drawn as the visual hull shows
+    them: the silhouette, and the hull's polygon where the top camera's grown view of the
+    silhouette covers it (the grid grows to hold the polygon)."""
     from pipeline.views import VIEW_AXES
 
     look, right, down = (np.asarray(a, float) for a in VIEW_AXES[name])
     V = np.asarray(mesh.vertices, float)
     u, v = V @ right, V @ down
-    u0 = np.floor((u.min() - margin_mm) / mm_per_px) * mm_per_px
-    v0 = np.floor((v.min() - margin_mm) / mm_per_px) * mm_per_px
-    w = int(np.ceil((u.max() + margin_mm - u0) / mm_per_px)) + 1
-    h = int(np.ceil((v.max() + margin_mm - v0) / mm_per_px)) + 1
+    if hull is not None and name not in ("top", "bottom"):
+        hull = None
+    uu, vv = u, v
+    if hull is not None:
+        P3 = np.c_[hull.polygon, np.zeros(len(hull.polygon))]
+        uu, vv = np.r_[u, P3 @ right], np.r_[v, P3 @ down]
+    u0 = np.floor((uu.min() - margin_mm) / mm_per_px) * mm_per_px
+    v0 = np.floor((vv.min() - margin_mm) / mm_per_px) * mm_per_px
+    w = int(np.ceil((uu.max() + margin_mm - u0) / mm_per_px)) + 1
+    h = int(np.ceil((vv.max() + margin_mm - v0) / mm_per_px)) + 1
     K, shift = SUPERSAMPLE, 4
-    xy = np.stack([(u - u0) / mm_per_px, (v - v0) / mm_per_px], 1) * K + (K - 1) / 2
+
+    def to_px(pu: np.ndarray, pv: np.ndarray) -> np.ndarray:
+        return np.stack([(pu - u0) / mm_per_px, (pv - v0) / mm_per_px], 1) * K + (K - 1) / 2
+
+    xy = to_px(u, v)
     # the faces that face the viewer cover a closed mesh's silhouette; faces seen edge-on
     # would only add slivers that fatten the outline
     faces = np.asarray(mesh.faces)
@@ -138,6 +153,18 @@ def fill_silhouette(mesh: trimesh.Trimesh, name: str, mm_per_px: float, margin_m
     img = np.zeros((h * K, w * K), np.uint8)
     for t in tri:
         cv2.fillConvexPoly(img, t, 1, lineType=cv2.LINE_8, shift=shift)
+    if hull is not None:
+        poly = np.zeros_like(img)
+        cv2.fillConvexPoly(poly, np.round(to_px(P3 @ right, P3 @ down) * (1 << shift)).astype(np.int32), 1,
+                           lineType=cv2.LINE_8, shift=shift)
+        if hull.top_xy is not None:  # the top camera's view, grown over the product's height
+            t3 = np.array([[hull.top_xy[0], hull.top_xy[1], 0.0]])
+            c = to_px(t3 @ right, t3 @ down)[0]
+            g = hull.grow
+            A = np.array([[g, 0, (1 - g) * c[0]], [0, g, (1 - g) * c[1]]], np.float32)
+            seen = cv2.warpAffine(img, A, (img.shape[1], img.shape[0]), flags=cv2.INTER_NEAREST) | img
+            poly &= seen
+        img |= poly
     cov = cv2.resize(img.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
     return cov if coverage else cov >= FILL_THRESHOLD
 
@@ -152,11 +179,13 @@ def render_silhouettes(mesh: trimesh.Trimesh, names: Iterable[str] = ("front", "
 
 
 def render_posed(m: trimesh.Trimesh, names: Iterable[str] = ("front", "right", "top", "bottom"),
-                 px: int = RENDER_PX, coverage: bool = False, mm_per_px: float | None = None) -> dict[str, np.ndarray]:
-    """`render_silhouettes` of a mesh already in its product frame (`posed`)."""
+                 px: int = RENDER_PX, coverage: bool = False, mm_per_px: float | None = None,
+                 hull: hullview.HullOutline | None = None) -> dict[str, np.ndarray]:
+    """`render_silhouettes` of a mesh already in its product frame (`posed`); with `hull`, its
+    top and bottom views as the visual hull shows them (`fill_silhouette`)."""
     if mm_per_px is None:
         mm_per_px = float(max(m.extents)) / px
-    return {n: fill_silhouette(m, n, mm_per_px, 2 * mm_per_px, coverage) for n in names}
+    return {n: fill_silhouette(m, n, mm_per_px, 2 * mm_per_px, coverage, hull) for n in names}
 
 
 def posed(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -175,31 +204,47 @@ def posed(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return m
 
 
-def top_support(mesh_product: trimesh.Trimesh) -> np.ndarray:
+def top_support(mesh_product: trimesh.Trimesh, hull: hullview.HullOutline | None = None) -> np.ndarray:
     """The section cue's support function (`section.support_function`, pixels) of a product-frame
-    mesh's top silhouette at the views stage's scale, as that stage draws it (bool)."""
+    mesh's top silhouette at the views stage's scale, as that stage draws it (bool); with `hull`,
+    of the visual hull's top view."""
     from pipeline.classify import section
 
-    return section.support_function(fill_silhouette(mesh_product, "top", section.MM_PER_PX, 2 * section.MM_PER_PX))
+    return section.support_function(fill_silhouette(mesh_product, "top", section.MM_PER_PX, 2 * section.MM_PER_PX,
+                                                    hull=hull))
+
+
+def hull_outline(spec: ProductSpec, m: trimesh.Trimesh, variant: int, share: float) -> hullview.HullOutline | None:
+    """With probability `share`, the visual hull's outline from above of product-frame mesh `m`
+    (rendering `variant` of `spec`) on a random rig preset and placement; None otherwise. Its own
+    random stream: the tilts and every other draw stay those of a set without hulls."""
+    if share <= 0:
+        return None
+    rng = np.random.default_rng([spec.seed, 11, variant])
+    if rng.random() >= share:
+        return None
+    return hullview.outline(m.vertices, *hullview.placement(rng))
 
 
 def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, upright_first: bool = True,
-                   support: bool = False) -> list[dict]:
+                   support: bool = False, hull_share: float = 0.0) -> list[dict]:
     """`variants` renderings (the first upright unless not `upright_first`, the others tilted)
     as canvases + features; with `support`, the section cue's support function of each too
-    (`top_support`)."""
+    (`top_support`); a share `hull_share` of them with the top and bottom views of the visual
+    hull (`hull_outline`)."""
     mesh = build_mesh(spec)
     rng = np.random.default_rng(spec.seed + 1)
     out = []
     for v in range(variants):
         m = posed(mesh if (v == 0 and upright_first) else tilt(mesh, rng, max_tilt_deg))
-        cov = render_posed(m, coverage=True)
+        ho = hull_outline(spec, m, v, hull_share)
+        cov = render_posed(m, coverage=True, hull=ho)
         cans, feats = preprocess.product_inputs({n: c >= FILL_THRESHOLD for n, c in cov.items()})
         # profile curves from the covered shares: sub-pixel widths, as the views stage's 0.2 mm/px
         # silhouettes give them
         r = {"canvases": cans, "features": feats, "profiles": preprocess.profile_curves(cov)}
         if support:
-            r["support"] = top_support(m)
+            r["support"] = top_support(m, ho)
         out.append(r)
     return out
 
@@ -208,13 +253,14 @@ def _section_features(spec: ProductSpec) -> np.ndarray:
     from pipeline.classify import section
 
     rng = np.random.default_rng(spec.seed + 1)
-    m = tilt(build_mesh(spec), rng, 3.0)
-    return section.features(section.augment(top_support(posed(m)), rng))
+    m = posed(tilt(build_mesh(spec), rng, 3.0))
+    return section.features(section.augment(top_support(m, hull_outline(spec, m, 0, HULL_SHARE)), rng))
 
 
 def section_features_all(specs: list[ProductSpec], workers: int = 1, log=print) -> list[np.ndarray]:
     """The section cue's features (`section.features`) of each product, tilted once as
-    `render_product` tilts it, its outline roughened once (`section.augment`)."""
+    `render_product` tilts it, a share `HULL_SHARE` of them seen as the visual hull shows them
+    (`hull_outline`), its outline roughened once (`section.augment`)."""
     return _render_all(_section_features, specs, workers, log, chunksize=4, every=200,
                        what="section features of {} products")
 
@@ -300,9 +346,11 @@ def _render_all(fn, items: list, workers: int, log, chunksize: int, every: int, 
 # ---- the dataset on disk -------------------------------------------------------------
 
 def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, variants: int = 2,
-             workers: int = 1, log=print, upright_first: bool = True, support: bool = False) -> Path:
+             workers: int = 1, log=print, upright_first: bool = True, support: bool = False,
+             hull_share: float = 0.0) -> Path:
     """Render the dataset into ``out_dir/dataset.npz`` (+ ``dataset.json``); returns the npz path.
-    With `support`, each image's section-cue support function too (``support``, (n, DIRECTIONS))."""
+    With `support`, each image's section-cue support function too (``support``, (n, DIRECTIONS));
+    a share `hull_share` of the images with the visual hull's top and bottom views (`render_product`)."""
     import time
 
     t0 = time.time()
@@ -310,7 +358,8 @@ def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, var
     out_dir.mkdir(parents=True, exist_ok=True)
     specs = plan(seed, per_first_level, negatives)
     split = split_of(specs, seed)
-    rendered = _render_all(_render_args, [(s, variants, 3.0, upright_first, support) for s in specs], workers, log,
+    rendered = _render_all(_render_args, [(s, variants, 3.0, upright_first, support, hull_share) for s in specs],
+                           workers, log,
                            chunksize=4, every=100, what="rendered {} products")
     names = ("front", "right", "top", "bottom")
     X, F, Pr, Sp, prod = [], [], [], [], []
@@ -332,6 +381,7 @@ def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, var
     (out_dir / "dataset.json").write_text(json.dumps({
         "seed": seed, "per_first_level": per_first_level, "negatives": negatives, "variants": variants,
         "products": len(specs), "images": len(X), "upright_first": upright_first, "canvas": preprocess.CANVAS,
+        **({"hull_share": hull_share} if hull_share else {}),
         "splits": {k: sum(1 for v in split.values() if v == k) for k in SPLITS},
         "render_seconds": round(time.time() - t0, 1)}, indent=2))
     return path

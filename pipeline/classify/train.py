@@ -245,7 +245,8 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
                      "stopped_early": stopped_early, "steps": step, "products": meta["products"], "images": meta["images"],
                      "split_products": meta["splits"], "split_images": {"train": len(tr), "val": len(va), "test": len(te)},
                      "per_first_level": meta["per_first_level"], "negatives": meta["negatives"],
-                     "variants": meta["variants"], "seconds": round(time.time() - t_start, 1), "history": history},
+                     "variants": meta["variants"], "hull_share": meta.get("hull_share", 0.0),
+                     "seconds": round(time.time() - t_start, 1), "history": history},
         "stages": {h: {"classes": list(classes[h]), "temperature": round(temps[h], 4),
                        "accuracy": {"val": acc_val[h], "test": acc_test[h]}} for h in HEADS},
         "files": {onnx_path.name: {"sha256": sha256(onnx_path), "bytes": onnx_path.stat().st_size}},
@@ -562,7 +563,7 @@ def export_onnx(model, path: Path, size: int, profile: tuple[int, int] | None = 
 
 
 def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives: int = 400, variants: int = 1,
-                 heldout_seed: int = 20261214, heldout_per_first_level: int = 50, heldout_negatives: int = 105,
+                 hull_share: float = dataset.HULL_SHARE, heldout_seed: int = 20261214, heldout_per_first_level: int = 50, heldout_negatives: int = 105,
                  epochs: int = 40, size: int = 64, width: float = 0.5, workers: int = 2,
                  time_limit_s: float | None = None, docs_dir: Path | None = None, install_dir: Path | None = None,
                  log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None,
@@ -575,6 +576,8 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     profile network (`train_profile_net`; `profile_members` networks averaged, trained by up to
     `workers` processes at once), trained on its own set of profile curves (seed ``seed + 1``,
     `profile_per_first_level` products per first level of the bottle families).
+    A share `hull_share` of the training images shows the top and bottom views as the visual hull
+    does (`dataset.hull_outline`); the held-out set stays exact.
     With `section_per_kind` > 0 the section cue (`section`) is calibrated on products of its own
     seed (``seed + 2``), `section_per_kind` of each kind of section.
     A run folder whose ``models`` already hold the shared network trained with the same settings
@@ -588,7 +591,7 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     if not train_npz.is_file():
         log(f"rendering the training set (seed {seed}) into {train_npz.parent}")
         dataset.generate(train_npz.parent, seed, per_first_level, negatives, variants, workers=workers, log=log,
-                         upright_first=variants > 1)
+                         upright_first=variants > 1, hull_share=hull_share)
     held_npz = out / "heldout" / "dataset.npz"
     if not held_npz.is_file():
         log(f"rendering the held-out set (seed {heldout_seed}) into {held_npz.parent}")
@@ -598,7 +601,7 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     reused = [json.loads((p.parent / "dataset.json").read_text()).get("render_seconds") for p in (train_npz, held_npz)]
     models = out / "models"
     manifest = _trained_shared(models, seed, per_first_level, negatives, variants, epochs, size, width, profiles,
-                               time_limit_s)
+                               time_limit_s, hull_share)
     reused_shared = manifest is not None
     if reused_shared:
         log(f"reusing the shared network in {models} (trained with the same data and settings)")
@@ -661,7 +664,8 @@ def calibrate_section(seed: int, per_kind: int, workers: int = 2, log: Callable[
 
 
 def _trained_shared(models: Path, seed: int, per_first_level: int, negatives: int, variants: int, epochs: int,
-                    size: int, width: float, profiles: bool, time_limit_s: float | None) -> dict[str, Any] | None:
+                    size: int, width: float, profiles: bool, time_limit_s: float | None,
+                    hull_share: float = 0.0) -> dict[str, Any] | None:
     """The manifest of ``models``' shared network when it was trained, whole and checksums right,
     with these settings (None otherwise: it is trained again)."""
     from pipeline.classify.errors import ModelError
@@ -676,6 +680,7 @@ def _trained_shared(models: Path, seed: int, per_first_level: int, negatives: in
     t = man.get("training", {})
     same = (t.get("data_seed") == seed and t.get("per_first_level") == per_first_level
             and t.get("negatives") == negatives and t.get("variants") == variants and t.get("epochs") == epochs
+            and float(t.get("hull_share", 0.0)) == float(hull_share)
             and not t.get("stopped_early") and man.get("input") == size
             and man.get("architecture", "").startswith(f"MobileNetV3-small, width {width},")
             and bool(man.get("profile")) == profiles)

@@ -20,6 +20,9 @@ def train(
     heldout_per_class: int = typer.Option(50, "--heldout-per-class", min=1, help="Held-out products per first-level class."),
     variants: int = typer.Option(1, "--variants", min=1, help="Renderings per training product (the first "
                                  "upright when more than one, the others tilted by up to 3 degrees)."),
+    hull_share: float = typer.Option(0.5, "--hull-share", min=0.0, max=1.0, help="Share of the training images whose "
+                                     "top and bottom views are drawn as the station's visual hull shows them (a random "
+                                     "rig preset and placement; the rest exact)."),
     epochs: int = typer.Option(40, "--epochs", min=1, help="Training epochs."),
     size: int = typer.Option(64, "--size", min=32, max=224, help="Network input side, pixels."),
     width: float = typer.Option(0.5, "--width", min=0.25, max=1.5, help="MobileNetV3 width multiplier."),
@@ -60,7 +63,7 @@ def train(
     from pipeline.classify.train import run_training
 
     man = run_training(out, seed=seed, per_first_level=per_class, negatives=negatives,
-                       variants=variants, heldout_seed=heldout_seed, heldout_per_first_level=heldout_per_class,
+                       variants=variants, hull_share=hull_share, heldout_seed=heldout_seed, heldout_per_first_level=heldout_per_class,
                        heldout_negatives=heldout_negatives(heldout_per_class), epochs=epochs, size=size,
                        width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs, profiles=profiles,
                        profile_per_first_level=profile_per_class, profile_epochs=profile_epochs,

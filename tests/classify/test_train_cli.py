@@ -14,3 +14,13 @@ def test_station_train_refuses_a_heldout_seed_it_trains_on(tmp_path):
         assert r.exit_code == 2, r.output
         assert "--heldout-seed must differ" in r.output and "section cue" in r.output
     assert not (tmp_path / "run").exists()
+
+
+def test_station_train_draws_the_hull_share_the_report_takes_for_its_default():
+    import inspect
+
+    from pipeline.classify import dataset
+    from station.cli import train_cmd
+
+    opt = inspect.signature(train_cmd.train).parameters["hull_share"].default
+    assert opt.default == dataset.HULL_SHARE
