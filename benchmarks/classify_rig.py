@@ -105,6 +105,11 @@ def main() -> None:
         n = tot["catalogable_products"]
         lines.append(f"| all | {tot['products']} | {tot['catalogable']}/{tot['products']} | {tot['family']}/{n} | "
                      f"{tot['first_level']}/{n} | {tot['code']}/{n} |")
+        bottles = [r for r in rows if r["code"] and r["code"][:2] in ("04", "05")]
+        fl = sum(r["got"] is not None and r["got"][:4] == r["code"][:4] for r in bottles)
+        lines += ["", f"First level of families 04/05: {fl}/{len(bottles)}. Wrong (truth: result): "
+                  + (", ".join(f"{r['job']}: {r['got'] or 'not catalogable'}" for r in rows
+                               if not r["catalogable_right"] or (r["code"] and r["got"] != r["code"])) or "none") + "."]
         print("\n".join(lines))
         tables.append((name, lines))
     if a.docs:

@@ -28,7 +28,9 @@ from trimesh.transformations import rotation_matrix
 from pipeline.classify import hullview, labels, preprocess, shapes
 
 RENDER_PX = 256  # pixels along the product's largest extent when rendering
-HULL_SHARE = 0.5  # share of the training images whose top and bottom views are the visual hull's (`hullview`)
+# share of the training images whose top and bottom views are the visual hull's (`hullview`); 0.5 was
+# measured no better through the rig than 0 (docs/classifier.md), so the default keeps the exact views
+HULL_SHARE = 0.0
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.7, 0.2, 0.1)
 ROTATIONAL_SHARE = 0.3  # share of family 04/05 products built with circular sections
@@ -249,19 +251,21 @@ def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, 
     return out
 
 
-def _section_features(spec: ProductSpec) -> np.ndarray:
+def _section_features(args: tuple[ProductSpec, float]) -> np.ndarray:
     from pipeline.classify import section
 
+    spec, hull_share = args
     rng = np.random.default_rng(spec.seed + 1)
     m = posed(tilt(build_mesh(spec), rng, 3.0))
-    return section.features(section.augment(top_support(m, hull_outline(spec, m, 0, HULL_SHARE)), rng))
+    return section.features(section.augment(top_support(m, hull_outline(spec, m, 0, hull_share)), rng))
 
 
-def section_features_all(specs: list[ProductSpec], workers: int = 1, log=print) -> list[np.ndarray]:
+def section_features_all(specs: list[ProductSpec], workers: int = 1, log=print,
+                         hull_share: float = 0.0) -> list[np.ndarray]:
     """The section cue's features (`section.features`) of each product, tilted once as
-    `render_product` tilts it, a share `HULL_SHARE` of them seen as the visual hull shows them
+    `render_product` tilts it, a share `hull_share` of them seen as the visual hull shows them
     (`hull_outline`), its outline roughened once (`section.augment`)."""
-    return _render_all(_section_features, specs, workers, log, chunksize=4, every=200,
+    return _render_all(_section_features, [(s, hull_share) for s in specs], workers, log, chunksize=4, every=200,
                        what="section features of {} products")
 
 

@@ -602,6 +602,8 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
     pn = manifest.get("profile_net")
     cmd = (f"station train --out /tmp/train --per-class {tr['per_first_level']} --negatives {tr['negatives']} "
            f"--epochs {tr['epochs']}" + (f" --time-limit {tr['time_limit_s']:.0f}" if tr.get("time_limit_s") else "")
+           + (f" --hull-share {float(tr.get('hull_share', 0.0)):g}"
+              if float(tr.get("hull_share", 0.0)) != dataset.HULL_SHARE else "")
            + ("" if prof else " --no-profiles")
            + (f" --profile-per-class {pn['training']['per_first_level']} --profile-epochs {pn['training']['epochs']}"
               + (f" --profile-members {pn['members']}" if pn.get("members", 1) > 1 else "")
@@ -636,7 +638,17 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               + " on this machine's two CPU cores, shared with other work.", "",
               "## Known limits", "",
               "- The training images are orthographic renderings of the exact meshes with imitated reconstruction",
-              "  noise, not the visual hulls of simulated captures; the real-scan check goes through the rig.",
+              "  noise" + (f"; {float(tr['hull_share']):.0%} of them show their top and bottom views as the visual hull "
+                          "of a random placement" if tr.get("hull_share") else
+                          ", not the visual hulls of simulated captures (`--hull-share` draws a share of the top and"
+                          "\n  bottom views as the visual hull of a random placement") + " on the default or ci rig "
+              "shows them,",
+              "  `pipeline/classify/hullview.py`: the ring cameras' wedges cut the outline from above, so flat sides",
+              "  carry tents; the front and side views stay exact). A hull's widths differ from the exact ones by a",
+              "  few per cent along a taper, at the base and over a dome, and the networks read linear bottles as",
+              "  curved and profile counts wrongly from such differences: the cascade through the rig",
+              "  (`benchmarks/classify_rig.py`, [classifier/rig.md](classifier/rig.md)) stays below its held-out",
+              "  figures. The real-scan check goes through the rig too.",
               "- The rotational path still names a code with the CNN heads (restricted to families 04/05), so that",
               "  the operator sees one; the model stage revolves the measured profile for such products.",
               "- The not-catalogable class is only as wide as the shape generators (blobs, handles, spouts,",
@@ -658,7 +670,7 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "  products for the shared network (1000 instead of 700 per class) did not raise its held-out first",
               "  level (85.0%, against 86.2% and 81.5% for two runs with 700 per class); more products for the",
               "  profile network did (see the input options above). Training curves from the rig's visual hulls",
-              "  are not built (the real scans through the rig read worse than the same meshes rendered directly).",
+              "  are not built (the profile network, which decides the bottles' first level, trains on exact curves).",
               "- A one-profile flat-top linear bottle (040101) differs from a box (020101/020102) only in its section,",
               "  and the catalog lets the two come close: a superellipse of exponent 2-5 lies a median 0.86 mm",
               "  (Hausdorff) from the nearest rectangle with rounded corners of the same width and depth, within",

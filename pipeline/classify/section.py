@@ -282,7 +282,8 @@ def fuse(p_fl: np.ndarray, fl_classes: list[str], cond_box: np.ndarray, sl_class
     return p, cb
 
 
-def calibrate(seed: int, per_kind: int, workers: int = 2, log: Callable[[str], None] = print) -> dict[str, Any]:
+def calibrate(seed: int, per_kind: int, workers: int = 2, log: Callable[[str], None] = print,
+              hull_share: float = 0.0) -> dict[str, Any]:
     """Render `per_kind` random products of each kind (superellipse: 040101-040103, rounded:
     020102, sharp: 020101/020103/020104), leaning as `dataset.generate` leans them, take their
     cue features from the views-scale top silhouette and fit the logistic model."""
@@ -296,9 +297,11 @@ def calibrate(seed: int, per_kind: int, workers: int = 2, log: Callable[[str], N
         for i in range(per_kind):
             code = codes[kind][i % len(codes[kind])]
             items.append((dataset.ProductSpec(len(items), code, "catalog", int(rng.integers(2**31))), k))
-    feats = dataset.section_features_all([s for s, _ in items], workers=workers, log=log)
+    feats = dataset.section_features_all([s for s, _ in items], workers=workers, log=log, hull_share=hull_share)
     X = np.stack(feats)
     y = np.array([k for _, k in items])
     rec = fit_logistic(X, y)
     rec.update({"data_seed": int(seed), "per_kind": int(per_kind), "codes": {k: list(v) for k, v in codes.items()}})
+    if hull_share:
+        rec["hull_share"] = float(hull_share)
     return rec

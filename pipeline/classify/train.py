@@ -576,8 +576,9 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     profile network (`train_profile_net`; `profile_members` networks averaged, trained by up to
     `workers` processes at once), trained on its own set of profile curves (seed ``seed + 1``,
     `profile_per_first_level` products per first level of the bottle families).
-    A share `hull_share` of the training images shows the top and bottom views as the visual hull
-    does (`dataset.hull_outline`); the held-out set stays exact.
+    A share `hull_share` of the training images (and of the section cue's calibration products)
+    shows the top and bottom views as the visual hull does (`dataset.hull_outline`); the held-out
+    set stays exact.
     With `section_per_kind` > 0 the section cue (`section`) is calibrated on products of its own
     seed (``seed + 2``), `section_per_kind` of each kind of section.
     A run folder whose ``models`` already hold the shared network trained with the same settings
@@ -635,7 +636,7 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
         manifest["profile_net"]["training"]["run_seconds"] = round(time.time() - t_profile, 1)
     manifest.pop("section", None)
     if section_per_kind > 0:
-        manifest["section"] = calibrate_section(training_seeds(seed)[2], section_per_kind, workers, log)
+        manifest["section"] = calibrate_section(training_seeds(seed)[2], section_per_kind, workers, log, hull_share)
     # a reused shared network's record (its data, training and run times) stays that of the run that trained it
     if not reused_shared:
         manifest["training"]["data_seconds"] = round(t_data, 1)
@@ -651,13 +652,14 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     return json.loads((out / "models" / "MANIFEST.json").read_text())
 
 
-def calibrate_section(seed: int, per_kind: int, workers: int = 2, log: Callable[[str], None] = print) -> dict[str, Any]:
+def calibrate_section(seed: int, per_kind: int, workers: int = 2, log: Callable[[str], None] = print,
+                      hull_share: float = 0.0) -> dict[str, Any]:
     """The manifest's ``section`` record: `section.calibrate` with its running time."""
     from pipeline.classify import section
 
     t0 = time.time()
     log(f"calibrating the section cue on {3 * per_kind} products (seed {seed})")
-    rec = section.calibrate(seed, per_kind, workers=workers, log=log)
+    rec = section.calibrate(seed, per_kind, workers=workers, log=log, hull_share=hull_share)
     rec["run_seconds"] = round(time.time() - t0, 1)
     log(f"section cue: {rec['accuracy']:.2%} of its calibration products told apart by kind of section")
     return rec

@@ -20,7 +20,7 @@ def train(
     heldout_per_class: int = typer.Option(50, "--heldout-per-class", min=1, help="Held-out products per first-level class."),
     variants: int = typer.Option(1, "--variants", min=1, help="Renderings per training product (the first "
                                  "upright when more than one, the others tilted by up to 3 degrees)."),
-    hull_share: float = typer.Option(0.5, "--hull-share", min=0.0, max=1.0, help="Share of the training images whose "
+    hull_share: float = typer.Option(0.0, "--hull-share", min=0.0, max=1.0, help="Share of the training images whose "
                                      "top and bottom views are drawn as the station's visual hull shows them (a random "
                                      "rig preset and placement; the rest exact)."),
     epochs: int = typer.Option(40, "--epochs", min=1, help="Training epochs."),
