@@ -27,7 +27,7 @@ from pipeline.classify import Cascade, dataset, read_silhouettes, views_scale  #
 from pipeline.classify.train import training_seeds  # noqa: E402
 
 
-def run_job(job: Path, spec: dataset.ProductSpec, rig: str, voxel_mm: float) -> float:
+def run_job(job: Path, spec: dataset.ProductSpec, rig: str, voxel_mm: float, clip_silhouettes: bool = False) -> float:
     """Capture, reconstruct and project one product into `job` (skipped when its views exist); seconds."""
     from pipeline.reconstruct import ReconstructConfig, reconstruct
     from pipeline.views import ViewsConfig, make_views
@@ -39,7 +39,7 @@ def run_job(job: Path, spec: dataset.ProductSpec, rig: str, voxel_mm: float) -> 
     job.mkdir(parents=True, exist_ok=True)
     dataset.build_mesh(spec).export(job / "product.ply")
     simulate_capture(job / "capture", job / "product.ply", rig=rig, seed=spec.seed % (1 << 30), depth=False)
-    reconstruct(job / "capture", job, ReconstructConfig(voxel_mm=voxel_mm))
+    reconstruct(job / "capture", job, ReconstructConfig(voxel_mm=voxel_mm, clip_silhouettes=clip_silhouettes))
     make_views(job, ViewsConfig(color=False))
     return time.time() - t0
 
@@ -59,6 +59,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=91)
     ap.add_argument("--rig", default="ci", help="simulated rig preset")
     ap.add_argument("--voxel", type=float, default=1.0, help="reconstruction voxel, mm")
+    ap.add_argument("--clip-silhouettes", action="store_true", help="reconstruct with ReconstructConfig.clip_silhouettes "
+                    "(keep such jobs under their own --work)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/classify-rig"))
     ap.add_argument("--models", type=Path, action="append", help="models folder (repeatable; default: the shipped models)")
     ap.add_argument("--docs", type=Path, help="write DOCS/classifier/rig.md")
@@ -71,7 +73,7 @@ def main() -> None:
     jobs = []
     for spec in specs:
         job = a.work / a.rig / f"{spec.code or spec.kind}-{a.seed}-{spec.index}"
-        dt = run_job(job, spec, a.rig, a.voxel)
+        dt = run_job(job, spec, a.rig, a.voxel, a.clip_silhouettes)
         if dt:
             print(f"  {job.name}: captured, reconstructed and projected in {dt:.0f} s", flush=True)
         jobs.append((spec, job))

@@ -135,8 +135,8 @@ FINE_SCALE = 2  # the ideal hull's truth masks, times the cameras' resolution
 
 
 def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated",
-            fine_masks: dict | None = None, coverage: bool = True) -> dict:
-    cfg = ReconstructConfig(mode=mode)
+            fine_masks: dict | None = None, coverage: bool = True, clip_silhouettes: bool = False) -> dict:
+    cfg = ReconstructConfig(mode=mode, clip_silhouettes=clip_silhouettes)
     cfg.segment.coverage = coverage
     exact = ReconstructConfig(tolerated_misses=0)
     cap = load_capture(cap_dir)
@@ -222,6 +222,8 @@ def main() -> None:
     ap.add_argument("--mode", default="calibrated", choices=("calibrated", "sfm"))
     ap.add_argument("--off-deg", type=float, default=2.0, help="sfm: every camera's rotation away from rig.json, degrees")
     ap.add_argument("--off-mm", type=float, default=5.0, help="sfm: every camera's shift away from rig.json, mm")
+    ap.add_argument("--clip-silhouettes", action="store_true", help="cut roofs the images show no plane for where the "
+                    "silhouettes allow (ReconstructConfig.clip_silhouettes)")
     ap.add_argument("--no-coverage", action="store_true", help="carve the binary masks alone (segment.coverage off): the baseline")
     ap.add_argument("--views", action="store_true", help="also compare the orthographic views with the truth mesh's")
     ap.add_argument("--yaw", action="store_true", help="also capture each product again at another yaw and compare the views")
@@ -245,7 +247,8 @@ def main() -> None:
             cap = Path(tmp) / f"cap{i}"
             simulate_capture(cap, prod, rig=args.rig, seed=args.seed + i, degradations=degr, depth=False)
             fm = fine_truth_masks(prod, args.rig, args.seed + i, FINE_SCALE, degradations=degr)
-            r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode, fm, not args.no_coverage)
+            r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode, fm, not args.no_coverage,
+                       args.clip_silhouettes)
             del fm
             r["product"] = Path(prod).stem if prod else r["archetype"]
             rows.append(r)

@@ -35,7 +35,7 @@ from pipeline.errors import ReconstructionError, SegmentationError
 from pipeline.reconstruct.calibration import check_calibration
 from pipeline.reconstruct.capture import Capture, View, load_capture
 from pipeline.reconstruct.hull import FieldGrid, SilhouetteField, carve_field, mesh_field
-from pipeline.reconstruct.planes import clip_above, clip_loss_mm, find_top_plane
+from pipeline.reconstruct.planes import clip_above, clip_loss_mm, find_top_plane, silhouette_top
 from pipeline.reconstruct.segment import SegmentConfig, segment_capture, uses_clean_plate
 from pipeline.reconstruct.sfm import SfmConfig, recover_views
 from pipeline.stage import StageConfig, open_stage, option
@@ -60,6 +60,7 @@ class ReconstructConfig(StageConfig):
     tolerated_misses: int = option(-1, "Views a point may fall outside of and still be carved in (0: the exact visual hull; 1-2 tolerate silhouettes that lost part of the product, at the cost of concavities only one view sees; -1: 0 with clean-plate masks, 1 with modelled backgrounds).", min=-1, max=5)
     keep_largest: bool = option(True, "Keep only the largest connected piece of the hull (a product is one piece).")
     clip_top: bool = option(True, "Cut the hull's roof over a flat top at the plane where the views' images agree (plane sweep, `pipeline.reconstruct.planes`).")
+    clip_silhouettes: bool = option(False, "Where the images show no top plane, cut the hull's roof at the lowest height no low view's silhouette notices (`pipeline.reconstruct.planes.silhouette_top`: a flat top within about a voxel; but where every camera looks down on the top, a dome's cap is as hidden as a roof and loses its top few mm, so it is off unless the products have flat tops).")
     clip_max_loss_mm: float = option(0.5, "A top plane is cut only where no low view's silhouette would lose more than this (99th percentile, mm): a roof is hidden behind the product in every view, a can's rim or a cone's tip is not.", min=0.0, max=10.0)
     check_calibration: bool = option(True, "Re-project the plate targets and flag cameras that moved.")
     calibration_tolerance_px: float = option(3.0, "Median target re-projection error above which a camera counts as moved, px.", min=0.1, max=100.0)
@@ -110,17 +111,28 @@ def mesh_hull(grid: FieldGrid, cfg: ReconstructConfig) -> "trimesh.Trimesh":  # 
 
 def clip_roof(grid: FieldGrid, views: list[View], images: dict[str, np.ndarray], cfg: ReconstructConfig) -> tuple[FieldGrid, dict]:
     """``grid`` cut at the product's flat top when the images show one (`find_top_plane`)
-    and no silhouette loses by it (`clip_loss_mm`); the report says what was done."""
+    and no silhouette loses by it (`clip_loss_mm`); failing that (a top too plain for the views
+    to agree on), at the lowest height the silhouettes allow (`silhouette_top`, with
+    ``cfg.clip_silhouettes``); the report says what was done (``method``: images, silhouettes)."""
     top = find_top_plane(grid, views, images)
     rep = top.report()
-    if not top.found:
-        return grid, rep
-    loss = clip_loss_mm(grid, views, top.height_mm)
-    rep["silhouette_loss_mm"] = round(loss, 3)
-    if loss > cfg.clip_max_loss_mm:
+    if top.found:
+        loss = clip_loss_mm(grid, views, top.height_mm)
+        rep["silhouette_loss_mm"] = round(loss, 3)
+        if loss <= cfg.clip_max_loss_mm:
+            rep["method"] = "images"
+            return clip_above(grid, top.height_mm), rep
         rep.update(found=False, clipped_mm=0.0, reason=f"cutting at {top.height_mm:.2f} mm would take {loss:.2f} mm off a silhouette (at most {cfg.clip_max_loss_mm} mm)")
+    if not cfg.clip_silhouettes:
         return grid, rep
-    return clip_above(grid, top.height_mm), rep
+    cut, loss = silhouette_top(grid, views)
+    clipped = float(top.hull_top_mm) - cut
+    if clipped <= 0:
+        return grid, rep
+    rep.update(found=True, method="silhouettes", height_mm=round(cut, 3), clipped_mm=round(clipped, 3),
+               silhouette_loss_mm=round(loss, 3),
+               reason=f"{rep['reason']}; cut where the silhouettes allow" if rep.get("reason") else "")
+    return clip_above(grid, cut), rep
 
 
 def reconstruct_from_masks(

@@ -214,11 +214,17 @@ def clip_loss_mm(grid: FieldGrid, views: list[View], height: float, *, check_vie
     the 99th percentile over the removed nodes and the checked views of their distance
     outside, in mm at their depth (0: nothing a view sees is lost).
     """
-    h = grid.spacing
     idx = np.argwhere(grid.values > 0)
     if idx.size == 0:
         return 0.0
-    X = (grid.origin + idx * h).astype(np.float32)
+    X = (grid.origin + idx * grid.spacing).astype(np.float32)
+    return _clip_loss(X, grid.spacing, views, height, check_views, max_elevation_deg, slab_mm)
+
+
+def _clip_loss(X: np.ndarray, h: float, views: list[View], height: float, check_views: int = 8,
+               max_elevation_deg: float = 50.0, slab_mm: float = 20.0, percentile: float = 99.0) -> float:
+    """`clip_loss_mm` of the hull's inside nodes ``X`` (n, 3) of grid step ``h`` (the `percentile`
+    of the removed nodes' distances outside)."""
     removed = X[X[:, 2] > height]
     kept = X[(X[:, 2] <= height) & (X[:, 2] > height - slab_mm)]
     if len(removed) == 0 or len(kept) == 0:
@@ -251,7 +257,55 @@ def clip_loss_mm(grid: FieldGrid, views: list[View], height: float, *, check_vie
         out.append(dist[ir[:, 1], ir[:, 0]] * zr / v.focal)
     if not out:
         return 0.0
-    return float(np.percentile(np.concatenate(out), 99))
+    return float(np.percentile(np.concatenate(out), percentile))
+
+
+def silhouette_top(grid: FieldGrid, views: list[View], span_mm: float = 16.0, tol_mm: float = 0.1) -> tuple[float, float]:
+    """(height, loss): the lowest cut of the hull that no low view's silhouette notices, from the
+    silhouettes alone (a plain or finely printed flat top gives the plane sweep nothing to agree on).
+
+    A roof over a flat top is hidden behind the product in every view (`clip_loss_mm` is 0 for a
+    cut anywhere in it), a cut into the product shows in the low views at once (their silhouettes'
+    upper edge is the top's rim). The grid's node layers from the hull's top down to ``span_mm``
+    below it are searched by bisection (the loss only grows downwards) for the lowest layer whose
+    cut loses at most ``tol_mm``; the cut returned is one grid step above it, so that what is cut
+    lies wholly above the nodes that the silhouettes need (the roof left is under one step). The
+    hull's top itself (nothing cut) when even the first layer down is noticed."""
+    h = grid.spacing
+    slab = 20.0  # clip_loss_mm's: the kept nodes under a cut that its silhouettes are drawn from
+    nz = grid.values.shape[2]
+    occupied = np.flatnonzero((grid.values > 0).any(axis=(0, 1)))
+    if occupied.size == 0:
+        return float(grid.origin[2]), 0.0
+    k_top = int(occupied.max())
+    k_lo = max(int(occupied.min()), k_top - int(np.ceil(span_mm / h)))
+    k0 = max(0, k_lo - int(np.ceil(slab / h)) - 1)
+    # the nodes any cut searched here can split, every second one across (a quarter of the cost;
+    # the splats cover two steps), every layer up
+    idx = np.argwhere(grid.values[::2, ::2, k0:nz] > 0) * np.array([2, 2, 1]) + np.array([0, 0, k0])
+    X = (grid.origin + idx * h).astype(np.float32)
+
+    def z(k: int) -> float:
+        return float(grid.origin[2] + k * h)
+
+    def loss(k: int) -> float:
+        return _clip_loss(X, 2 * h, views, z(k), slab_mm=slab)
+
+    # invariant: cutting at layer `good` is unnoticed, at layer `bad` noticed
+    good, bad, at_good = k_top, k_lo - 1, 0.0
+    first = loss(k_lo)
+    if first <= tol_mm:
+        good, at_good = k_lo, first
+    else:
+        bad = k_lo
+        while good - bad > 1:
+            mid = (good + bad) // 2
+            lm = loss(mid)
+            if lm <= tol_mm:
+                good, at_good = mid, lm
+            else:
+                bad = mid
+    return min(z(good) + h, z(k_top)), at_good
 
 
 def clip_above(grid: FieldGrid, height: float) -> FieldGrid:

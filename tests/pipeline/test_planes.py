@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from pipeline.reconstruct import ReconstructConfig, carve_hull, clip_roof, load_capture, mesh_hull, read_images, reconstruct
-from pipeline.reconstruct.planes import clip_above, clip_loss_mm, find_top_plane
+from pipeline.reconstruct.planes import clip_above, clip_loss_mm, find_top_plane, silhouette_top
 from sim import capture as simcap
 from sim.products import Appearance
 from tests.pipeline import synth
@@ -117,3 +117,31 @@ def test_the_stage_cuts_the_roof_and_reports_it(carved, tmp_path):
     off = reconstruct(root, tmp_path / "job2", ReconstructConfig(clip_top=False))
     assert "top_plane" not in off["results"]
     assert off["results"]["mesh"]["bounds_mm"][1][2] > truth.bounds[1][2] + 4.0
+
+
+def test_a_plain_top_is_cut_where_the_silhouettes_allow_when_asked(carved):
+    """A plain flat top gives the plane sweep nothing; with `clip_silhouettes` the roof is cut at
+    the lowest height no low view's silhouette notices, within about a voxel of the top."""
+    _, cap, images, grid, truth = carved["plain"]
+    z = float(truth.bounds[1][2])
+    kept, rep = clip_roof(grid, cap.views, images, EXACT)
+    assert not rep["found"] and kept is grid  # off by default: a dome's cap would be cut as well
+    cut, rep = clip_roof(grid, cap.views, images, ReconstructConfig(tolerated_misses=0, clip_silhouettes=True))
+    assert rep["found"] and rep["method"] == "silhouettes", rep
+    assert rep["hull_top_mm"] - z > 4.0  # the roof the ci rig leaves over a 110 x 80 mm top
+    assert abs(rep["height_mm"] - z) <= 1.0 + 1e-6
+    top = mesh_hull(cut, EXACT).bounds[1][2]
+    assert abs(top - z) <= 1.0 + 1e-6
+    # what the silhouettes allow is a flat cut: the dome of the same size loses its cap too
+    _, capd, imagesd, gridd, truthd = carved["dome"]
+    _, repd = clip_roof(gridd, capd.views, imagesd, ReconstructConfig(tolerated_misses=0, clip_silhouettes=True))
+    assert repd["found"] and truthd.bounds[1][2] - repd["height_mm"] > 1.0
+
+
+def test_silhouette_top_stops_at_a_flat_top(carved):
+    # the search stops within a voxel of a flat top (with a roof the images also find): 3 mm down is noticed
+    _, cap, _, grid, truth = carved["flat"]
+    z = float(truth.bounds[1][2])
+    cut, loss = silhouette_top(grid, cap.views)
+    assert cut >= z - 1.0 - 1e-6 and loss <= 0.1
+    assert clip_loss_mm(grid, cap.views, z - 3.0) > 1.0
