@@ -27,8 +27,13 @@ from pipeline.classify import Cascade, dataset, read_silhouettes, views_scale  #
 from pipeline.classify.train import training_seeds  # noqa: E402
 
 
-def run_job(job: Path, spec: dataset.ProductSpec, rig: str, voxel_mm: float, clip_silhouettes: bool = False) -> float:
-    """Capture, reconstruct and project one product into `job` (skipped when its views exist); seconds."""
+def run_job(job: Path, spec: dataset.ProductSpec, rig: str, voxel_mm: float, clip_silhouettes: bool = False,
+            keep_images: bool = False) -> float:
+    """Capture, reconstruct and project one product into `job` (skipped when its views exist); seconds.
+    Unless `keep_images`, the capture's images and the masks go once the views are made (a default-rig
+    job holds about 290 MB of them; the views, the truth and the reconstruction stay)."""
+    import shutil
+
     from pipeline.reconstruct import ReconstructConfig, reconstruct
     from pipeline.views import ViewsConfig, make_views
     from sim.capture import simulate_capture
@@ -41,6 +46,10 @@ def run_job(job: Path, spec: dataset.ProductSpec, rig: str, voxel_mm: float, cli
     simulate_capture(job / "capture", job / "product.ply", rig=rig, seed=spec.seed % (1 << 30), depth=False)
     reconstruct(job / "capture", job, ReconstructConfig(voxel_mm=voxel_mm, clip_silhouettes=clip_silhouettes))
     make_views(job, ViewsConfig(color=False))
+    if not keep_images:
+        for d in (job / "capture" / "images", job / "capture" / "background", job / "capture" / "truth" / "masks",
+                  job / "reconstruct" / "masks"):
+            shutil.rmtree(d, ignore_errors=True)
     return time.time() - t0
 
 
@@ -61,6 +70,8 @@ def main() -> None:
     ap.add_argument("--voxel", type=float, default=1.0, help="reconstruction voxel, mm")
     ap.add_argument("--clip-silhouettes", action="store_true", help="reconstruct with ReconstructConfig.clip_silhouettes "
                     "(keep such jobs under their own --work)")
+    ap.add_argument("--keep-images", action="store_true", help="keep each job's capture images and masks (about 290 MB "
+                    "a job on the default rig)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/classify-rig"))
     ap.add_argument("--models", type=Path, action="append", help="models folder (repeatable; default: the shipped models)")
     ap.add_argument("--docs", type=Path, help="write DOCS/classifier/rig.md")
@@ -73,7 +84,7 @@ def main() -> None:
     jobs = []
     for spec in specs:
         job = a.work / a.rig / f"{spec.code or spec.kind}-{a.seed}-{spec.index}"
-        dt = run_job(job, spec, a.rig, a.voxel, a.clip_silhouettes)
+        dt = run_job(job, spec, a.rig, a.voxel, a.clip_silhouettes, a.keep_images)
         if dt:
             print(f"  {job.name}: captured, reconstructed and projected in {dt:.0f} s", flush=True)
         jobs.append((spec, job))
