@@ -53,6 +53,11 @@ def run_job(job: Path, spec: dataset.ProductSpec, rig: str, voxel_mm: float, cli
     return time.time() - t0
 
 
+def wrong(r: dict) -> bool:
+    """A product the cascade got wrong: its catalogable decision, or (catalogable) its code."""
+    return not r["catalogable_right"] or bool(r["code"] and r["got"] != r["code"])
+
+
 def score(rows: list[dict]) -> dict:
     cat = [r for r in rows if r["code"]]
     return {"products": len(rows), "catalogable": sum(r["catalogable_right"] for r in rows),
@@ -101,10 +106,8 @@ def main() -> None:
         print(f"{name}: catalogable {tot['catalogable']}/{tot['products']}, family {tot['family']}/"
               f"{tot['catalogable_products']}, first level {tot['first_level']}/{tot['catalogable_products']}, "
               f"code {tot['code']}/{tot['catalogable_products']}")
-        for r in rows:
-            wrong = not r["catalogable_right"] or (r["code"] and r["got"] != r["code"])
-            if wrong:
-                print(f"   {r['job']:28s} got {r['got']}")
+        for r in filter(wrong, rows):
+            print(f"   {r['job']:28s} got {r['got']}")
         lines = [f"| family | products | catalogable | family right | first level right | code right |",
                  "| --- | --- | --- | --- | --- | --- |"]
         for fam in sorted({(r["code"] or "--")[:2] for r in rows}):
@@ -121,8 +124,8 @@ def main() -> None:
         bottles = [r for r in rows if r["code"] and r["code"][:2] in ("04", "05")]
         fl = sum(r["got"] is not None and r["got"][:4] == r["code"][:4] for r in bottles)
         lines += ["", f"First level of families 04/05: {fl}/{len(bottles)}. Wrong (truth: result): "
-                  + (", ".join(f"{r['job']}: {r['got'] or 'not catalogable'}" for r in rows
-                               if not r["catalogable_right"] or (r["code"] and r["got"] != r["code"])) or "none") + "."]
+                  + (", ".join(f"{r['job']}: {r['got'] or 'not catalogable'}" for r in filter(wrong, rows))
+                     or "none") + "."]
         print("\n".join(lines))
         tables.append((name, lines))
     if a.docs:

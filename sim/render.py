@@ -35,7 +35,7 @@ import pyrender  # noqa: E402
 from sim.degrade import Degradations, apply_sensor, pose_offset, validate_cameras  # noqa: E402
 from sim.errors import RenderError, RigError  # noqa: E402
 from sim.products import Appearance, Product, make_appearance, texture_layout  # noqa: E402
-from sim.rig import ARUCO_CELLS, Camera, Plate, Rig, rotz  # noqa: E402
+from sim.rig import ARUCO_CELLS, MAX_OFFSET_MM, Camera, Plate, Rig, random_placement, rotz  # noqa: E402,F401
 
 ZNEAR_MM = 20.0
 ZFAR_MM = 8000.0
@@ -336,17 +336,6 @@ def placement_pose(yaw_deg: float, dx: float, dy: float) -> np.ndarray:
     T[:3, 3] = [dx, dy, 0.0]
     return T
 
-
-#: Random placement on the plate: offset radius up to this, mm.
-MAX_OFFSET_MM = 15.0
-
-
-def random_placement(rng: np.random.Generator) -> tuple[float, float, float]:
-    """(yaw deg, dx mm, dy mm) as an operator would place a product: any yaw, near the centre."""
-    yaw = float(rng.uniform(0.0, 360.0))
-    r = MAX_OFFSET_MM * math.sqrt(float(rng.uniform()))
-    a = float(rng.uniform(0.0, 2 * math.pi))
-    return yaw, r * math.cos(a), r * math.sin(a)
 
 
 def check_light_levels(rig: Rig, light_levels: Sequence[float] | None) -> list[float]:

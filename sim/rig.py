@@ -32,6 +32,18 @@ ARUCO_DICTIONARY = "DICT_4X4_50"
 ARUCO_CELLS = 6
 
 
+#: Random placement on the plate: offset radius up to this, mm.
+MAX_OFFSET_MM = 15.0
+
+
+def random_placement(rng: np.random.Generator) -> tuple[float, float, float]:
+    """(yaw deg, dx mm, dy mm) as an operator would place a product: any yaw, near the centre."""
+    yaw = float(rng.uniform(0.0, 360.0))
+    r = MAX_OFFSET_MM * math.sqrt(float(rng.uniform()))
+    a = float(rng.uniform(0.0, 2 * math.pi))
+    return yaw, r * math.cos(a), r * math.sin(a)
+
+
 def rotz(deg: float) -> np.ndarray:
     """(3, 3) rotation about +Z by ``deg`` degrees, counter-clockwise seen from above."""
     a = math.radians(deg)

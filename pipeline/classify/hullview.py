@@ -95,14 +95,14 @@ def visual_hull_2d(points: np.ndarray, cameras: np.ndarray) -> np.ndarray:
     return poly
 
 
-def placement(rng: np.random.Generator, max_offset_mm: float = 40.0) -> tuple[str, float, np.ndarray]:
-    """A random rig preset, yaw (rad) and offset (mm) of the product frame on the plate, as an
-    operator places a product (`sim.render.random_placement`: any yaw, near the centre)."""
+def placement(rng: np.random.Generator) -> tuple[str, float, np.ndarray]:
+    """A random rig preset, yaw (rad) and offset (mm) of the product frame on the plate, as the
+    simulated rig places a product (`sim.rig.random_placement`: any yaw, near the centre)."""
+    from sim.rig import random_placement
+
     rig = RIGS[int(rng.integers(len(RIGS)))]
-    yaw = float(rng.uniform(0, 2 * np.pi))
-    r = max_offset_mm * np.sqrt(float(rng.uniform()))
-    a = float(rng.uniform(0, 2 * np.pi))
-    return rig, yaw, np.array([r * np.cos(a), r * np.sin(a)])
+    yaw_deg, dx, dy = random_placement(rng)
+    return rig, float(np.radians(yaw_deg)), np.array([dx, dy])
 
 
 def outline(vertices: np.ndarray, rig: str, yaw: float, offset: np.ndarray) -> HullOutline:

@@ -563,7 +563,8 @@ def export_onnx(model, path: Path, size: int, profile: tuple[int, int] | None = 
 
 
 def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives: int = 400, variants: int = 1,
-                 hull_share: float = dataset.HULL_SHARE, heldout_seed: int = 20261214, heldout_per_first_level: int = 50, heldout_negatives: int = 105,
+                 hull_share: float = dataset.HULL_SHARE, heldout_seed: int = 20261214,
+                 heldout_per_first_level: int = 50, heldout_negatives: int = 105,
                  epochs: int = 40, size: int = 64, width: float = 0.5, workers: int = 2,
                  time_limit_s: float | None = None, docs_dir: Path | None = None, install_dir: Path | None = None,
                  log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None,

@@ -222,9 +222,8 @@ def clip_loss_mm(grid: FieldGrid, views: list[View], height: float, *, check_vie
 
 
 def _clip_loss(X: np.ndarray, h: float, views: list[View], height: float, check_views: int = 8,
-               max_elevation_deg: float = 50.0, slab_mm: float = 20.0, percentile: float = 99.0) -> float:
-    """`clip_loss_mm` of the hull's inside nodes ``X`` (n, 3) of grid step ``h`` (the `percentile`
-    of the removed nodes' distances outside)."""
+               max_elevation_deg: float = 50.0, slab_mm: float = 20.0) -> float:
+    """`clip_loss_mm` of the hull's inside nodes ``X`` (n, 3) of grid step ``h``."""
     removed = X[X[:, 2] > height]
     kept = X[(X[:, 2] <= height) & (X[:, 2] > height - slab_mm)]
     if len(removed) == 0 or len(kept) == 0:
@@ -257,7 +256,7 @@ def _clip_loss(X: np.ndarray, h: float, views: list[View], height: float, check_
         out.append(dist[ir[:, 1], ir[:, 0]] * zr / v.focal)
     if not out:
         return 0.0
-    return float(np.percentile(np.concatenate(out), percentile))
+    return float(np.percentile(np.concatenate(out), 99))
 
 
 def silhouette_top(grid: FieldGrid, views: list[View], span_mm: float = 16.0, tol_mm: float = 0.1) -> tuple[float, float]:
@@ -273,7 +272,6 @@ def silhouette_top(grid: FieldGrid, views: list[View], span_mm: float = 16.0, to
     hull's top itself (nothing cut) when even the first layer down is noticed."""
     h = grid.spacing
     slab = 20.0  # clip_loss_mm's: the kept nodes under a cut that its silhouettes are drawn from
-    nz = grid.values.shape[2]
     occupied = np.flatnonzero((grid.values > 0).any(axis=(0, 1)))
     if occupied.size == 0:
         return float(grid.origin[2]), 0.0
@@ -282,7 +280,7 @@ def silhouette_top(grid: FieldGrid, views: list[View], span_mm: float = 16.0, to
     k0 = max(0, k_lo - int(np.ceil(slab / h)) - 1)
     # the nodes any cut searched here can split, every second one across (a quarter of the cost;
     # the splats cover two steps), every layer up
-    idx = np.argwhere(grid.values[::2, ::2, k0:nz] > 0) * np.array([2, 2, 1]) + np.array([0, 0, k0])
+    idx = np.argwhere(grid.values[::2, ::2, k0:] > 0) * np.array([2, 2, 1]) + np.array([0, 0, k0])
     X = (grid.origin + idx * h).astype(np.float32)
 
     def z(k: int) -> float:

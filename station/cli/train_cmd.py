@@ -63,7 +63,8 @@ def train(
     from pipeline.classify.train import run_training
 
     man = run_training(out, seed=seed, per_first_level=per_class, negatives=negatives,
-                       variants=variants, hull_share=hull_share, heldout_seed=heldout_seed, heldout_per_first_level=heldout_per_class,
+                       variants=variants, hull_share=hull_share, heldout_seed=heldout_seed,
+                       heldout_per_first_level=heldout_per_class,
                        heldout_negatives=heldout_negatives(heldout_per_class), epochs=epochs, size=size,
                        width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs, profiles=profiles,
                        profile_per_first_level=profile_per_class, profile_epochs=profile_epochs,

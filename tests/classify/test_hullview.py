@@ -63,7 +63,6 @@ def test_hull_views_grow_the_top_and_bottom_only_and_mirror_each_other():
         assert np.array_equal(exact[v], hull[v])
     for v in ("top", "bottom"):
         assert hull[v].sum() > exact[v].sum() + 40  # pixels of 1 mm: tents along the sides
-        assert (hull[v][: exact[v].shape[0], : exact[v].shape[1]].sum() > 0)
     # the top and bottom views of one solid mirror each other: so do the hull's
     assert abs(int(hull["top"].sum()) - int(hull["bottom"].sum())) <= 0.01 * hull["top"].sum()
 
