@@ -298,12 +298,52 @@ def augment(canvas: np.ndarray, rng: np.random.Generator, rot_deg: float = 6.0, 
     return out
 
 
+PROFILE_HULL_SHARE = 0.5
+"""Probability of each of `hull_profile`'s two effects on a training curve of the profile network
+(`station train --profile-hull`): 0.5 measured 91/96 of the rig's bottles' first levels against
+85/96 without, for one network (docs/classifier.md)."""
+HULL_ROOF = 0.25   # largest roof height, in units of the top's smaller half width
+HULL_BASE = 0.015  # largest narrowing of the base's lowest samples, relative
+
+
+def hull_profile(prof: np.ndarray, rng: np.random.Generator, share: float = PROFILE_HULL_SHARE) -> np.ndarray:
+    """Profile curves (`preprocess.profile_curves`) as a visual hull gives them (`hullview` is the
+    top view's counterpart): with probability `share`, a low hip roof over the top (no camera lies
+    in a flat top's plane: height up to HULL_ROOF of the top's smaller half width, narrowing to a
+    ridge, the curves rescaled as the product grows taller; only for products whose height is their
+    largest extent); with probability `share`, the lowest 1-3 samples up to HULL_BASE narrower
+    (where the product meets the plate). Slopes are left for `augment_profiles` to recompute."""
+    p = np.array(prof, np.float32, copy=True)
+    nv = len(preprocess.PROFILE_VIEWS)
+    n = p.shape[1]
+    W, C = p[:nv], p[3 * nv:4 * nv]
+    top = W[:, -6:-2].mean(axis=1)
+    if rng.random() < share and W.max() < 0.999 and top.min() > 0.02:
+        r = rng.uniform(0.0, HULL_ROOF) * top.min() / 2  # the roof's height, the product's height being 1
+        grid = np.linspace(0, 1, n)
+        u = grid * (1 + r)  # the samples' heights on the taller product, in units of the old height
+        up = np.clip((u - 1) / max(r, 1e-6), 0, 1)  # how far up the roof
+        inside = np.minimum(u, 1)
+        drop = 0.9 * top.min()
+        W2 = [np.where(u > 1, top[v] - up * drop, np.interp(inside, grid, W[v])) / (1 + r) for v in range(nv)]
+        C2 = [np.interp(inside, grid, C[v]) / (1 + r) for v in range(nv)]
+        p[:nv] = np.maximum(np.array(W2), 0)
+        p[3 * nv:4 * nv] = np.array(C2)
+    if rng.random() < share:
+        k = int(rng.integers(1, 4))
+        p[:nv, :k] *= 1 - rng.uniform(0, HULL_BASE)
+    return p
+
+
 def augment_profiles(prof: np.ndarray, rng: np.random.Generator, scale: float = 0.03, smooth: float = 0.004,
-                     white: float = 0.0008) -> np.ndarray:
+                     white: float = 0.0008, hull: float = 0.0) -> np.ndarray:
     """Profile curves (`preprocess.profile_curves`) as a rougher reconstruction would give them:
     each view's widths scaled by up to `scale`, rounded to a random pixel grid (binary views of
     120 to 600 pixels), plus smooth noise and white noise (fractions of the largest extent); the
-    slopes and their changes recomputed from the noisy widths."""
+    slopes and their changes recomputed from the noisy widths. With `hull` > 0, first
+    `hull_profile` with that share (no random draw otherwise)."""
+    if hull > 0:
+        prof = hull_profile(prof, rng, hull)
     out = prof.copy()
     nv = len(preprocess.PROFILE_VIEWS)
     n = prof.shape[1]

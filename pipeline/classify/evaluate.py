@@ -362,7 +362,10 @@ def _profile_net_lines(manifest: dict[str, Any]) -> list[str]:
         f"`{pn['model']}`): the first level of the bottle families ({', '.join(pn['classes'])}) from the profile "
         "curves alone, trained on its own set of",
         f"  {t['products']:,} products (data seed {t['data_seed']}, {t['per_first_level']:,} per class, each tilted once; "
-        f"split {t['split_products']}; the curves augmented every batch as the shared network's are), "
+        f"split {t['split_products']}; the curves augmented every batch as the shared network's are"
+        + (f", and each of a visual hull's errors, a low roof over a flat top and a narrower base, given to "
+           f"{float(t['hull']):.0%} of them (`dataset.hull_profile`; its validation and test curves too)"
+           if t.get("hull") else "") + "), "
         f"{t['epochs']} epochs, batch {t['batch']}, "
         + (f"{pn['members']} networks (torch seeds {', '.join(str(m['torch_seed']) for m in t['members'])}), "
            f"each trained in {_minutes_range([m['seconds'] for m in t['members']])} on one thread; validation of each "
@@ -607,6 +610,8 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
            + ("" if prof else " --no-profiles")
            + (f" --profile-per-class {pn['training']['per_first_level']} --profile-epochs {pn['training']['epochs']}"
               + (f" --profile-members {pn['members']}" if pn.get("members", 1) > 1 else "")
+              + (f" --profile-hull {float(pn['training'].get('hull', 0.0)):g}"
+                 if float(pn["training"].get("hull", 0.0)) != dataset.PROFILE_HULL_SHARE else "")
               if pn else " --profile-per-class 0")
            + (f" --section-per-kind {manifest['section']['per_kind']}" if manifest.get("section")
               else " --section-per-kind 0") + " --docs docs --install")
@@ -669,8 +674,12 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
               "  counts apart, and the cascade's job is to hold the truth among its candidates. More training",
               "  products for the shared network (1000 instead of 700 per class) did not raise its held-out first",
               "  level (85.0%, against 86.2% and 81.5% for two runs with 700 per class); more products for the",
-              "  profile network did (see the input options above). Training curves from the rig's visual hulls",
-              "  are not built (the profile network, which decides the bottles' first level, trains on exact curves).",
+              "  profile network did (see the input options above)."
+              + (" The profile network, which decides the bottles' first level, trains on exact curves with a hull's"
+                 "\n  roof and base imitated (`dataset.hull_profile`), not on curves of carved hulls." if pn and
+                 pn["training"].get("hull") else
+                 " Training curves from the rig's visual hulls are not built (the profile network, which decides"
+                 "\n  the bottles' first level, trains on exact curves)."),
               "- A one-profile flat-top linear bottle (040101) differs from a box (020101/020102) only in its section,",
               "  and the catalog lets the two come close: a superellipse of exponent 2-5 lies a median 0.86 mm",
               "  (Hausdorff) from the nearest rectangle with rounded corners of the same width and depth, within",

@@ -284,8 +284,8 @@ def _profile_data(data_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return PR, y, split, meta
 
 
-def _augmented(PR: np.ndarray, idx: np.ndarray, r: np.random.Generator) -> np.ndarray:
-    return preprocess.condition_profiles(np.stack([dataset.augment_profiles(PR[i], r) for i in idx]))
+def _augmented(PR: np.ndarray, idx: np.ndarray, r: np.random.Generator, hull: float = 0.0) -> np.ndarray:
+    return preprocess.condition_profiles(np.stack([dataset.augment_profiles(PR[i], r, hull=hull) for i in idx]))
 
 
 def _net_logits(model, P: np.ndarray) -> np.ndarray:
@@ -298,10 +298,11 @@ def _net_logits(model, P: np.ndarray) -> np.ndarray:
     return out
 
 
-def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, lr: float,
+def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, lr: float, hull: float,
                           log: Callable[[str], None], tag: str = "") -> dict[str, Any]:
     """One profile network trained on ``data_path`` from torch seed `seed` (deterministic: one
-    thread, deterministic kernels, a schedule of the step count); its weights as numpy arrays."""
+    thread, deterministic kernels, a schedule of the step count), its curves given a hull's roof
+    and base with share `hull` (`dataset.hull_profile`); its weights as numpy arrays."""
     torch = _torch()
     from torch import nn
 
@@ -316,7 +317,7 @@ def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, l
     loss_fn = nn.CrossEntropyLoss()
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * int(np.ceil(len(tr) / batch))
-    Pva = _augmented(PR, va, np.random.default_rng(seed + 1))
+    Pva = _augmented(PR, va, np.random.default_rng(seed + 1), hull)
     t_start = time.time()
     step, history = 0, []
     for ep in range(epochs):
@@ -329,7 +330,7 @@ def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, l
                 continue
             for g in opt.param_groups:
                 g["lr"] = _lr_at(lr, min(step / steps, 1.0))
-            loss = loss_fn(model(torch.from_numpy(_augmented(PR, idx, rng))), torch.from_numpy(y[idx]))
+            loss = loss_fn(model(torch.from_numpy(_augmented(PR, idx, rng, hull))), torch.from_numpy(y[idx]))
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -347,8 +348,8 @@ def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, l
 
 
 def _member_job(args: tuple) -> dict[str, Any]:
-    data_path, seed, epochs, batch, lr, tag, queue = args  # progress lines go back through the queue
-    return _train_profile_member(data_path, seed, epochs, batch, lr, queue.put, tag)
+    data_path, seed, epochs, batch, lr, hull, tag, queue = args  # progress lines go back through the queue
+    return _train_profile_member(data_path, seed, epochs, batch, lr, hull, queue.put, tag)
 
 
 MEMBER_FILE = "profile_member_{seed}.npz"
@@ -356,13 +357,16 @@ MEMBER_FILE = "profile_member_{seed}.npz"
 (not installed): the export folds the batch norms, so the ONNX file cannot give them back."""
 
 
-def _member_key(meta: dict[str, Any], seed: int, epochs: int, batch: int, lr: float) -> str:
+def _member_key(meta: dict[str, Any], seed: int, epochs: int, batch: int, lr: float, hull: float = 0.0) -> str:
     """What a kept member was trained from: the profile set's record (its rendering time aside)
-    and the training settings."""
+    and the training settings (the hull share only when there is one, so members trained before
+    it existed keep their keys)."""
     data = {k: v for k, v in meta.items() if k != "render_seconds"}
-    return json.dumps({"data": data, "torch_seed": seed, "epochs": epochs, "batch": batch, "lr": lr,
-                       "channels": preprocess.PROFILE_CHANNELS, "samples": preprocess.PROFILE_SAMPLES},
-                      sort_keys=True)
+    rec = {"data": data, "torch_seed": seed, "epochs": epochs, "batch": batch, "lr": lr,
+           "channels": preprocess.PROFILE_CHANNELS, "samples": preprocess.PROFILE_SAMPLES}
+    if hull > 0:
+        rec["hull"] = float(hull)
+    return json.dumps(rec, sort_keys=True)
 
 
 def _save_member(path: Path, key: str, member: dict[str, Any]) -> None:
@@ -390,7 +394,7 @@ def _load_member(path: Path, key: str) -> dict[str, Any] | None:
 
 def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 20, batch: int = 64,
                       lr: float = 3e-3, members: int = 1, workers: int = 1,
-                      log: Callable[[str], None] = print) -> dict[str, Any]:
+                      hull: float = dataset.PROFILE_HULL_SHARE, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Train the profile network on ``data_path`` (from `dataset.generate_profiles`), every batch's
     curves augmented as the shared network's are; write ``profile.onnx`` into ``out_dir``; return
     its manifest entry (classes, temperature fitted on the validation split, accuracy).
@@ -398,7 +402,11 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
     With `members` > 1 it is an ensemble (`net.ProfileEnsemble`): that many networks from torch
     seeds ``seed``, ``seed + 1``, ... on the same curves, their logits averaged, trained by up to
     `workers` processes at once (each on one thread, so the result does not depend on
-    `workers`)."""
+    `workers`).
+
+    A share `hull` of the training curves gets each of a visual hull's errors (`dataset.hull_profile`:
+    a low roof over the top, a narrower base), and so do the validation and test curves the
+    temperature and accuracy are measured on: the station reads its hull's curves."""
     torch = _torch()
 
     from pipeline.classify.net import ProfileEnsemble, ProfileNet
@@ -411,14 +419,16 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
     t_start = time.time()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    keys = [_member_key(meta, seed + k, epochs, batch, lr) for k in range(members)]
+    if not 0.0 <= hull <= 1.0:
+        raise ValueError(f"hull must be a share from 0 to 1, not {hull}")
+    keys = [_member_key(meta, seed + k, epochs, batch, lr, hull) for k in range(members)]
     files = [out_dir / MEMBER_FILE.format(seed=seed + k) for k in range(members)]
     kept = [_load_member(f, key) for f, key in zip(files, keys)]
     for k, m in enumerate(kept):
         if m is not None:
             m["reused"] = True
             log(f"profile network {k + 1}/{members}: reusing {files[k]} (trained from the same curves and settings)")
-    jobs = [(Path(data_path), seed + k, epochs, batch, lr, f" {k + 1}/{members}" if members > 1 else "")
+    jobs = [(Path(data_path), seed + k, epochs, batch, lr, hull, f" {k + 1}/{members}" if members > 1 else "")
             for k in range(members) if kept[k] is None]
     n_proc = max(1, min(workers, len(jobs)))
     if n_proc > 1:
@@ -440,7 +450,7 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
                         pass
                 trained = [f.result() for f in futures]
     else:
-        trained = [_train_profile_member(*j[:5], log, j[5]) for j in jobs]
+        trained = [_train_profile_member(*j[:6], log, j[6]) for j in jobs]
     done = []
     for k in range(members):
         if kept[k] is None:
@@ -454,12 +464,12 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
         nets.append(net.eval())
     model = nets[0] if members == 1 else ProfileEnsemble(nets)
     va, te = np.flatnonzero(split == "val"), np.flatnonzero(split == "test")
-    lv = _net_logits(model, _augmented(PR, va, np.random.default_rng(seed + 1)))
+    lv = _net_logits(model, _augmented(PR, va, np.random.default_rng(seed + 1), hull))
     temperature = fit_temperature(lv, y[va])
     acc_val = round(float(np.mean(np.argmax(lv, 1) == y[va])), 4)
     acc_test = None
     if len(te):
-        lt = _net_logits(model, _augmented(PR, te, np.random.default_rng(seed + 2)))
+        lt = _net_logits(model, _augmented(PR, te, np.random.default_rng(seed + 2), hull))
         acc_test = round(float(np.mean(np.argmax(lt, 1) == y[te])), 4)
     path = out_dir / PROFILE_MODEL
     model.eval()
@@ -481,7 +491,7 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
         "accuracy": {"val": acc_val, "test": acc_test},
         "training": {"data_seed": meta["seed"], "torch_seed": seed, "per_first_level": meta["per_first_level"],
                      "products": meta["products"], "split_products": meta["splits"], "epochs": epochs,
-                     "batch": batch, "lr": lr, "steps": done[0]["steps"], "seconds": round(time.time() - t_start, 1),
+                     "batch": batch, "lr": lr, "hull": hull, "steps": done[0]["steps"], "seconds": round(time.time() - t_start, 1),
                      "processes": n_proc, "members": done},
         "sha256": sha256(path), "bytes": path.stat().st_size,
     }
@@ -569,14 +579,16 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
                  time_limit_s: float | None = None, docs_dir: Path | None = None, install_dir: Path | None = None,
                  log: Callable[[str], None] = print, extra_report: dict[str, str] | None = None,
                  profiles: bool = True, profile_per_first_level: int = 4000, profile_epochs: int = 20,
-                 profile_members: int = 1, section_per_kind: int = SECTION_PER_KIND) -> dict[str, Any]:
+                 profile_members: int = 1, profile_hull: float = dataset.PROFILE_HULL_SHARE,
+                 section_per_kind: int = SECTION_PER_KIND) -> dict[str, Any]:
     """The whole of `station train`: training set, training, held-out evaluation with the
     exported ONNX model (onnxruntime), confusion matrices and ``classifier.md``.
 
     With `profiles` (and `profile_per_first_level` > 0) the cascade gets its second network, the
     profile network (`train_profile_net`; `profile_members` networks averaged, trained by up to
     `workers` processes at once), trained on its own set of profile curves (seed ``seed + 1``,
-    `profile_per_first_level` products per first level of the bottle families).
+    `profile_per_first_level` products per first level of the bottle families; a share
+    `profile_hull` of its curves with a visual hull's roof and base, `dataset.hull_profile`).
     A share `hull_share` of the training images (and of the section cue's calibration products)
     shows the top and bottom views as the visual hull does (`dataset.hull_outline`); the held-out
     set stays exact.
@@ -622,7 +634,7 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
             dataset.generate_profiles(prof_npz.parent, seed + 1, profile_per_first_level, PROFILE_FAMILIES,
                                       workers=workers, log=log)
         entry = train_profile_net(prof_npz, models, epochs=profile_epochs, members=profile_members,
-                                  workers=workers, log=log)
+                                  workers=workers, hull=profile_hull, log=log)
         entry["training"]["render_seconds"] = json.loads((prof_npz.parent / "profiles.json").read_text())["render_seconds"]
         entry["training"]["workers"] = workers
         manifest["files"][entry["model"]] = {"sha256": entry.pop("sha256"), "bytes": entry.pop("bytes")}

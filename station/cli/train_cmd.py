@@ -36,6 +36,9 @@ def train(
     profile_epochs: int = typer.Option(20, "--profile-epochs", min=1, help="Training epochs of the profile network."),
     profile_members: int = typer.Option(1, "--profile-members", min=1, help="Profile networks trained from other "
                                         "seeds on the same curves, their logits averaged (up to --workers at once)."),
+    profile_hull: float = typer.Option(0.5, "--profile-hull", min=0.0, max=1.0, help="Probability of each of a "
+                                       "visual hull's errors on the profile network's training curves: a low roof over "
+                                       "the top, a narrower base (0: exact curves)."),
     section_per_kind: int = typer.Option(1000, "--section-per-kind", min=0, help="Products of each kind of section "
                                          "(superellipse, rounded and sharp rectangle) the section cue is calibrated on "
                                          "(0: no section cue)."),
@@ -68,7 +71,7 @@ def train(
                        heldout_negatives=heldout_negatives(heldout_per_class), epochs=epochs, size=size,
                        width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs, profiles=profiles,
                        profile_per_first_level=profile_per_class, profile_epochs=profile_epochs,
-                       profile_members=profile_members, section_per_kind=section_per_kind,
+                       profile_members=profile_members, profile_hull=profile_hull, section_per_kind=section_per_kind,
                        install_dir=MODELS_DIR if install else None,
                        log=(lambda m: None) if json_out else typer.echo)
     if json_out:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.classify import dataset, hullview, section
+from pipeline.classify import dataset, hullview, preprocess, section
 
 
 def _area(poly: np.ndarray) -> float:
@@ -131,3 +131,59 @@ def test_the_emulated_top_view_follows_a_carved_hull(tmp_path):
 
     assert rms(w_exact) > 2.0  # pixels of 0.2 mm: the carved hull's tents are real
     assert rms(w_em) < 0.5 * rms(w_exact)
+
+
+def _cylinder_curves(radius: float, height: float) -> np.ndarray:
+    cyl = trimesh.creation.cylinder(radius=radius, height=height, sections=96)
+    cyl.apply_translation([0, 0, height / 2])
+    return preprocess.profile_curves(dataset.render_silhouettes(cyl, ("front", "right"), mm_per_px=0.2))
+
+
+def test_hull_profile_roofs_tall_products_only_and_keeps_the_rest():
+    nv = len(preprocess.PROFILE_VIEWS)
+    tall, wide = _cylinder_curves(30.0, 120.0), _cylinder_curves(60.0, 40.0)
+    assert np.array_equal(dataset.hull_profile(tall, np.random.default_rng(0), 0.0), tall)
+    roofs = 0
+    for s in range(30):
+        p = dataset.hull_profile(tall, np.random.default_rng(s), 1.0)
+        w, w0 = p[:nv], tall[:nv]
+        k = np.max(w0) / np.max(w[:, 8:])  # 1 + the roof's height, the product's height being 1
+        assert 1.0 <= k <= 1 + dataset.HULL_ROOF * w0[:, -6:-2].mean(axis=1).min() / 2 + 1e-3
+        roofs += k > 1.001
+        # below the roof the widths are the cylinder's, rescaled; the top narrows to a ridge
+        assert np.allclose(w[:, 8:100] * k, w0[:, 8:100], atol=2e-3)
+        assert (w[:, -1] <= w[:, -20] + 1e-6).all()
+        # the base's lowest samples narrower by at most HULL_BASE
+        assert (w[:, :3] * k >= w0[:, :3] * (1 - dataset.HULL_BASE) - 1e-4).all()
+        q = dataset.hull_profile(wide, np.random.default_rng(s), 1.0)
+        assert np.array_equal(q[:, 3:], wide[:, 3:])  # its width is its largest extent: no roof
+    assert roofs >= 25  # a roof of at least 0.1% of the height (the height is drawn from 0)
+
+
+def test_hull_profile_brings_exact_curves_towards_a_carved_hulls(tmp_path):
+    """A flat-topped cylinder captured by the simulated ci rig, carved from its truth masks: no
+    camera lies in the top's plane, so the hull carries a roof; the exact curves given
+    `hull_profile`'s roof and base lie closer to the hull's curves most of the time."""
+    from pipeline.reconstruct import ReconstructConfig, carve_hull, load_capture, mesh_hull
+    from sim.capture import simulate_capture
+
+    cyl = trimesh.creation.cylinder(radius=30.0, height=120.0, sections=96)
+    cyl.apply_translation([0, 0, 60])
+    cyl.export(tmp_path / "cyl.ply")
+    simulate_capture(tmp_path / "cap", tmp_path / "cyl.ply", rig="ci", seed=5, depth=False, yaw_deg=0.0,
+                     offset_mm=(0.0, 0.0))
+    cap = load_capture(tmp_path / "cap")
+    masks = [cv2.imread(str(tmp_path / "cap" / "truth" / "masks" / f"{v.name}.png"), 0) > 0 for v in cap.views]
+    cfg = ReconstructConfig(tolerated_misses=0)
+    hull = mesh_hull(carve_hull(cap.views, masks, cap.plate_diameter, cfg), cfg)
+    assert hull.bounds[1, 2] > 121.0  # a roof over 1 mm
+    nv = len(preprocess.PROFILE_VIEWS)
+    ph = preprocess.profile_curves(dataset.render_silhouettes(hull, ("front", "right"), mm_per_px=0.2))
+    pe = _cylinder_curves(30.0, 120.0)
+
+    def dist(p: np.ndarray) -> float:
+        return float(np.abs(p[:nv] - ph[:nv]).mean())
+
+    d = np.array([dist(dataset.hull_profile(pe, np.random.default_rng(s), 1.0)) for s in range(40)])
+    assert dist(pe) > 0.012
+    assert np.median(d) < 0.6 * dist(pe) and np.mean(d < dist(pe)) >= 0.6

@@ -184,8 +184,15 @@ def test_profile_members_are_kept_and_a_later_run_adds_to_them(tmp_path):
     curve = lambda e: [(h["loss"], h["val"]) for h in e["training"]["members"][1]["history"]]  # noqa: E731
     assert curve(again) == curve(fresh)
     lines.clear()
-    train.train_profile_net(prof, tmp_path / "run", epochs=2, batch=4, members=2, log=lines.append)
+    hulled = train.train_profile_net(prof, tmp_path / "run", epochs=2, batch=4, members=2, hull=0.5,
+                                     log=lines.append)
     assert not any("reusing" in m for m in lines)
+    # another hull share is another training: exact curves give another network
+    lines.clear()
+    exact = train.train_profile_net(prof, tmp_path / "run", epochs=2, batch=4, members=2, hull=0.0, log=lines.append)
+    assert not any("reusing" in m for m in lines)
+    assert hulled["training"]["hull"] == 0.5 and exact["training"]["hull"] == 0.0
+    assert exact["sha256"] != hulled["sha256"]
 
 
 def test_fuse_first_level_keeps_the_bottle_mass_and_weighs_the_experts():

@@ -24,3 +24,14 @@ def test_station_train_draws_the_hull_share_the_report_takes_for_its_default():
 
     opt = inspect.signature(train_cmd.train).parameters["hull_share"].default
     assert opt.default == dataset.HULL_SHARE
+
+
+def test_station_train_gives_the_profile_network_the_hull_share_the_shipped_run_used():
+    import inspect
+
+    from pipeline.classify import dataset, train
+    from station.cli import train_cmd
+
+    opt = inspect.signature(train_cmd.train).parameters["profile_hull"].default
+    assert opt.default == dataset.PROFILE_HULL_SHARE
+    assert inspect.signature(train.run_training).parameters["profile_hull"].default == dataset.PROFILE_HULL_SHARE
