@@ -300,8 +300,9 @@ def augment(canvas: np.ndarray, rng: np.random.Generator, rot_deg: float = 6.0, 
 
 PROFILE_HULL_SHARE = 0.5
 """Probability of each of `hull_profile`'s two effects on a training curve of the profile network
-(`station train --profile-hull`): 0.5 measured 91/96 of the rig's bottles' first levels against
-85/96 without, for one network (docs/classifier.md)."""
+(`station train --profile-hull`). Five networks so trained against five on exact curves, through the
+default rig: the first level of families 04/05 147/160 against 142/160 (data seeds 91-93), the same
+on exact views within noise (docs/classifier.md, "Through the rig")."""
 HULL_ROOF = 0.25   # largest roof height, in units of the top's smaller half width
 HULL_BASE = 0.015  # largest narrowing of the base's lowest samples, relative
 
