@@ -202,8 +202,12 @@ def find_top_plane(
     return TopPlane(True, H, z_top, s, n, nv, "", report)
 
 
+CLIP_SLAB_MM = 20.0
+"""How far under a cut `clip_loss_mm` takes the kept hull's nodes from, mm."""
+
+
 def clip_loss_mm(grid: FieldGrid, views: list[View], height: float, *, check_views: int = 8,
-                 max_elevation_deg: float = 50.0, slab_mm: float = 20.0) -> float:
+                 max_elevation_deg: float = 50.0, slab_mm: float = CLIP_SLAB_MM) -> float:
     """How much of a silhouette clipping the hull at z = ``height`` would remove, mm.
 
     For the views that see the top from lowest (a flat top's rim is their silhouette's upper
@@ -222,7 +226,7 @@ def clip_loss_mm(grid: FieldGrid, views: list[View], height: float, *, check_vie
 
 
 def _clip_loss(X: np.ndarray, h: float, views: list[View], height: float, check_views: int = 8,
-               max_elevation_deg: float = 50.0, slab_mm: float = 20.0) -> float:
+               max_elevation_deg: float = 50.0, slab_mm: float = CLIP_SLAB_MM) -> float:
     """`clip_loss_mm` of the hull's inside nodes ``X`` (n, 3) of grid step ``h``."""
     removed = X[X[:, 2] > height]
     kept = X[(X[:, 2] <= height) & (X[:, 2] > height - slab_mm)]
@@ -271,7 +275,7 @@ def silhouette_top(grid: FieldGrid, views: list[View], span_mm: float = 16.0, to
     lies wholly above the nodes that the silhouettes need (the roof left is under one step). The
     hull's top itself (nothing cut) when even the first layer down is noticed."""
     h = grid.spacing
-    slab = 20.0  # clip_loss_mm's: the kept nodes under a cut that its silhouettes are drawn from
+    slab = CLIP_SLAB_MM  # the kept nodes under a cut that its silhouettes are drawn from
     occupied = np.flatnonzero((grid.values > 0).any(axis=(0, 1)))
     if occupied.size == 0:
         return float(grid.origin[2]), 0.0

@@ -93,22 +93,28 @@ def test_hull_share_draws_from_its_own_stream():
     assert dataset.hull_outline(spec, dataset.posed(dataset.build_mesh(spec)), 0, 0.0) is None
 
 
-def test_the_emulated_top_view_follows_a_carved_hull(tmp_path):
-    """A sharp box captured by the simulated ci rig and carved from its truth masks: the
-    emulation's top outline lies closer to the carved hull's than the exact box's does."""
+def _carved_from_truth(tmp_path, mesh: trimesh.Trimesh, yaw: float, off: tuple[float, float]) -> trimesh.Trimesh:
+    """`mesh` captured by the simulated ci rig (placed at `yaw` degrees and `off` mm), its hull carved
+    from the capture's truth masks."""
     from pipeline.reconstruct import ReconstructConfig, carve_hull, load_capture, mesh_hull
     from sim.capture import simulate_capture
 
-    box = trimesh.creation.box((150.0, 64.0, 120.0))
-    box.apply_translation([0, 0, 60])
-    prod = tmp_path / "box.ply"
-    box.export(prod)
-    yaw, off = 11.0, (6.0, -9.0)
-    simulate_capture(tmp_path / "cap", prod, rig="ci", seed=5, depth=False, yaw_deg=yaw, offset_mm=off)
+    mesh.export(tmp_path / "product.ply")
+    simulate_capture(tmp_path / "cap", tmp_path / "product.ply", rig="ci", seed=5, depth=False, yaw_deg=yaw,
+                     offset_mm=off)
     cap = load_capture(tmp_path / "cap")
     masks = [cv2.imread(str(tmp_path / "cap" / "truth" / "masks" / f"{v.name}.png"), 0) > 0 for v in cap.views]
     cfg = ReconstructConfig(tolerated_misses=0)
-    hull = mesh_hull(carve_hull(cap.views, masks, cap.plate_diameter, cfg), cfg)
+    return mesh_hull(carve_hull(cap.views, masks, cap.plate_diameter, cfg), cfg)
+
+
+def test_the_emulated_top_view_follows_a_carved_hull(tmp_path):
+    """A sharp box captured by the simulated ci rig and carved from its truth masks: the
+    emulation's top outline lies closer to the carved hull's than the exact box's does."""
+    box = trimesh.creation.box((150.0, 64.0, 120.0))
+    box.apply_translation([0, 0, 60])
+    yaw, off = 11.0, (6.0, -9.0)
+    hull = _carved_from_truth(tmp_path, box, yaw, off)
     # into the box's own frame (the placement: a turn by yaw about z, then the offset)
     c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
     T = np.eye(4)
@@ -133,15 +139,19 @@ def test_the_emulated_top_view_follows_a_carved_hull(tmp_path):
     assert rms(w_em) < 0.5 * rms(w_exact)
 
 
-def _cylinder_curves(radius: float, height: float) -> np.ndarray:
+def _cylinder(radius: float, height: float) -> trimesh.Trimesh:
     cyl = trimesh.creation.cylinder(radius=radius, height=height, sections=96)
     cyl.apply_translation([0, 0, height / 2])
-    return preprocess.profile_curves(dataset.render_silhouettes(cyl, ("front", "right"), mm_per_px=0.2))
+    return cyl
+
+
+def _curves(mesh: trimesh.Trimesh) -> np.ndarray:
+    return preprocess.profile_curves(dataset.render_silhouettes(mesh, ("front", "right"), mm_per_px=0.2))
 
 
 def test_hull_profile_roofs_tall_products_only_and_keeps_the_rest():
     nv = len(preprocess.PROFILE_VIEWS)
-    tall, wide = _cylinder_curves(30.0, 120.0), _cylinder_curves(60.0, 40.0)
+    tall, wide = _curves(_cylinder(30.0, 120.0)), _curves(_cylinder(60.0, 40.0))
     assert np.array_equal(dataset.hull_profile(tall, np.random.default_rng(0), 0.0), tall)
     roofs = 0
     for s in range(30):
@@ -164,22 +174,11 @@ def test_hull_profile_brings_exact_curves_towards_a_carved_hulls(tmp_path):
     """A flat-topped cylinder captured by the simulated ci rig, carved from its truth masks: no
     camera lies in the top's plane, so the hull carries a roof; the exact curves given
     `hull_profile`'s roof and base lie closer to the hull's curves most of the time."""
-    from pipeline.reconstruct import ReconstructConfig, carve_hull, load_capture, mesh_hull
-    from sim.capture import simulate_capture
-
-    cyl = trimesh.creation.cylinder(radius=30.0, height=120.0, sections=96)
-    cyl.apply_translation([0, 0, 60])
-    cyl.export(tmp_path / "cyl.ply")
-    simulate_capture(tmp_path / "cap", tmp_path / "cyl.ply", rig="ci", seed=5, depth=False, yaw_deg=0.0,
-                     offset_mm=(0.0, 0.0))
-    cap = load_capture(tmp_path / "cap")
-    masks = [cv2.imread(str(tmp_path / "cap" / "truth" / "masks" / f"{v.name}.png"), 0) > 0 for v in cap.views]
-    cfg = ReconstructConfig(tolerated_misses=0)
-    hull = mesh_hull(carve_hull(cap.views, masks, cap.plate_diameter, cfg), cfg)
+    cyl = _cylinder(30.0, 120.0)
+    hull = _carved_from_truth(tmp_path, cyl, 0.0, (0.0, 0.0))
     assert hull.bounds[1, 2] > 121.0  # a roof over 1 mm
     nv = len(preprocess.PROFILE_VIEWS)
-    ph = preprocess.profile_curves(dataset.render_silhouettes(hull, ("front", "right"), mm_per_px=0.2))
-    pe = _cylinder_curves(30.0, 120.0)
+    ph, pe = _curves(hull), _curves(cyl)
 
     def dist(p: np.ndarray) -> float:
         return float(np.abs(p[:nv] - ph[:nv]).mean())
