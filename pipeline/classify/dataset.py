@@ -31,6 +31,9 @@ RENDER_PX = 256  # pixels along the product's largest extent when rendering
 # share of the training images whose top and bottom views are the visual hull's (`hullview`); 0.5 was
 # measured no better through the rig than 0 (docs/classifier.md), so the default keeps the exact views
 HULL_SHARE = 0.0
+# share of the training set's boxes deformed like handled cartons (`wear.worn_box`; `station train
+# --box-wear`, the shipped run's): on worn held-out boxes the macro family went from 79% to 98%
+BOX_WEAR_SHARE = 0.5
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.7, 0.2, 0.1)
 ROTATIONAL_SHARE = 0.3  # share of family 04/05 products built with circular sections
@@ -86,7 +89,11 @@ def split_of(specs: list[ProductSpec], seed: int) -> dict[int, str]:
     return out
 
 
-def build_mesh(spec: ProductSpec) -> trimesh.Trimesh:
+def build_mesh(spec: ProductSpec, box_wear: float = 0.0) -> trimesh.Trimesh:
+    """The product's mesh (plate frame); a box (family 02) with probability `box_wear` deformed
+    like a handled carton (`wear.worn_box`: in full for the bulging cartons of 0202, within a third
+    of the least visible feature for 0201). The wear draws from its own stream: every other draw
+    stays that of a set without it."""
     rng = np.random.default_rng(spec.seed)
     if spec.code is None:
         return shapes.negative(rng, spec.kind)[1]
@@ -94,7 +101,14 @@ def build_mesh(spec: ProductSpec) -> trimesh.Trimesh:
 
     a = catalog.get(spec.code)
     rot = spec.kind == "rotational"
-    return a.build(a.sample(rng, rotational=rot), rotational=rot).mesh
+    mesh = a.build(a.sample(rng, rotational=rot), rotational=rot).mesh
+    if box_wear > 0 and spec.code[:2] == "02":
+        wrng = np.random.default_rng([spec.seed, 17])
+        if wrng.random() < box_wear:
+            from pipeline.classify.wear import worn_box
+
+            mesh = worn_box(mesh, wrng, strong=spec.code[:4] == "0202")
+    return mesh
 
 
 def tilt(mesh: trimesh.Trimesh, rng: np.random.Generator, max_deg: float) -> trimesh.Trimesh:
@@ -229,12 +243,12 @@ def hull_outline(spec: ProductSpec, m: trimesh.Trimesh, variant: int, share: flo
 
 
 def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, upright_first: bool = True,
-                   support: bool = False, hull_share: float = 0.0) -> list[dict]:
+                   support: bool = False, hull_share: float = 0.0, box_wear: float = 0.0) -> list[dict]:
     """`variants` renderings (the first upright unless not `upright_first`, the others tilted)
     as canvases + features; with `support`, the section cue's support function of each too
     (`top_support`); a share `hull_share` of them with the top and bottom views of the visual
-    hull (`hull_outline`)."""
-    mesh = build_mesh(spec)
+    hull (`hull_outline`); a box worn with probability `box_wear` (`build_mesh`)."""
+    mesh = build_mesh(spec, box_wear)
     rng = np.random.default_rng(spec.seed + 1)
     out = []
     for v in range(variants):
@@ -392,18 +406,27 @@ def _render_all(fn, items: list, workers: int, log, chunksize: int, every: int, 
 
 def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, variants: int = 2,
              workers: int = 1, log=print, upright_first: bool = True, support: bool = False,
-             hull_share: float = 0.0) -> Path:
+             hull_share: float = 0.0, box_wear: float = 0.0, families: tuple[str, ...] | None = None) -> Path:
     """Render the dataset into ``out_dir/dataset.npz`` (+ ``dataset.json``); returns the npz path.
     With `support`, each image's section-cue support function too (``support``, (n, DIRECTIONS));
-    a share `hull_share` of the images with the visual hull's top and bottom views (`render_product`)."""
+    a share `hull_share` of the images with the visual hull's top and bottom views, a share
+    `box_wear` of the boxes worn (`render_product`). With `families`, only the catalog products
+    of those macro families of the plan (the same products as in the whole set, numbered again)."""
+    import dataclasses
     import time
 
     t0 = time.time()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     specs = plan(seed, per_first_level, negatives)
+    if families:
+        specs = [dataclasses.replace(s, index=j)
+                 for j, s in enumerate(x for x in specs if x.code and x.code[:2] in families)]
+        if not specs:
+            raise ValueError(f"no catalog products of families {', '.join(families)} in the plan")
     split = split_of(specs, seed)
-    rendered = _render_all(_render_args, [(s, variants, 3.0, upright_first, support, hull_share) for s in specs],
+    rendered = _render_all(_render_args, [(s, variants, 3.0, upright_first, support, hull_share, box_wear)
+                                                for s in specs],
                            workers, log,
                            chunksize=4, every=100, what="rendered {} products")
     names = ("front", "right", "top", "bottom")
@@ -427,6 +450,8 @@ def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, var
         "seed": seed, "per_first_level": per_first_level, "negatives": negatives, "variants": variants,
         "products": len(specs), "images": len(X), "upright_first": upright_first, "canvas": preprocess.CANVAS,
         **({"hull_share": hull_share} if hull_share else {}),
+        **({"box_wear": box_wear} if box_wear else {}),
+        **({"families": list(families)} if families else {}),
         "splits": {k: sum(1 for v in split.values() if v == k) for k in SPLITS},
         "render_seconds": round(time.time() - t0, 1)}, indent=2))
     return path
@@ -439,13 +464,14 @@ def heldout_negatives(per_first_level: int) -> int:
 
 
 def generate_heldout(out_dir: Path, seed: int, per_first_level: int, negatives: int | None = None,
-                     workers: int = 1, log=print) -> Path:
+                     workers: int = 1, log=print, box_wear: float = 0.0,
+                     families: tuple[str, ...] | None = None) -> Path:
     """A held-out test set (`generate`): one tilted rendering per product, none upright, with the
     section cue's support functions, as every evaluation of the shipped models reads it;
-    ``negatives`` by default `heldout_negatives`."""
+    ``negatives`` by default `heldout_negatives`; `box_wear` and `families` as `generate`'s."""
     n_neg = heldout_negatives(per_first_level) if negatives is None else negatives
     return generate(out_dir, seed, per_first_level, n_neg, 1, workers=workers, log=log, upright_first=False,
-                    support=True)
+                    support=True, box_wear=box_wear, families=families)
 
 
 def render_profiles(spec: ProductSpec, max_tilt_deg: float = 3.0) -> np.ndarray:

@@ -418,10 +418,15 @@ def larger_heldout_lines(fig_dir: Path, manifest: dict[str, Any]) -> list[str]:
             if r.get("files") != files or r.get("section") != cue:
                 continue
             m = r["metrics"]
-            rows.append(f"| seed {r['seed']}, {r['per_class']} per class, augmentation seed {r['aug_seed']} "
-                        f"([{f.stem}.md]({Path(fig_dir).name}/{f.stem}.md)) | {_pct(m['first_level_04_05'])}, "
-                        f"{_interval(m['first_level_04_05'])} | {_pct(m['code'])}, {_interval(m['code'])} | "
-                        f"{_pct(m['catalogable'])} | {_pct(m['family'])} |")
+            scope = (f"families {', '.join(r['families'])} of " if r.get("families") else "")
+            worn = f", {float(r['box_wear']):.0%} of the boxes worn" if r.get("box_wear") else ""
+
+            def cell(t: list) -> str:
+                return f"{_pct(t)}, {_interval(t)}" if t and t[1] else "-"
+
+            rows.append(f"| seed {r['seed']}, {scope}{r['per_class']} per class{worn}, augmentation seed {r['aug_seed']} "
+                        f"([{f.stem}.md]({Path(fig_dir).name}/{f.stem}.md)) | {cell(m['first_level_04_05'])} | "
+                        f"{cell(m['code'])} | {_pct(m['catalogable'])} | {_pct(m['family'])} |")
         except (OSError, ValueError, KeyError, TypeError):
             continue  # a result of another format is not these models' figure
     return rows
@@ -501,6 +506,13 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
         "  domes, cones, shoulders, rounded edges, tapered and arched lids, oval caps and bulging faces as",
         "  much. Without it a fifth to a half of the random 04/05 products had a profile within 3 mm of the",
         "  body the others make, a product of another first-level class in all but its label.",
+        *([f"- {float(tr['box_wear']):.0%} of the boxes deformed like handled cartons (`pipeline/classify/wear.py`): each",
+           "  vertical face moved with its edges by its own smooth function of height and bowed between its edges,",
+           "  the top bowed or sagging, the rims rounded by up to 4 mm; the bulging cartons (0202) by up to a tenth",
+           "  of their smaller side, the others (0201) within a third of the least visible feature, so that no",
+           "  box takes another archetype's feature. A real carton's scan (the YCB cracker box) has one face",
+           "  caved by 8 mm over a 60 mm depth: the catalog's exact boxes never showed the networks such a side."]
+          if tr.get("box_wear") else []),
         "- Views are rendered like the views stage renders a perfect reconstruction (same `product_pose`, same",
         "  pixel grid; 256 pixels along the largest extent, triangles filled with OpenCV at 3x and reduced by",
         "  area, within a tenth of a pixel of the views stage's rasteriser), then standardised as in the paper's",
@@ -607,6 +619,8 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
            f"--epochs {tr['epochs']}" + (f" --time-limit {tr['time_limit_s']:.0f}" if tr.get("time_limit_s") else "")
            + (f" --hull-share {float(tr.get('hull_share', 0.0)):g}"
               if float(tr.get("hull_share", 0.0)) != dataset.HULL_SHARE else "")
+           + (f" --box-wear {float(tr.get('box_wear', 0.0)):g}"
+              if float(tr.get("box_wear", 0.0)) != dataset.BOX_WEAR_SHARE else "")
            + ("" if prof else " --no-profiles")
            + (f" --profile-per-class {pn['training']['per_first_level']} --profile-epochs {pn['training']['epochs']}"
               + (f" --profile-members {pn['members']}" if pn.get("members", 1) > 1 else "")

@@ -246,6 +246,7 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
                      "split_products": meta["splits"], "split_images": {"train": len(tr), "val": len(va), "test": len(te)},
                      "per_first_level": meta["per_first_level"], "negatives": meta["negatives"],
                      "variants": meta["variants"], "hull_share": meta.get("hull_share", 0.0),
+                     **({"box_wear": meta["box_wear"]} if meta.get("box_wear") else {}),
                      "seconds": round(time.time() - t_start, 1), "history": history},
         "stages": {h: {"classes": list(classes[h]), "temperature": round(temps[h], 4),
                        "accuracy": {"val": acc_val[h], "test": acc_test[h]}} for h in HEADS},
@@ -573,7 +574,8 @@ def export_onnx(model, path: Path, size: int, profile: tuple[int, int] | None = 
 
 
 def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives: int = 400, variants: int = 1,
-                 hull_share: float = dataset.HULL_SHARE, heldout_seed: int = 20261214,
+                 hull_share: float = dataset.HULL_SHARE, box_wear: float = dataset.BOX_WEAR_SHARE,
+                 heldout_seed: int = 20261214,
                  heldout_per_first_level: int = 50, heldout_negatives: int = 105,
                  epochs: int = 40, size: int = 64, width: float = 0.5, workers: int = 2,
                  time_limit_s: float | None = None, docs_dir: Path | None = None, install_dir: Path | None = None,
@@ -590,8 +592,9 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     `profile_per_first_level` products per first level of the bottle families; a share
     `profile_hull` of its curves with a visual hull's roof and base, `dataset.hull_profile`).
     A share `hull_share` of the training images (and of the section cue's calibration products)
-    shows the top and bottom views as the visual hull does (`dataset.hull_outline`); the held-out
-    set stays exact.
+    shows the top and bottom views as the visual hull does (`dataset.hull_outline`), a share
+    `box_wear` of its boxes is deformed like handled cartons (`wear.worn_box`); the held-out set
+    stays exact.
     With `section_per_kind` > 0 the section cue (`section`) is calibrated on products of its own
     seed (``seed + 2``), `section_per_kind` of each kind of section.
     A run folder whose ``models`` already hold the shared network trained with the same settings
@@ -602,10 +605,16 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     out = Path(out)
     t0 = time.time()
     train_npz = out / "train" / "dataset.npz"
+    stale = stale_training_set(train_npz, {"seed": seed, "per_first_level": per_first_level, "negatives": negatives,
+                                           "variants": variants, "hull_share": float(hull_share),
+                                           "box_wear": float(box_wear)})
+    if stale:
+        log(f"the training set in {train_npz.parent} was rendered with other settings ({stale}): rendering it again")
+        train_npz.unlink()
     if not train_npz.is_file():
         log(f"rendering the training set (seed {seed}) into {train_npz.parent}")
         dataset.generate(train_npz.parent, seed, per_first_level, negatives, variants, workers=workers, log=log,
-                         upright_first=variants > 1, hull_share=hull_share)
+                         upright_first=variants > 1, hull_share=hull_share, box_wear=box_wear)
     held_npz = out / "heldout" / "dataset.npz"
     if not held_npz.is_file():
         log(f"rendering the held-out set (seed {heldout_seed}) into {held_npz.parent}")
@@ -615,7 +624,7 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     reused = [json.loads((p.parent / "dataset.json").read_text()).get("render_seconds") for p in (train_npz, held_npz)]
     models = out / "models"
     manifest = _trained_shared(models, seed, per_first_level, negatives, variants, epochs, size, width, profiles,
-                               time_limit_s, hull_share)
+                               time_limit_s, hull_share, box_wear)
     reused_shared = manifest is not None
     if reused_shared:
         log(f"reusing the shared network in {models} (trained with the same data and settings)")
@@ -665,6 +674,25 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     return json.loads((out / "models" / "MANIFEST.json").read_text())
 
 
+def stale_training_set(npz: Path, wanted: dict[str, Any]) -> str | None:
+    """Why the training set rendered at `npz` (its ``dataset.json``) is not the one of settings
+    `wanted` (seed, sizes, shares; a share missing from an older set's record is 0), or None when
+    it is, or when there is none."""
+    npz = Path(npz)
+    if not npz.is_file():
+        return None
+    try:
+        meta = json.loads((npz.parent / "dataset.json").read_text())
+    except (OSError, ValueError):
+        return "no readable dataset.json beside it"
+    diff = []
+    for k, v in wanted.items():
+        have = meta.get(k, 0.0 if isinstance(v, float) else None)
+        if (float(have) != float(v)) if isinstance(v, float) else (have != v):
+            diff.append(f"{k} {have}, not {v}")
+    return "; ".join(diff) or None
+
+
 def calibrate_section(seed: int, per_kind: int, workers: int = 2, log: Callable[[str], None] = print,
                       hull_share: float = 0.0) -> dict[str, Any]:
     """The manifest's ``section`` record: `section.calibrate` with its running time."""
@@ -680,7 +708,7 @@ def calibrate_section(seed: int, per_kind: int, workers: int = 2, log: Callable[
 
 def _trained_shared(models: Path, seed: int, per_first_level: int, negatives: int, variants: int, epochs: int,
                     size: int, width: float, profiles: bool, time_limit_s: float | None,
-                    hull_share: float = 0.0) -> dict[str, Any] | None:
+                    hull_share: float = 0.0, box_wear: float = 0.0) -> dict[str, Any] | None:
     """The manifest of ``models``' shared network when it was trained, whole and checksums right,
     with these settings (None otherwise: it is trained again)."""
     from pipeline.classify.errors import ModelError
@@ -696,6 +724,7 @@ def _trained_shared(models: Path, seed: int, per_first_level: int, negatives: in
     same = (t.get("data_seed") == seed and t.get("per_first_level") == per_first_level
             and t.get("negatives") == negatives and t.get("variants") == variants and t.get("epochs") == epochs
             and float(t.get("hull_share", 0.0)) == float(hull_share)
+            and float(t.get("box_wear", 0.0)) == float(box_wear)
             and not t.get("stopped_early") and man.get("input") == size
             and man.get("architecture", "").startswith(f"MobileNetV3-small, width {width},")
             and bool(man.get("profile")) == profiles)

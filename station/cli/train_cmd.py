@@ -23,6 +23,10 @@ def train(
     hull_share: float = typer.Option(0.0, "--hull-share", min=0.0, max=1.0, help="Share of the training images whose "
                                      "top and bottom views are drawn as the station's visual hull shows them (a random "
                                      "rig preset and placement; the rest exact)."),
+    box_wear: float = typer.Option(0.5, "--box-wear", min=0.0, max=1.0, help="Share of the training set's boxes "
+                                   "deformed like handled cartons: faces moved and bowed by smooth functions of "
+                                   "height, rims rounded (in full for the bulging cartons, 0202; under a third of "
+                                   "the least visible feature for the others)."),
     epochs: int = typer.Option(40, "--epochs", min=1, help="Training epochs."),
     size: int = typer.Option(64, "--size", min=32, max=224, help="Network input side, pixels."),
     width: float = typer.Option(0.5, "--width", min=0.25, max=1.5, help="MobileNetV3 width multiplier."),
@@ -66,7 +70,7 @@ def train(
     from pipeline.classify.train import run_training
 
     man = run_training(out, seed=seed, per_first_level=per_class, negatives=negatives,
-                       variants=variants, hull_share=hull_share, heldout_seed=heldout_seed,
+                       variants=variants, hull_share=hull_share, box_wear=box_wear, heldout_seed=heldout_seed,
                        heldout_per_first_level=heldout_per_class,
                        heldout_negatives=heldout_negatives(heldout_per_class), epochs=epochs, size=size,
                        width=width, workers=workers, time_limit_s=time_limit, docs_dir=docs, profiles=profiles,
