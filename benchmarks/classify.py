@@ -1,14 +1,15 @@
 """Classifier cascade benchmark: latency per product and the real scans through the simulated rig.
 
     .venv/bin/python benchmarks/classify.py [--products 20] [--real ../shared/validation/real-scans]
-                                            [--work /tmp/classify-bench] [--rig ci] [--json out.json]
+                                            [--work /tmp/classify-bench] [--rig default --rig ci] [--json out.json]
 
 Latency: the whole cascade (silhouette PNGs of the views stage at 0.2 mm/px read from disk,
 standardisation, PCA symmetry measures, the ONNX network, the decision) on catalog products
 at random parameters; prints the median and the 90th percentile.
 Real scans: every mesh in ``manifest.json`` is captured by the simulated rig, reconstructed
 and turned into views (cached under --work), then classified; prints the catalogable
-decision and the macro family against the manifest.
+decision and the macro family against the manifest, for every --rig given (the station's
+`default` rig, reconstructed at 1 mm voxels, and the reduced `ci` preset at 2 mm, by default).
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from pipeline.classify.section import MM_PER_PX  # noqa: E402
 
 
 MODELS: dict = {}  # ClassifyConfig overrides (--models)
+RIG_VOXEL_MM = {"default": 1.0, "ci": 2.0}  # the station's reconstruction voxel on its rig; coarser on the ci preset
 
 
 def latency(n: int, seed: int, work: Path) -> dict:
@@ -118,8 +120,10 @@ def main() -> None:
     ap.add_argument("--products", type=int, default=20)
     ap.add_argument("--seed", type=int, default=99)
     ap.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[2] / "shared/validation/real-scans")
-    ap.add_argument("--rig", default="ci", help="simulated rig preset for the real scans (ci or default)")
-    ap.add_argument("--voxel", type=float, default=2.0, help="reconstruction voxel for the real scans, mm")
+    ap.add_argument("--rig", action="append", choices=tuple(RIG_VOXEL_MM),
+                    help="simulated rig preset for the real scans; repeat for several (default: default and ci)")
+    ap.add_argument("--voxel", type=float, default=None,
+                    help=f"reconstruction voxel for the real scans, mm (default per rig: {RIG_VOXEL_MM})")
     ap.add_argument("--work", type=Path, default=Path("/tmp/classify-bench"))
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--cached-only", action="store_true", help="only the scans whose views are already under --work")
@@ -149,15 +153,16 @@ def main() -> None:
             if a.docs:
                 write_markdown(out, a.docs / "classifier" / "benchmark.md")
             return
-        rs = real_scans(a.real, a.work, a.rig, a.voxel, cached_only=a.cached_only)
-        out["real_scans"] = rs
-        print(f"real scans ({rs['rig']} rig): catalogable right {rs['catalogable_right']}/{rs['products']}, "
-              f"macro family right {rs['family_right']}/{rs['catalogable_products']}, "
-              f"rotational right {rs['rotational_right']}/{rs['products']}")
-        for r in rs["rows"]:
-            print(f"  {r['file']:28s} expected {'cat' if r['expected_catalogable'] else 'not':3s} "
-                  f"{','.join(r['expected_family']) or '-':6s} got {r['archetype'] or 'not catalogable':16s} "
-                  f"rot {r['rotational']!s:5s} conf {r['confidence']} review {r['needs_review']}")
+        for rig in a.rig or ("default", "ci"):
+            rs = real_scans(a.real, a.work, rig, a.voxel or RIG_VOXEL_MM[rig], cached_only=a.cached_only)
+            out[f"real_scans_{rig}"] = rs
+            print(f"real scans ({rs['rig']} rig): catalogable right {rs['catalogable_right']}/{rs['products']}, "
+                  f"macro family right {rs['family_right']}/{rs['catalogable_products']}, "
+                  f"rotational right {rs['rotational_right']}/{rs['products']}")
+            for r in rs["rows"]:
+                print(f"  {r['file']:28s} expected {'cat' if r['expected_catalogable'] else 'not':3s} "
+                      f"{','.join(r['expected_family']) or '-':6s} got {r['archetype'] or 'not catalogable':16s} "
+                      f"rot {r['rotational']!s:5s} conf {r['confidence']} review {r['needs_review']}")
     if a.json:
         a.json.write_text(json.dumps(out, indent=1))
     if a.docs:
@@ -174,8 +179,9 @@ def write_markdown(out: dict, path: Path) -> None:
              f"median CPU time {lat['cpu_median_ms']} ms "
              f"over {lat['products']} products (load average {os.getloadavg()[0]:.1f} on this machine's cores "
              f"while measuring).", ""]
-    for key, title in (("real_scans", "Real scans through the simulated rig"),
-                       ("real_scans_direct", "Real scans rendered directly (a perfect reconstruction)")):
+    rigs = [(k, f"Real scans through the simulated rig ({out[k]['rig']})") for k in out if k.startswith("real_scans_")
+            and k != "real_scans_direct"]
+    for key, title in (*rigs, ("real_scans_direct", "Real scans rendered directly (a perfect reconstruction)")):
         if key not in out:
             continue
         rs = out[key]
