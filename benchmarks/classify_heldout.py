@@ -27,6 +27,7 @@ import argparse
 import json
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -47,6 +48,12 @@ def training_seeds(manifest: dict) -> set[int]:
         if "data_seed" in rec:
             seeds.add(int(rec["data_seed"]))
     return seeds
+
+
+def error_pairs(rows: list[dict]) -> str:
+    """The wrong products' first levels, "truth -> result x count", commonest first ("none")."""
+    pairs = Counter(f"{r['truth'][:4]} -> {r['first_level'] or 'not catalogable'}" for r in rows)
+    return ", ".join(f"{k} x {v}" for k, v in pairs.most_common()) or "none"
 
 
 def main() -> None:
@@ -100,24 +107,14 @@ def main() -> None:
         lo, hi = evaluate.wilson_interval(k, n)
         lines.append(f"| {label} | {k} / {n} | {100 * share:.2f}% | {100 * lo:.2f}-{100 * hi:.2f}% |")
     errors = [r for r in res["rows"] if r["truth"] and r["truth"][:2] in ("04", "05") and r["first_level"] != r["truth"][:4]]
-    pairs: dict[str, int] = {}
-    for r in errors:
-        key = f"{r['truth'][:4]} -> {r['first_level'] or 'not catalogable'}"
-        pairs[key] = pairs.get(key, 0) + 1
-    lines += ["", f"First-level errors of families 04/05 ({len(errors)}): "
-              + (", ".join(f"{k} x {v}" for k, v in sorted(pairs.items(), key=lambda t: -t[1])) or "none") + ".", ""]
+    lines += ["", f"First-level errors of families 04/05 ({len(errors)}): {error_pairs(errors)}.", ""]
     if errors:
         lines += ["| product | truth | result | first-level confidence | sent to review |", "| --- | --- | --- | --- | --- |"]
         for r in errors:
             lines.append(f"| {r['product']} | {r['truth']} | {r['archetype'] or 'not catalogable'} | "
                          f"{r['confidence'].get('first_level', '-')} | {'yes' if r['needs_review'] else 'no'} |")
-    fam_err: dict[str, int] = {}
-    for r in res["rows"]:
-        if r["truth"] and (r["archetype"] or "")[:2] != r["truth"][:2]:
-            key = f"{r['truth'][:4]} -> {r['first_level'] or 'not catalogable'}"
-            fam_err[key] = fam_err.get(key, 0) + 1
-    lines += [f"Macro-family errors ({sum(fam_err.values())}): "
-              + (", ".join(f"{k} x {v}" for k, v in sorted(fam_err.items(), key=lambda t: -t[1])) or "none") + "."]
+    fam_err = [r for r in res["rows"] if r["truth"] and (r["archetype"] or "")[:2] != r["truth"][:2]]
+    lines += [f"Macro-family errors ({len(fam_err)}): {error_pairs(fam_err)}."]
     text = "\n".join(lines)
     print(text)
     if args.docs:

@@ -426,9 +426,8 @@ def generate(out_dir: Path, seed: int, per_first_level: int, negatives: int, var
             raise ValueError(f"no catalog products of families {', '.join(families)} in the plan")
     split = split_of(specs, seed)
     rendered = _render_all(_render_args, [(s, variants, 3.0, upright_first, support, hull_share, box_wear)
-                                                for s in specs],
-                           workers, log,
-                           chunksize=4, every=100, what="rendered {} products")
+                                          for s in specs],
+                           workers, log, chunksize=4, every=100, what="rendered {} products")
     names = ("front", "right", "top", "bottom")
     X, F, Pr, Sp, prod = [], [], [], [], []
     for s, rs in zip(specs, rendered):

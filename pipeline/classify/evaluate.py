@@ -394,6 +394,11 @@ def _interval(t: tuple | list) -> str:
     return f"{100 * lo:.1f}-{100 * hi:.1f}%"
 
 
+def _pct_interval(t: tuple | list | None) -> str:
+    """A share with its 95% interval, or "-" for a figure the set has no products for."""
+    return f"{_pct(t)}, {_interval(t)}" if t and t[1] else "-"
+
+
 def section_signature(manifest: dict[str, Any]) -> str | None:
     """sha256 of the section cue's model (its weights, means and scales) in a manifest; None without one."""
     import hashlib
@@ -420,13 +425,9 @@ def larger_heldout_lines(fig_dir: Path, manifest: dict[str, Any]) -> list[str]:
             m = r["metrics"]
             scope = (f"families {', '.join(r['families'])} of " if r.get("families") else "")
             worn = f", {float(r['box_wear']):.0%} of the boxes worn" if r.get("box_wear") else ""
-
-            def cell(t: list) -> str:
-                return f"{_pct(t)}, {_interval(t)}" if t and t[1] else "-"
-
             rows.append(f"| seed {r['seed']}, {scope}{r['per_class']} per class{worn}, augmentation seed {r['aug_seed']} "
-                        f"([{f.stem}.md]({Path(fig_dir).name}/{f.stem}.md)) | {cell(m['first_level_04_05'])} | "
-                        f"{cell(m['code'])} | {_pct(m['catalogable'])} | {_pct(m['family'])} |")
+                        f"([{f.stem}.md]({Path(fig_dir).name}/{f.stem}.md)) | {_pct_interval(m['first_level_04_05'])} | "
+                        f"{_pct_interval(m['code'])} | {_pct(m['catalogable'])} | {_pct(m['family'])} |")
         except (OSError, ValueError, KeyError, TypeError):
             continue  # a result of another format is not these models' figure
     return rows

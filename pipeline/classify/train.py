@@ -688,7 +688,7 @@ def stale_training_set(npz: Path, wanted: dict[str, Any]) -> str | None:
     diff = []
     for k, v in wanted.items():
         have = meta.get(k, 0.0 if isinstance(v, float) else None)
-        if (float(have) != float(v)) if isinstance(v, float) else (have != v):
+        if have != v:
             diff.append(f"{k} {have}, not {v}")
     return "; ".join(diff) or None
 
