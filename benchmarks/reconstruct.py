@@ -1,7 +1,7 @@
 """Reconstruction benchmark on the simulated rig: timings and surface errors, medians printed.
 
     .venv/bin/python benchmarks/reconstruct.py [--rig default|ci] [--n 5] [--seed 0] [--truth-masks] [--mode calibrated|sfm]
-                                               [--views] [--yaw] [--no-coverage]
+                                               [--views] [--yaw] [--no-coverage] [--no-limb-fit]
 
 For every product (random catalog products from ``--seed``, or the real scans with
 ``--real``): simulate a capture, run the calibrated reconstruct stage and report
@@ -135,9 +135,11 @@ FINE_SCALE = 2  # the ideal hull's truth masks, times the cameras' resolution
 
 
 def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated",
-            fine_masks: dict | None = None, coverage: bool = True, clip_silhouettes: bool = False) -> dict:
+            fine_masks: dict | None = None, coverage: bool = True, clip_silhouettes: bool = False,
+            limb_fit: bool = True) -> dict:
     cfg = ReconstructConfig(mode=mode, clip_silhouettes=clip_silhouettes)
     cfg.segment.coverage = coverage
+    cfg.segment.limb_fit = limb_fit
     exact = ReconstructConfig(tolerated_misses=0)
     cap = load_capture(cap_dir)
     views = real_views(cap_dir)
@@ -225,6 +227,7 @@ def main() -> None:
     ap.add_argument("--clip-silhouettes", action="store_true", help="cut roofs the images show no plane for where the "
                     "silhouettes allow (ReconstructConfig.clip_silhouettes)")
     ap.add_argument("--no-coverage", action="store_true", help="carve the binary masks alone (segment.coverage off): the baseline")
+    ap.add_argument("--no-limb-fit", action="store_true", help="leave out the limb fit of the boundary (segment.limb_fit off)")
     ap.add_argument("--views", action="store_true", help="also compare the orthographic views with the truth mesh's")
     ap.add_argument("--yaw", action="store_true", help="also capture each product again at another yaw and compare the views")
     args = ap.parse_args()
@@ -248,7 +251,7 @@ def main() -> None:
             simulate_capture(cap, prod, rig=args.rig, seed=args.seed + i, degradations=degr, depth=False)
             fm = fine_truth_masks(prod, args.rig, args.seed + i, FINE_SCALE, degradations=degr)
             r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode, fm, not args.no_coverage,
-                       args.clip_silhouettes)
+                       args.clip_silhouettes, not args.no_limb_fit)
             del fm
             r["product"] = Path(prod).stem if prod else r["archetype"]
             rows.append(r)
@@ -272,6 +275,7 @@ def main() -> None:
                                  depth=False)
                 cfg_b = ReconstructConfig(mode=args.mode)
                 cfg_b.segment.coverage = not args.no_coverage
+                cfg_b.segment.limb_fit = not args.no_limb_fit
                 reconstruct(capb, jobb, cfg_b)
                 make_views(jobb, ViewsConfig(color=False), capture_dir=capb)
                 r["yaw_iou"] = yaw_agreement(Path(tmp) / f"job{i}", jobb)

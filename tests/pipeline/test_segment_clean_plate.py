@@ -318,3 +318,56 @@ def test_rim_test_finds_missed_edge_pixels(tmp_path, monkeypatch):
     (fp0, fn0), (fp1, fn1) = counts[False], counts[True]
     assert fn1 < 0.95 * fn0, counts  # measured: 1488 -> 1373 missed pixels over 25 views
     assert fp1 + fn1 < fp0 + fn0, counts  # and 1311 -> 1348 false ones
+
+
+def test_limb_fit_finds_the_outline_of_a_rounded_product():
+    """A cylinder seen from the front (8x8 samples per pixel), lit from the viewing side: its
+    radiance falls towards the outline like sqrt(distance), to a few levels above the grey
+    behind it. Against the colour one pixel in, the blend reads the outline's pixels as mostly
+    background and the silhouette's edge comes out a third of a pixel inside on both sides;
+    fitted to the limb's profile it comes out within a tenth, and the pixels the product covers
+    more than half of are nearly all in the mask."""
+    from pipeline.reconstruct.hull import signed_distance_px
+    from pipeline.reconstruct.segment import SegmentConfig, clean_plate_matte
+
+    rng = np.random.default_rng(5)
+    h, w, ss, radius = 160, 220, 8, 60.0
+    yy, xx = (np.mgrid[0:h * ss, 0:w * ss] + 0.5) / ss - 0.5
+    axis = 110.0 + 0.12 * (yy - 80)  # slanted: the outline crosses the pixels at every phase
+    xc = np.abs(xx - axis)
+    inside = (xc < radius) & (yy > 30.3) & (yy < 129.6)
+    nz = np.sqrt(np.clip(1 - (xc / radius) ** 2, 0, 1))  # the normal's component towards the camera
+    limb, lit, behind = np.array((112.0, 116.0, 118.0)), np.array((222.0, 228.0, 226.0)), np.array((100.0, 100.0, 103.0))
+    radiance = np.where(inside[..., None], limb + (lit - limb) * nz[..., None], behind)
+    clean = radiance.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
+    share = inside.reshape(h, ss, w, ss).mean(axis=(1, 3))
+    img = np.clip(clean + rng.normal(0, 1.0, clean.shape), 0, 255).round().astype(np.uint8)
+    background = np.clip(behind + rng.normal(0, 1.0, clean.shape), 0, 255).round().astype(np.uint8)
+
+    rows = np.arange(45, 116)
+    centre = 110.0 + 0.12 * (rows - 80)
+
+    def edges(sd):  # where each row's signed distance crosses zero, left and right
+        out = []
+        for r in rows:
+            c = int(np.nonzero(sd[r, 120:] < 0)[0][0]) + 120
+            right = c - 1 + sd[r, c - 1] / (sd[r, c - 1] - sd[r, c])
+            c = int(np.nonzero(sd[r, :100] > 0)[0][0])
+            left = c - 1 - sd[r, c - 1] / (sd[r, c] - sd[r, c - 1])
+            out.append((left, right))
+        return np.array(out)
+
+    found = {}
+    for fit in (False, True):
+        cfg = SegmentConfig()
+        cfg.limb_fit = fit
+        mask, cov = clean_plate_matte(img, background, cfg)
+        e = edges(signed_distance_px(mask, coverage=cov))
+        found[fit] = (e[:, 0] - (centre - radius), e[:, 1] - (centre + radius), ((share > 0.5) & ~mask).sum(),
+                      ((share < 0.5) & mask).sum())
+    left, right, missed, extra = found[False]
+    assert np.median(left) > 0.25 and np.median(right) < -0.25 and missed > 20  # inside on both sides
+    left, right, missed, extra = found[True]
+    assert abs(np.median(left)) < 0.1 and abs(np.median(right)) < 0.1, (np.median(left), np.median(right))
+    assert np.percentile(np.abs(np.r_[left, right]), 90) < 0.25
+    assert missed <= 4 and extra <= 6
