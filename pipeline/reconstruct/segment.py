@@ -625,7 +625,9 @@ def clean_plate_matte(image: np.ndarray, background: np.ndarray, cfg: SegmentCon
     difference stands out of the sensor noise; a candidate region counts when it holds
     pixels well above it (hysteresis) and is not a speck against the largest region. Then,
     at full resolution in the product's box only, holes are filled and the boundary is put
-    where a pixel is half product, half background (`edge_matting`).
+    where a pixel is half product, half background (`edge_matting`); with ``coverage``, the
+    boundary pixels' shares are measured (`boundary_coverage`) and, with ``cfg.limb_fit``,
+    corrected for a rounded product's dark limb (`limb_growth`).
 
     tolerance_px : for a background that was registered to the image (not exactly aligned),
         the difference is taken to the nearest in colour of the background's pixels within this
