@@ -148,6 +148,23 @@ def project32(view: View, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uv, z
 
 
+def edges_cut_off(mask: np.ndarray) -> tuple[bool, bool, bool, bool]:
+    """Whether silhouette ``mask`` touches its image's (left, right, top, bottom) edge."""
+    m = np.asarray(mask, bool)
+    return bool(m[:, 0].any()), bool(m[:, -1].any()), bool(m[0].any()), bool(m[-1].any())
+
+
+def _beyond_cut_edges(uv: np.ndarray, cut: tuple[bool, bool, bool, bool], size: tuple[int, int]) -> np.ndarray:
+    """Points (image pixels) beyond an image edge that the silhouette runs off."""
+    w, h = size
+    u, v = uv[:, 0], uv[:, 1]
+    out = np.zeros(len(uv), bool)
+    for flag, sel in zip(cut, (u < -0.5, u > w - 0.5, v < -0.5, v > h - 0.5)):
+        if flag:
+            out |= sel
+    return out
+
+
 @dataclass
 class SilhouetteField:
     """The visual-hull signed distance field of a set of calibrated silhouettes."""
@@ -161,6 +178,12 @@ class SilhouetteField:
     misses: int = 0
     """Views a point may fall outside of and still count as inside (0: the exact visual hull;
     1 or 2 tolerate a silhouette that lost part of the product)."""
+    cut_off: list[tuple[bool, bool, bool, bool]] | None = None
+    """Per view, whether its silhouette runs off the image's (left, right, top, bottom) edge: the
+    product goes on beyond that edge, so a point projecting beyond it is not carved by that view
+    (the view has no evidence there; the others decide)."""
+    image_sizes: list[tuple[int, int]] | None = None
+    """Per view (width, height) of its image, pixels (with ``cut_off``)."""
 
     @classmethod
     def from_masks(cls, views: list[View], masks: list[np.ndarray], misses: int = 0,
@@ -171,7 +194,9 @@ class SilhouetteField:
         covs = coverage if coverage is not None else [None] * len(masks)
         with ThreadPoolExecutor(max_workers=2) as pool:  # OpenCV's distance transforms, side by side
             boxes = list(pool.map(lambda mc: signed_distance_box(mc[0], True, CROP_MARGIN_PX, mc[1]), zip(masks, covs)))
-        return cls(views=list(views), sdf_px=[b[0] for b in boxes], offsets=[(b[1], b[2]) for b in boxes], misses=misses)
+        cut = [edges_cut_off(m) for m in masks]
+        return cls(views=list(views), sdf_px=[b[0] for b in boxes], offsets=[(b[1], b[2]) for b in boxes], misses=misses,
+                   cut_off=cut, image_sizes=[(m.shape[1], m.shape[0]) for m in masks])
 
     def evaluate(self, X: np.ndarray, clamp: float) -> np.ndarray:
         """(n, 3) rig-frame points, mm -> (n,) float32 field in mm, clamped to [-clamp, clamp].
@@ -197,16 +222,21 @@ class SilhouetteField:
         idx = np.flatnonzero(X[:, 2] > -clamp)
         Xt = np.ascontiguousarray(X[idx])  # (m, 3)
         La = np.full((k, idx.size), clamp, np.float32)
-        for view, sd, (x0, y0) in zip(self.views, self.sdf_px, self.offsets):
+        cuts = self.cut_off or [None] * len(self.views)
+        sizes = self.image_sizes or [None] * len(self.views)
+        for view, sd, (x0, y0), cut, size in zip(self.views, self.sdf_px, self.offsets, cuts, sizes):
             if idx.size == 0:
                 break
             uv, z = project32(view, Xt)
+            beyond = _beyond_cut_edges(uv, cut, size) if cut is not None and any(cut) else None
             if x0 or y0:
                 uv -= np.array([x0, y0], np.float32)
-            # Beyond the box (and the image) a point is outside the silhouette.
+            # Beyond the box (and the image) a point is outside the silhouette...
             s = bilinear(sd, uv, OUTSIDE_PX)
             mm = s * (z * np.float32(1.0 / view.focal))
             mm[~(z > 0)] = -clamp
+            if beyond is not None:  # ...unless the product runs off the image there
+                mm[beyond & (z > 0)] = clamp
             for r in range(k):  # insert mm into the sorted column
                 lo = np.minimum(La[r], mm)
                 np.maximum(La[r], mm, out=mm)

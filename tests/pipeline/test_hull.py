@@ -71,6 +71,36 @@ def test_hull_against_truth_mesh(hulls, name, mean_tol, p95_tol):
     assert rec.volume > truth.volume * 0.995
 
 
+def test_a_view_the_product_runs_off_does_not_carve_beyond_its_edge(hulls, mask_capture):
+    """A product taller than some cameras' frames (a large pouch) runs off the top edge of their
+    images: a point projecting beyond that edge is not carved by those views, so the hull keeps
+    the top the other views see (carving it there cut a 286 mm pouch's top corners by 28 mm)."""
+    import dataclasses
+
+    from pipeline.reconstruct.hull import edges_cut_off
+
+    cap, masks, rec, truth = hulls["box"]
+    root = mask_capture["box"][0]
+    # crop the four views that see the product highest so its top runs off their images' top edge
+    tops = [int(np.nonzero(m.any(axis=1))[0][0]) for m in masks]
+    bottoms = [int(np.nonzero(m.any(axis=1))[0][-1]) for m in masks]
+    views, cropped = list(cap.views), list(masks)
+    for i in sorted(range(len(masks)), key=lambda i: tops[i])[:4]:
+        cut = tops[i] + (bottoms[i] - tops[i]) // 4  # a quarter of the product above the edge
+        K = cap.views[i].K.copy()
+        K[1, 2] -= cut
+        views[i] = dataclasses.replace(cap.views[i], K=K, height=cap.views[i].height - cut)
+        cropped[i] = masks[i][cut:]
+        assert edges_cut_off(cropped[i]) == (False, False, True, False)
+    cfg = ReconstructConfig(tolerated_misses=0)
+    got, _ = reconstruct_from_masks(views, cropped, cap.plate_diameter, cfg)
+    # the top is kept: the cropped views' silhouettes say nothing above their edge
+    assert abs(got.bounds[1][2] - rec.bounds[1][2]) < 0.3, (got.bounds, rec.bounds)
+    d = synth.surface_distance(got, truth)
+    assert d.mean() < 1.0 and np.percentile(d, 95) < 3.0
+    assert got.volume > truth.volume * 0.995
+
+
 def test_hull_against_ideal_hull(tmp_path, rig):
     """Implementation error: 0.5 mm carving against the same silhouettes carved at 0.25 mm."""
     prod = synth.on_plate(trimesh.creation.capsule(height=40.0, radius=18.0, count=[48, 24]))
