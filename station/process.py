@@ -7,6 +7,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, Callable
 
+from pipeline.errors import PipelineError
 from station.errors import StationError
 
 MODES = ("calibrated", "sfm")
@@ -14,6 +15,32 @@ MODES = ("calibrated", "sfm")
 
 class ProcessInputError(StationError):
     """The capture folder, the job folder or an option is not what `process` expects."""
+
+
+class StageFailure(PipelineError):
+    """A stage failed on this product with an error that is not one of the pipeline's own (a
+    fault in a library, say): its type and message, and the stage, as the job's reason."""
+
+    def __init__(self, stage: str, message: str, record: dict[str, Any]):
+        super().__init__(message)
+        self.stage = stage
+        self.record = record
+
+
+def stage_failure(stage: str, exc: BaseException) -> StageFailure:
+    """The report's ``error`` record of stage ``stage`` failing with ``exc``, as a StageFailure:
+    ``{"stage", "type", "message"}`` and, for an error that is not the pipeline's own, the
+    innermost frames of its traceback (for the developers; never shown as the reason)."""
+    import traceback
+
+    own = exc.__class__.__module__.split(".")[0] in ("pipeline", "catalog", "station", "sim", "drivers")
+    message = str(exc) or type(exc).__name__
+    if not own:
+        message = f"{type(exc).__name__}: {message}"
+    record: dict[str, Any] = {"stage": stage, "type": type(exc).__name__, "message": message}
+    if not own:
+        record["traceback"] = traceback.format_exception(type(exc), exc, exc.__traceback__, limit=-6)
+    return StageFailure(stage, f"{stage}: {message}", record)
 
 
 def link_capture(capture_dir: Path, job_dir: Path) -> None:
@@ -52,8 +79,10 @@ def process_capture(capture_dir: Path, job_dir: Path, mode: str = "calibrated", 
 
     Finished stages are kept (a job folder resumes after its last finished stage). With
     ``archetype`` the measurement uses that code instead of the classifier's. Raises
-    ProcessInputError for a bad capture folder or option, and the stages' own errors
-    (`pipeline.errors.PipelineError`) as they come.
+    ProcessInputError for a bad capture folder or option. A stage that fails leaves report.json
+    with its ``error`` (stage, type, message) beside what the stages before it found, and raises
+    its error: the stages' own (`pipeline.errors.PipelineError`) as they come, any other as a
+    `StageFailure` naming the stage.
     """
     from pipeline.stage import write_json
     from station.stages import STAGES, compose_report, finished
@@ -82,7 +111,15 @@ def process_capture(capture_dir: Path, job_dir: Path, mode: str = "calibrated", 
             continue
         if on_stage is not None:
             on_stage(st.name)
-        st.run(job_dir, settings)
+        try:
+            st.run(job_dir, settings)
+        except Exception as exc:
+            failure = stage_failure(st.name, exc)
+            report = compose_report(job_dir, stages, error=failure.record)
+            write_json(job_dir / "report.json", report)
+            if isinstance(exc, PipelineError):
+                raise
+            raise failure from exc
     report = compose_report(job_dir, stages)
     write_json(job_dir / "report.json", report)
     return report

@@ -262,8 +262,11 @@ def measured_overlays(job_dir: Path) -> dict[str, list[dict[str, Any]]]:
     return out
 
 
-def compose_report(job_dir: Path, stages: list[Stage], job: dict[str, Any] | None = None) -> dict[str, Any]:
-    """``report.json`` of a job whose stages have finished.
+def compose_report(job_dir: Path, stages: list[Stage], job: dict[str, Any] | None = None,
+                   error: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``report.json`` of a job whose stages have finished, or of one where a stage failed:
+    ``error`` (``{"stage", "type", "message"}``) is then the report's ``error``, the job needs
+    review with that stage as its reason, and ``failed_stage`` names it.
 
     A stage that writes ``report.json`` itself wins; otherwise the report gathers the
     ``results`` of every stage's ``stage.json`` (keys ``catalogable``, ``archetype``,
@@ -315,6 +318,12 @@ def compose_report(job_dir: Path, stages: list[Stage], job: dict[str, Any] | Non
     own = _read(job_dir / "report.json")
     if own and own.get("written_by") != "station":
         return own
+    if error is not None:
+        report["error"] = error
+        report["failed_stage"] = error.get("stage")
+        report["needs_review"] = True
+        if error.get("stage") not in report["review_reasons"]:
+            report["review_reasons"].append(error.get("stage"))
     report["written_by"] = "station"
     report["written_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     if job:

@@ -210,6 +210,18 @@ class Worker:
             reason = f"{type(exc).__name__}: {reason}"
             log.error("job %s stage %s:\n%s", job_id, st.name, traceback.format_exc())
         timings = dict(timings, **{st.name: round(dt, 3)})
+        if st.name != "capture":
+            # the report keeps what the stages before found, with the failure named
+            from station.process import stage_failure
+
+            try:
+                job = self.store.get(job_id)
+                job_dir = Path(job.folder)
+                if job_dir.is_dir():
+                    write_json(job_dir / "report.json", compose_report(job_dir, self.stages, job.public(),
+                                                                       error=stage_failure(st.name, exc).record))
+            except Exception:  # noqa: BLE001 - the job's state below is what must not be lost
+                log.exception("report of failed job %s", job_id)
         self.store.update(job_id, state="failed", error=f"{st.name}: {reason}", failed_stage=st.name,
                           failed_device=device, next_stage=st.name, timings=timings, worker=None,
                           heartbeat_at=None, finished_at=time.time())

@@ -33,7 +33,8 @@ from catalog.model import GLTF_FROM_PRODUCT  # glTF: metres, Y up
 from pipeline.errors import PipelineError, StageInputError
 from pipeline.stage import StageConfig, open_stage, option, read_stage, write_json
 
-__all__ = ["ModelConfig", "ModelError", "build_model", "model_from_measurements", "lod_meshes", "write_glb"]
+__all__ = ["ModelConfig", "ModelError", "build_model", "model_from_measurements", "model_with_fallbacks", "lod_meshes",
+           "write_glb"]
 
 STAGE = "model"
 
@@ -76,32 +77,96 @@ def _nearest_valid(arch, params: dict[str, float], free_sizes: bool = False) -> 
     return out, notes
 
 
-def model_from_measurements(doc: dict[str, Any]):
-    """(catalog Model, warnings) from a measurements document (measure stage)."""
+def model_from_measurements(doc: dict[str, Any], solid: bool = True):
+    """(catalog Model, warnings) from a measurements document (measure stage).
+
+    A rotational product is revolved from its measured profile; where the CAD kernel cannot
+    revolve that profile (a figurine's outline can cross itself), the archetype is built from
+    its measured parameters instead, as a product that is not rotational would be. The
+    parameters are built as measured, or brought to the nearest valid values where the builder
+    cannot make them. With ``solid`` each build must also give the CAD kernel's solid (the STEP
+    export needs it). Raises ModelError when none of these builds."""
     import catalog
 
     code = doc["archetype"]
+    notes: list[str] = []
     if doc.get("rotational") and doc.get("profile"):
         prof = np.asarray(doc["profile"], float)
-        return catalog.revolve(prof), []
+        try:
+            model = catalog.revolve(prof)
+            _check_model(model, solid)
+            return model, []
+        except (catalog.CatalogError, ModelError) as exc:
+            notes.append(f"the measured profile cannot be revolved ({exc}): built from archetype {code}'s parameters")
     arch = catalog.get(code)
     measured = {k: float(v) for k, v in doc["parameters"].items()}
+    bad = sorted(k for k, v in measured.items() if not np.isfinite(v))
+    if bad:
+        raise ModelError(f"archetype {code} cannot be built: the measurement gave no value for {', '.join(bad)}")
     rotational = bool(doc.get("rotational"))
-    params, notes = _nearest_valid(arch, measured, free_sizes=True)
+    params, size_notes = _nearest_valid(arch, measured, free_sizes=True)
     try:
         model = arch.build(params, rotational=rotational, free_sizes=True)
-        failure = None if model.mesh.is_watertight and model.mesh.volume > 0 else "the model is not a closed solid"
-    except Exception as exc:  # noqa: BLE001 - any failure at the measured sizes falls back to the ranges
-        model, failure = None, f"{type(exc).__name__}: {exc}"
+        _check_model(model, solid)
+        failure = None
+    except (catalog.CatalogError, ModelError) as exc:  # at the measured sizes: fall back to the ranges
+        model, failure = None, str(exc)
     clamped, clamp_notes = _nearest_valid(arch, measured)
-    if model is not None and (failure is None or clamped == params):
-        return model, notes
-    if clamped != params:  # the builder cannot make the measured sizes: every parameter within its range
-        notes = clamp_notes + [f"built within the catalog's ranges: at the measured sizes {failure}"]
+    if model is not None:
+        return model, notes + size_notes
+    notes += clamp_notes + [f"built within the catalog's ranges: at the measured sizes {failure}"]
     try:
-        return arch.build(clamped, rotational=rotational), notes
-    except catalog.CatalogError as exc:
-        raise ModelError(f"archetype {code} cannot be built from the measured parameters: {exc}") from exc
+        model = arch.build(clamped, rotational=rotational)
+        _check_model(model, solid)
+    except (catalog.CatalogError, ModelError) as exc:
+        raise ModelError(f"archetype {code} cannot be built from the measured parameters, nor from the nearest "
+                         f"valid ones: {exc}") from exc
+    return model, notes
+
+
+def _check_model(model, solid: bool = True) -> None:
+    """Raise ModelError unless the model's mesh is a closed solid (and, with ``solid``, the CAD
+    kernel makes its solid: the STEP export needs it)."""
+    import catalog
+
+    mesh = model.mesh
+    if not (mesh.is_watertight and mesh.volume > 0):
+        raise ModelError("the model's mesh is not a closed solid")
+    if solid:
+        try:
+            model.solid
+        except catalog.CatalogError as exc:
+            raise ModelError(f"the CAD kernel cannot make the solid: {exc}") from exc
+        except Exception as exc:  # noqa: BLE001 - OCC's own failures (StdFail_NotDone, ...) carry no common base
+            raise ModelError(f"the CAD kernel cannot make the solid: {type(exc).__name__}: {exc}") from exc
+
+
+def model_with_fallbacks(doc: dict[str, Any], others: list[dict[str, Any]] = (), solid: bool = True) -> tuple[Any, list[str], dict[str, Any]]:
+    """(model, warnings, the measurements document it was built from): the measured archetype
+    (`model_from_measurements`: its profile, its parameters, the nearest valid ones), else each
+    of the other measured candidates ``others`` in turn (the measure stage's order). Raises
+    ModelError naming every failure when nothing builds."""
+    failures = []
+    for i, d in enumerate([doc, *others]):
+        try:
+            model, notes = model_from_measurements(d, solid)
+        except (ModelError, KeyError, ValueError) as exc:
+            failures.append(f"{d.get('archetype')}: {exc}")
+            continue
+        if i:
+            notes = [f"archetype {doc.get('archetype')} could not be built ({'; '.join(failures)}): built as the "
+                     f"next candidate, {d['archetype']}"] + notes
+        return model, notes, d
+    raise ModelError("no model could be built: " + "; ".join(failures))
+
+
+def _other_candidates(job_dir: Path, chosen: str | None) -> list[dict[str, Any]]:
+    """The measure stage's other measured candidates (``measure/candidates.json``), best first."""
+    try:
+        docs = json.loads((job_dir / "measure" / "candidates.json").read_text())
+    except (OSError, ValueError):
+        return []
+    return [d for d in docs if isinstance(d, dict) and d.get("archetype") not in (None, chosen) and "parameters" in d]
 
 
 def lod_meshes(mesh: trimesh.Trimesh, budgets) -> dict[int, trimesh.Trimesh]:
@@ -153,8 +218,13 @@ def build_model(job_dir: Path, config: ModelConfig | None = None) -> dict[str, A
     pose = pose @ shift
     with open_stage(job_dir, STAGE, inputs={"measurements": str(mpath), "views": str(vj)}, config=cfg) as st:
         with st.timed("build"):
-            model, notes = model_from_measurements(doc)
+            others = _other_candidates(job_dir, doc.get("archetype"))
+            model, notes, built = model_with_fallbacks(doc, others, cfg.step)
             mesh = model.mesh
+        if built is not doc:
+            st.results.update({"archetype": built["archetype"], "rotational": bool(model.rotational),
+                               "parameters": built["parameters"], "needs_review": True})
+            doc = built
         for n in notes:
             st.warn(n)
         formats = ("step", "glb", "obj", "stl") if cfg.step else ("glb", "obj", "stl")

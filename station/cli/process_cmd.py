@@ -32,7 +32,7 @@ def process(
     except (StageInputError, CaptureError, ConfigError) as exc:
         fail(str(exc), EXIT_BAD_INPUT)
     except PipelineError as exc:
-        fail(str(exc), EXIT_FAILURE)
+        fail(_failure_message(exc, out), EXIT_FAILURE)
     if json_out:
         emit_json(report)
     else:
@@ -40,3 +40,19 @@ def process(
         typer.echo(f"{report.get('archetype') or 'not catalogable'}: report {out / 'report.json'} ({t:.1f} s)")
     if report.get("catalogable") is False:
         raise typer.Exit(EXIT_NOT_CATALOGABLE)
+
+
+def _failure_message(exc: Exception, out: Path) -> str:
+    """The stage that failed and its error, and where its report is (a failed stage leaves one)."""
+    import json
+
+    path = out / "report.json"
+    try:
+        err = json.loads(path.read_text()).get("error") or {}
+    except (OSError, ValueError):
+        return str(exc)
+    stage = err.get("stage")
+    msg = str(exc)
+    if stage and not msg.startswith(f"{stage}: "):
+        msg = f"{stage}: {msg}"
+    return f"{msg} (the report, with what the stages before found: {path})"

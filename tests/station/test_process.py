@@ -62,3 +62,85 @@ def test_process_bad_input(tmp_path):
 def test_process_unknown_archetype(capture, tmp_path):
     r = station("process", str(capture), "--out", str(tmp_path / "job"), "--archetype", "029999")
     assert r.returncode == 2 and "nearest valid codes" in r.stderr
+
+
+@pytest.fixture(scope="module")
+def processed(capture, tmp_path_factory) -> Path:
+    job = tmp_path_factory.mktemp("processed") / "job"
+    r = station("process", str(capture), "--out", str(job), "--archetype", "020101")
+    assert r.returncode == 0, r.stderr
+    return job
+
+
+def _remodel_with(processed: Path, tmp_path: Path, **changes) -> Path:
+    """A copy of the processed job whose measurements are changed, its model and validation gone."""
+    import shutil
+
+    job = tmp_path / "job"
+    shutil.copytree(processed, job, symlinks=True)
+    for d in ("model", "validate"):
+        shutil.rmtree(job / d)
+    (job / "report.json").unlink()
+    doc = json.loads((job / "measure" / "measurements.json").read_text())
+    doc.update(changes)
+    (job / "measure" / "measurements.json").write_text(json.dumps(doc))
+    return job
+
+
+def test_a_product_the_cad_kernel_cannot_build_gets_a_report_not_a_traceback(processed, capture, tmp_path):
+    """A diverged fit (no finite value) cannot be built at the measured nor the nearest valid
+    parameters, and no other candidate was measured: the chain ends with report.json naming the
+    model stage's error, exit 1, and no traceback."""
+    doc = json.loads((processed / "measure" / "measurements.json").read_text())
+    job = _remodel_with(processed, tmp_path, parameters={**doc["parameters"], "depth": float("nan")})
+    r = station("process", str(capture), "--out", str(job), "--archetype", "020101")
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr and "Traceback" not in r.stdout
+    assert "model: " in r.stderr and "no value for depth" in r.stderr and "report.json" in r.stderr
+    report = json.loads((job / "report.json").read_text())
+    assert report["failed_stage"] == "model" and report["needs_review"] is True
+    assert report["error"]["stage"] == "model" and "depth" in report["error"]["message"]
+    assert "traceback" not in report["error"]  # the pipeline's own error: its message says it all
+    # what was found before the failure is kept in the report
+    assert report["archetype"] == "020101" and set(report["parameters"]) >= {"width", "height"}
+    assert not (job / "model" / "stage.json").exists()
+
+
+def test_a_profile_the_kernel_cannot_revolve_is_built_from_the_parameters(processed, capture, tmp_path):
+    """A rotational product whose measured profile crosses itself (a figurine's outline) is built
+    from its archetype's parameters instead, with a warning; the model is a closed solid."""
+    import catalog
+
+    params = catalog.get("040101").defaults()
+    crossing = [[10.0, 0.0], [30.0, 40.0], [5.0, 40.0], [25.0, 30.0], [12.0, 100.0]]
+    job = _remodel_with(processed, tmp_path, archetype="040101", rotational=True, profile=crossing,
+                        parameters=params)
+    with pytest.raises(catalog.BuildError):
+        catalog.revolve(crossing)
+    r = station("process", str(capture), "--out", str(job), "--archetype", "020101")
+    assert r.returncode == 0, r.stderr
+    report = json.loads((job / "report.json").read_text())
+    assert "error" not in report
+    assert any("cannot be revolved" in w for w in report["warnings"]), report["warnings"]
+    stl = trimesh.load(job / report["outputs"]["stl"])
+    assert stl.is_watertight
+    assert np.isclose(stl.extents[2], params["height"], atol=0.1)
+    assert (job / report["outputs"]["step"]).stat().st_size > 0
+
+
+def test_a_build_failure_falls_back_to_the_next_measured_candidate():
+    """The chosen candidate cannot be built: the next candidate the measure stage measured is,
+    and the warning names both; with nothing buildable the error names every failure."""
+    import catalog
+    from pipeline.model import ModelError, model_with_fallbacks
+
+    box = catalog.get("020101").defaults()
+    bottle = catalog.get("040101").defaults()
+    chosen = {"archetype": "020101", "rotational": False, "parameters": {**box, "width": float("nan")}}
+    other = {"archetype": "040101", "rotational": False, "parameters": bottle}
+    model, notes, built = model_with_fallbacks(chosen, [other], solid=False)
+    assert built is other and model.code == "040101"
+    assert "020101 could not be built" in notes[0] and "040101" in notes[0]
+    assert np.isclose(model.mesh.extents[2], bottle["height"], atol=0.1)
+    with pytest.raises(ModelError, match="020101: .*width.*; 040101: .*height"):
+        model_with_fallbacks(chosen, [{**other, "parameters": {**bottle, "height": float("inf")}}], solid=False)
