@@ -135,7 +135,7 @@ def measure_initial(arch, F: Profile, S: Profile, cost=None) -> Initial:
     if fam == "01":
         _envelope(arch, F, S, H, step, ini)
     elif fam == "02":
-        _box(arch, F, S, H, step, ini)
+        _box(arch, F, S, H, step, ini, cost)
     elif fam == "03":
         _tube(arch, F, S, H, step, ini)
         if cost is not None:  # where the body eases into the crimp is a weak feature
@@ -179,14 +179,15 @@ def _envelope(arch, F, S, H, step, ini):
             ini.trace["seal_height"]["feature"] += "; mean with the bottom band"
 
 
-def _box(arch, F, S, H, step, ini):
+def _box(arch, F, S, H, step, ini, cost=None):
     code = arch.code
-    s = F.mm_per_px
     ch = slope_changes(F, step, 2.0, H - 2.0, thresh=0.1)
     z_wall = ch[0][0] if ch else 0.8 * H
-    body_hi = z_wall if code in ("020103", "020104") else H
-    ini.set("width", 2 * F.mean_over(0.05 * body_hi, 0.95 * body_hi), "front", "median half-width of the walls x 2")
-    ini.set("depth", 2 * S.mean_over(0.05 * body_hi, 0.95 * body_hi), "right", "median half-depth of the walls x 2")
+    if code in ("020103", "020104"):
+        _lidded_box(arch, F, S, H, step, ini, cost, ch)
+        return
+    ini.set("width", 2 * F.mean_over(0.05 * H, 0.95 * H), "front", "median half-width of the walls x 2")
+    ini.set("depth", 2 * S.mean_over(0.05 * H, 0.95 * H), "right", "median half-depth of the walls x 2")
     if code == "020201":
         # faces bowing out most at mid-height: the corners show at the base and the top rows
         for size, bulge, P, view in (("width", "bulge_side", F, "front"), ("depth", "bulge_front", S, "right")):
@@ -196,14 +197,54 @@ def _box(arch, F, S, H, step, ini):
             ini.set(bulge, max(mid - ends, 0.0), view, "half-size at mid-height minus at the edges", H / 2)
     elif code == "020102":
         ini.set("corner_radius", 5.0, "top", "rounded corner of the top outline (fitted)")
-    elif code == "020103":
-        ini.set("lid_height", H - z_wall, "front", "first slope change walking up: the lid starts", z_wall)
-        ini.set("lid_top_width", 2 * end_value(F, z_wall + step * s, H - 1.0, H), "front", "taper line at the top edge x 2", H)
-        cs = slope_changes(S, step, 2.0, H - 2.0, thresh=0.1)
-        zs = cs[0][0] if cs else z_wall
-        ini.set("lid_top_depth", 2 * end_value(S, zs + step * s, H - 1.0, H), "right", "taper line at the top edge x 2", H)
-    elif code == "020104":
-        ini.set("lid_height", H - z_wall, "front", "first slope change walking up: the arch starts", z_wall)
+
+
+#: A lid's foot is searched among this many evenly spread heights besides the slope changes.
+LID_GRID = 16
+
+
+def _lid_values(code: str, F: Profile, S: Profile, H: float, step: int, z_wall: float) -> dict[str, float]:
+    """A lidded box's first values with the walls' top (the lid's foot) at ``z_wall``."""
+    s = F.mm_per_px
+    v = {"width": 2 * F.mean_over(0.05 * z_wall, 0.95 * z_wall), "depth": 2 * S.mean_over(0.05 * z_wall, 0.95 * z_wall),
+         "lid_height": H - z_wall}
+    if code == "020103":
+        v["lid_top_width"] = 2 * end_value(F, z_wall + step * s, H - 1.0, H)
+        v["lid_top_depth"] = 2 * end_value(S, z_wall + step * s, H - 1.0, H)
+    return v
+
+
+def _lidded_box(arch, F, S, H, step, ini, cost, ch) -> None:
+    """A box with a tapered or arched lid: the lid's foot is where the walls end. On a
+    reconstruction the first slope change walking up can be the hull's bevel at the base, so
+    (given the refinement's ``cost``) every slope change of the front profile and an even grid of
+    heights are tried as the foot, each with the sizes read below it, and the one whose model fits
+    the silhouettes best is kept."""
+    code = arch.code
+    what = "lid" if code == "020103" else "arch"
+    first = ch[0][0] if ch else 0.8 * H
+    how = f"first slope change walking up: the {what} starts"
+    z_wall, vals = first, _lid_values(code, F, S, H, step, first)
+    if cost is not None:
+        lo = max(2.0, H - 120.0)
+        feet = {round(z, 3) for z, _ in ch} | {round(float(z), 3) for z in np.linspace(lo, H - 3.0, LID_GRID)}
+        base = arch.defaults()
+        best_c = cost({**base, **ini.values, **vals})
+        for z in sorted(feet):
+            if not 2.0 <= z <= H - 3.0:
+                continue
+            v = _lid_values(code, F, S, H, step, z)
+            c = cost({**base, **ini.values, **v})
+            if c < best_c:
+                z_wall, vals, best_c = z, v, c
+        if z_wall != first:
+            how = f"the {what}'s foot among the front profile's slope changes and {LID_GRID} heights, by the silhouette residual"
+    ini.set("width", vals["width"], "front", "median half-width of the walls x 2")
+    ini.set("depth", vals["depth"], "right", "median half-depth of the walls x 2")
+    ini.set("lid_height", vals["lid_height"], "front", how, z_wall)
+    if code == "020103":
+        ini.set("lid_top_width", vals["lid_top_width"], "front", "taper line at the top edge x 2", H)
+        ini.set("lid_top_depth", vals["lid_top_depth"], "right", "taper line at the top edge x 2", H)
 
 
 def _tube(arch, F, S, H, step, ini):
