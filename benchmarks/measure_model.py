@@ -54,7 +54,7 @@ def one(code: str, params: dict | None, mesh, rotational, work: Path) -> dict:
     views = load_views(work)
     t0, c0 = time.perf_counter(), time.process_time()
     doc = measure(views, code, rotational=rotational)
-    model, _ = model_from_measurements(doc)
+    model, _ = model_from_measurements(doc, solid=False)
     m = model.mesh
     write_glb(m, work / "model.glb")
     t, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -182,7 +182,7 @@ def kit(real: Path, product_pose) -> None:
                         best = doc
         if best is None:
             continue
-        m, _ = model_from_measurements(best)
+        m, _ = model_from_measurements(best, solid=False)
         m = m.mesh.copy()
         m.apply_translation([*best["silhouette"]["centre_offset_mm"], 0.0])
         _, d = deviation(mesh, m)

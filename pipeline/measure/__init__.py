@@ -51,7 +51,8 @@ from pipeline.measure.fit import _rows, profile_residual, refine, refine_diagona
 from pipeline.measure.silhouette import Profile, View, load_views, product_blob, top_radial, vertical_profile
 from pipeline.stage import StageConfig, open_stage, option, write_json
 
-__all__ = ["MeasureConfig", "measure_views", "measure", "measure_candidate", "measure_candidates", "choose_candidate", "MeasureError", "EmptyViewError", "CutOffError",
+__all__ = ["MeasureConfig", "measure_views", "measure", "measure_candidate", "measure_candidates", "choose_candidate",
+           "candidate_order", "MeasureError", "EmptyViewError", "CutOffError",
            "UnmeasurableError", "revolve_profile", "top_rim", "recessed_lid"]
 
 STAGE = "measure"
@@ -74,6 +75,7 @@ class MeasureConfig(StageConfig):
     rim_min_mm: float = option(0.4, "Least radius by which a rim stands out from the wall below it, mm.", min=0.05, max=10.0)
     rim_max_mm: float = option(10.0, "Tallest rim band at the top, mm.", min=1.0, max=50.0)
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
+    choice: str = option("calibrated", "How the candidate archetypes are weighed (`candidate_order`): 'calibrated', the conditional logit fitted on rig captures (pipeline/measure/choice.json, `benchmarks/measure_rig.py --fit-choice`), or 'weighted', the hand-set weights below.", choices=("calibrated", "weighted"))
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
     fit_weight_per_mm: float = option(20.0, "Choosing among the classifier's candidates (`choose_candidate`): each scores ln(probability) - this x its front/side profile residual (mm RMS) - `top_weight_per_mm` x its top outline residual; a profile fit 0.1 mm worse costs a factor e^2 = 7.4 in the classifier's odds. Set on exact views and on reconstructions (docs/classifier.md, section The station's choice).", min=0.0, max=1000.0)
     require_features: bool = option(True, "Choosing among the candidates, leave out those whose measured parameters do not show the features that tell their archetype from its neighbours (the catalog's sampling predicate: bulges, domes, tapers of at least max(3 mm, 2%)), unless none does.")
@@ -584,41 +586,15 @@ NESTED_MARGIN_MM = 0.005
 """A simpler archetype whose profile residual is within 10% + 0.005 mm of a more complex one's fits
 as well: nested fits of the same silhouettes end that far apart (a 4-profile bottle fitted as 4 and
 as 5 profiles: 0.0242 and 0.0230 mm RMS)."""
+NESTED_TOP_MARGIN_MM = 0.05
+"""...and whose top outline residual is within 10% + 0.05 mm of its own: the sections must fit as
+well (a one-profile bottle's ellipse is not a five-profile bottle's superellipse, though the
+profiles of both fit)."""
 
 
-def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
-    """Index of the candidate archetype to keep, from each candidate's measurement.
-
-    ``fits``: per candidate ``{"archetype", "p" (classifier probability), "profile_rms_mm" (the
-    refinement residual of the front/side profiles), "top_rms_mm" (`top_outline_rms`, None when
-    the outline cannot be compared), "rms_mm" (both combined), "parameters" (count)}``, or
-    ``{"error": ...}`` when it could not be measured.
-
-    Each measured candidate scores ``ln max(p, min_candidate_p) - fit_weight_per_mm x
-    profile_rms_mm - top_weight_per_mm x top_rms_mm``: the classifier's odds weighed by how well the archetype's
-    model fits the silhouettes. The profiles carry the first-level features (where the profiles
-    stand, straight or smooth walls) and fit the right archetype to a few hundredths of a mm on
-    exact views; the top outline tells sections apart (an ellipse from a rounded rectangle) but
-    is noisier, so it weighs less. A candidate without a top residual takes the worst of the
-    others' (an outline that cannot be checked earns nothing).
-
-    With `require_features`, a candidate whose measured parameters fail its archetype's sampling
-    predicate (`shows_features`) is left out when another passes, unless every one that passes
-    fits worse than the best fit by more than `feature_release_mm` (in mm of profile residual,
-    the top outline's weighed as in the score).
-
-    Then Occam's rule: an archetype with more parameters can fit whatever a simpler one of the
-    same family and apical part fits (a 5-profile bottle with one profile on the line through
-    its neighbours is a 4-profile bottle), so among the candidates of the best one's family and
-    second level whose profile residual is no larger than its own (within the refinement's own
-    scatter, `NESTED_TOLERANCE` and `NESTED_MARGIN_MM`), the one with the fewest parameters is
-    kept. Remaining ties go to the higher score.
-    """
+def _legacy_scores(fits: list[dict[str, Any]], ok: list[int], cfg: MeasureConfig) -> tuple[dict[int, float], list[int]]:
+    """The hand-weighted score (``choice = "weighted"``) and the candidates it considers."""
     import math
-
-    ok = [i for i, f in enumerate(fits) if "rms_mm" in f]
-    if not ok:
-        return 0
 
     def prof(i: int) -> float:
         return fits[i].get("profile_rms_mm", fits[i]["rms_mm"])
@@ -641,16 +617,87 @@ def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
             if min(misfit(i, w) for i in shown) <= min(misfit(i, w) for i in ok) + cfg.fit_weight_per_mm * cfg.feature_release_mm:
                 ok = shown
     worst_top = worst_top_of(ok)
+    return {i: math.log(max(fits[i].get("p", 0.0), cfg.min_candidate_p)) - misfit(i, worst_top) for i in ok}, ok
 
-    def score(i: int) -> float:
-        return math.log(max(fits[i].get("p", 0.0), cfg.min_candidate_p)) - misfit(i, worst_top)
 
-    k = max(ok, key=lambda i: (score(i), -fits[i].get("parameters", 0)))
+def candidate_scores(fits: list[dict[str, Any]], cfg: MeasureConfig) -> tuple[dict[int, float], list[int]]:
+    """(candidate index -> score, the indices the choice considers) under ``cfg.choice``."""
+    ok = [i for i, f in enumerate(fits) if "rms_mm" in f and not f.get("error")]
+    if cfg.choice == "calibrated":
+        from pipeline.measure.choice import load_choice
+
+        model = load_choice()
+        if model is not None:
+            sc = model.scores(fits)
+            return {i: sc[i] for i in ok if sc[i] is not None}, ok
+    return _legacy_scores(fits, ok, cfg)
+
+
+def candidate_order(fits: list[dict[str, Any]], cfg: MeasureConfig) -> list[int]:
+    """The measured candidates' indices, the one to keep first, then by score.
+
+    Scores come from the calibrated choice (`pipeline.measure.choice`, ``choice =
+    "calibrated"``) or the hand-weighted one (``"weighted"``: ln max(p, min_candidate_p) -
+    fit_weight_per_mm x profile residual - top_weight_per_mm x top residual, with
+    `require_features`). Then two rules:
+
+    - a candidate measured with shape parameters outside their ranges or constraints loses to
+      any that fits (profile residual under ``max_rms_mm``) within them (a five-profile bottle
+      whose twelve parameters are out of range fits a pouch's hull, yet is no bottle);
+    - Occam's rule: an archetype with more parameters can fit whatever a simpler one of the same
+      family and apical part fits (a 5-profile bottle with one profile on the line through its
+      neighbours is a 4-profile bottle), so among the candidates of the best one's family and
+      second level whose profile and top residuals are no larger than its own (within the
+      refinement's own scatter, `NESTED_TOLERANCE`, `NESTED_MARGIN_MM`, `NESTED_TOP_MARGIN_MM`),
+      the one with the fewest parameters is kept.
+    """
+    from pipeline.measure.choice import out_of_range
+
+    scores, ok = candidate_scores(fits, cfg)
+    if not scores:
+        return []
+
+    def prof(i: int) -> float:
+        return fits[i].get("profile_rms_mm", fits[i]["rms_mm"])
+
+    def shape_bad(i: int) -> int:
+        if "shape_out_of_range" in fits[i]:
+            return int(fits[i]["shape_out_of_range"])
+        try:
+            return out_of_range(fits[i]["archetype"], fits[i].get("measured") or {})[0]
+        except Exception:  # noqa: BLE001 - an unknown archetype is as bad as out of range
+            return 1
+
+    pool = list(scores)
+    fitting = [i for i in pool if shape_bad(i) == 0 and prof(i) <= cfg.max_rms_mm]
+    if fitting:
+        pool = [i for i in pool if shape_bad(i) == 0]
+    k = max(pool, key=lambda i: (scores[i], -fits[i].get("parameters", 0)))
     code = fits[k]["archetype"] or ""
     limit = prof(k) * (1 + NESTED_TOLERANCE) + NESTED_MARGIN_MM
-    near = [i for i in ok if (fits[i]["archetype"] or "")[:2] == code[:2] and (fits[i]["archetype"] or "")[4:] == code[4:]
-            and prof(i) <= limit]
-    return min(near, key=lambda i: (fits[i].get("parameters", 0), -score(i)))
+    top_k = fits[k].get("top_rms_mm")
+
+    def top_as_good(i: int) -> bool:
+        t = fits[i].get("top_rms_mm")
+        return top_k is None or (t is not None and t <= top_k * (1 + NESTED_TOLERANCE) + NESTED_TOP_MARGIN_MM)
+
+    near = [i for i in pool if (fits[i]["archetype"] or "")[:2] == code[:2] and (fits[i]["archetype"] or "")[4:] == code[4:]
+            and prof(i) <= limit and top_as_good(i)]
+    k = min(near, key=lambda i: (fits[i].get("parameters", 0), -scores[i]))
+    return [k] + sorted((i for i in scores if i != k), key=lambda i: -scores[i])
+
+
+def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
+    """Index of the candidate archetype to keep (`candidate_order`'s first; 0 when none could
+    be measured).
+
+    ``fits``: per candidate ``{"archetype", "p" (classifier probability), "profile_rms_mm" (the
+    refinement residual of the front/side profiles), "top_rms_mm" (`top_outline_rms`, None when
+    the outline cannot be compared), "rms_mm" (both combined), "parameters" (count),
+    "shows_features", "measured" (the parameters)}``, or ``{"error": ...}`` when it could not be
+    measured."""
+    order = candidate_order(fits, cfg)
+    return order[0] if order else 0
 
 
 def measure_candidate(views: dict[str, View], code: str, p: float, cfg: MeasureConfig,
@@ -663,9 +710,18 @@ def measure_candidate(views: dict[str, View], code: str, p: float, cfg: MeasureC
     top_rms = top_outline_rms(views, code, d)
     rms = prof_rms if top_rms is None else float(np.hypot(prof_rms, top_rms))
     return d, {"archetype": code, "p": p, "rms_mm": round(rms, 4), "profile_rms_mm": prof_rms,
+               "profile_p95_mm": d["refinement"]["p95_mm"], "profile_max_mm": d["refinement"]["max_mm"],
                "top_rms_mm": None if top_rms is None else round(top_rms, 4), "parameters": len(d["parameters"]),
+               "out_of_range": sum(1 for m in d["measurements"] if not m["in_range"]),
+               **dict(zip(("shape_out_of_range", "size_out_of_range"), _out_of_range(code, d["parameters"]))),
                "measured": {k: round(float(v), 4) for k, v in d["parameters"].items()},
                "shows_features": shows_features(code, d["parameters"], cfg.feature_scale)}
+
+
+def _out_of_range(code: str, params: dict[str, float]) -> tuple[int, int]:
+    from pipeline.measure.choice import out_of_range
+
+    return out_of_range(code, params)
 
 
 def shows_features(code: str, params: dict[str, float], scale: float = 1.0) -> bool | None:
@@ -805,7 +861,8 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
             if all(d is None for d in docs):
                 raise MeasureError("none of the candidate archetypes could be measured: "
                                    + "; ".join(f"{f['archetype']}: {f['error']}" for f in fits))
-            k = choose_candidate(fits, cfg)
+            order = candidate_order(fits, cfg)
+            k = order[0] if order else 0
             doc = docs[k]
         if len(codes) > 1:
             st.results["candidates"] = fits
@@ -818,6 +875,14 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
         doc.pop("_profiles", None)
         write_json(st.dir / "measurements.json", doc)
         st.outputs["measurements"] = "measurements.json"
+        if len(codes) > 1:
+            # the other measured candidates, best first: the model stage's fallbacks when the
+            # chosen one cannot be built
+            others = [docs[i] for i in order[1:] if docs[i] is not None]
+            for d in others:
+                d.pop("_profiles", None)
+            write_json(st.dir / "candidates.json", others)
+            st.outputs["candidates"] = "candidates.json"
         st.results.update({"archetype": code, "rotational": doc["rotational"], "parameters": doc["parameters"],
                            "needs_review": doc["needs_review"], "rms_mm": doc["refinement"]["rms_mm"]})
         for r in doc["review_reasons"]:

@@ -323,7 +323,7 @@ def test_choose_candidate_weighs_the_classifier_odds_by_the_fit():
     from pipeline.measure import MeasureConfig
     from pipeline.measure import choose_candidate
 
-    cfg = MeasureConfig()
+    cfg = MeasureConfig(choice="weighted")  # the hand-weighted score
 
     def fit(code, p, prof, top, n):
         return {"archetype": code, "p": p, "profile_rms_mm": prof, "top_rms_mm": top,
@@ -343,7 +343,7 @@ def test_choose_candidate_weighs_the_classifier_odds_by_the_fit():
     assert choose_candidate([bottle, tube], cfg) == 1
     tube["profile_rms_mm"] = 0.30
     assert choose_candidate([bottle, tube], cfg) == 0
-    assert choose_candidate([bottle, dict(tube, profile_rms_mm=0.154)], MeasureConfig(min_candidate_p=1e-6)) == 0
+    assert choose_candidate([bottle, dict(tube, profile_rms_mm=0.154)], MeasureConfig(choice="weighted", min_candidate_p=1e-6)) == 0
 
 
 def test_shows_features_reads_the_catalog_predicate():
@@ -371,7 +371,7 @@ def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
     from pipeline.measure import MeasureConfig
     from pipeline.measure import choose_candidate
 
-    cfg = MeasureConfig()
+    cfg = MeasureConfig(choice="weighted")  # the hand-weighted score
     fits = [{"archetype": "040503", "p": 0.77, "profile_rms_mm": 0.0318, "top_rms_mm": 0.174, "rms_mm": 0.177, "parameters": 16},
             {"archetype": "040403", "p": 0.20, "profile_rms_mm": 0.0318, "top_rms_mm": 0.174, "rms_mm": 0.177, "parameters": 13},
             {"archetype": "040303", "p": 0.03, "profile_rms_mm": 0.0318, "top_rms_mm": 0.174, "rms_mm": 0.177, "parameters": 10}]
@@ -392,7 +392,7 @@ def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
             {"archetype": "020101", "p": 0.13, "profile_rms_mm": 0.418, "top_rms_mm": 1.11, "rms_mm": 1.19, "parameters": 3,
              "shows_features": None}]
     assert choose_candidate(fits, cfg) == 1
-    assert choose_candidate(fits, MeasureConfig(require_features=False)) == 0
+    assert choose_candidate(fits, MeasureConfig(choice="weighted", require_features=False)) == 0
     assert choose_candidate(fits[:1], cfg) == 0  # none shows them: the fit still decides
     # ... but not when every archetype that shows its features fits far worse (here a box
     # 1.8 mm RMS worse than a curved bottle whose profiles were measured just under the
@@ -402,7 +402,7 @@ def test_choose_candidate_keeps_the_simpler_of_nested_archetypes():
             {"archetype": "020102", "p": 0.003, "profile_rms_mm": 2.515, "top_rms_mm": 2.511, "rms_mm": 3.5, "parameters": 4,
              "shows_features": True}]
     assert choose_candidate(fits, cfg) == 0
-    assert choose_candidate(fits, MeasureConfig(feature_release_mm=3.0)) == 1
+    assert choose_candidate(fits, MeasureConfig(choice="weighted", feature_release_mm=3.0)) == 1
     # an outline that cannot be compared earns nothing: it takes the worst of the others'
     fits = [{"archetype": "020104", "p": 0.5, "profile_rms_mm": 0.08, "top_rms_mm": None, "rms_mm": 0.08, "parameters": 4},
             {"archetype": "040101", "p": 0.2, "profile_rms_mm": 0.002, "top_rms_mm": 0.13, "rms_mm": 0.13, "parameters": 5}]
