@@ -84,3 +84,12 @@ STAGES = [
     Stage("views", "modeling", views),
 ]
 
+
+
+def broken_model(job_dir: Path, settings) -> None:
+    """'model' that fails as a library fault would (not one of the pipeline's own errors)."""
+    raise ZeroDivisionError("float division by zero")
+
+
+#: The same stages with a model stage that fails.
+FAILING_MODEL = [s if s.name != "model" else Stage("model", "modeling", broken_model, remodel=True) for s in STAGES]

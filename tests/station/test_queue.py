@@ -63,6 +63,29 @@ def test_capture_reaches_done_with_report_and_outputs(station):
     assert sum(d["kind"] == "camera" for d in devs["devices"]) == N_CAMERAS
 
 
+def test_a_stage_that_fails_leaves_a_report_naming_it(tmp_path, product_mesh):
+    """A fault in a stage after the capture: the job is failed with the stage and the error as
+    its reason, and report.json keeps what the stages before it found, the error named (the
+    traceback only in the report's error record, for the developers)."""
+    from tests.station.conftest import Station, make_settings
+
+    st = Station(make_settings(tmp_path, product_mesh, stages="tests.station.fakestages:FAILING_MODEL"))
+    try:
+        st.start_worker()
+        jid = st.client.post("/api/v1/captures", json={"sku": "SKU-FAIL"}).json()["id"]
+        job = st.wait(jid)
+        assert job["state"] == "failed" and job["failed_stage"] == "model"
+        assert job["error"] == "model: ZeroDivisionError: float division by zero"
+        rep = json.loads((Path(st.store.get(jid).folder) / "report.json").read_text())
+        assert rep["failed_stage"] == "model" and rep["needs_review"] is True
+        assert rep["error"]["message"] == "ZeroDivisionError: float division by zero"
+        assert any("ZeroDivisionError" in line for line in rep["error"]["traceback"])
+        assert rep["archetype"] == "040101"          # the classification before the failure is kept
+        assert (Path(st.store.get(jid).folder) / "capture" / "capture.json").is_file()
+    finally:
+        st.close()
+
+
 def test_a_worker_that_only_captures_keeps_no_frames(station):
     from station.rig import backend
 
