@@ -231,26 +231,39 @@ def fit_choice_file(rows: list[dict], path: Path, seed: int, rig: str, command: 
     return doc
 
 
-def evaluate_choice(rows: list[dict]) -> list[str]:
+def evaluate_choice(rows: list[dict], choice_file: str = "") -> list[str]:
     """The candidate choice (calibrated, where choice.json exists, and hand-weighted) on the
     rows' saved candidate entries: six-digit code, first level and family right, and how often
     the true code was among the measured candidates."""
-    from pipeline.measure import MeasureConfig, candidate_order
+    from pipeline.measure import MeasureConfig, candidate_order, measure_candidates_pruned
 
     out = []
     prods = [(f, c) for f, c in choice_products(rows)]
     among = sum(any(x.get("archetype") == c and "rms_mm" in x for x in f) for f, c in prods)
     out.append(f"- true code among the measured candidates: {_share(among, len(prods))}")
-    for how in ("calibrated", "weighted"):
-        cfg = MeasureConfig(choice=how)
-        got = []
+    for how, rule in (("calibrated", True), ("calibrated", False), ("weighted", True), ("weighted", False)):
+        cfg = MeasureConfig(choice=how, choice_file=choice_file, range_rule=rule)
+        got, measured, total, wrong = [], 0, 0, []
         for f, c in prods:
             order = candidate_order(f, cfg)
+            if how == "calibrated":
+                # the pruned measurement replayed on the saved entries: the candidates it measures
+                by = {x["archetype"]: x for x in f}
+                _, g = measure_candidates_pruned({}, [x["archetype"] for x in f], {x["archetype"]: x.get("p", 0.0) for x in f},
+                                                 cfg, measure_batch=lambda b: ([None] * len(b), [by[k] for k in b]))
+                measured += sum("skipped" not in x for x in g)
+                total += len(g)
+                po = candidate_order(g, cfg)
+                if po and po[0] != (order[0] if order else None):
+                    wrong.append(c)
             got.append((f[order[0]]["archetype"] if order else "") or "")
         r = [sum(g[:n] == c[:n] for g, (_, c) in zip(got, prods)) for n in (6, 4, 2)]
         first = sum((f[0].get("archetype") or "") == c for f, c in prods)
-        out.append(f"- choice {how}: code {_share(r[0], len(prods))}, first level {_share(r[1], len(prods))}, "
+        out.append(f"- choice {how}, range rule {'on' if rule else 'off'}: code {_share(r[0], len(prods))}, first level {_share(r[1], len(prods))}, "
                    f"family {_share(r[2], len(prods))} (the classifier's first candidate: code {first})")
+        if total:
+            out.append(f"  - measured with pruning: {measured} of {total} candidates ({100 * measured / total:.0f}%); "
+                       f"a different choice than measuring every one for {len(wrong)} products")
     return out
 
 
@@ -266,6 +279,7 @@ def main() -> None:
     ap.add_argument("--fit-choice", type=Path, default=None,
                     help="fit the candidate choice on the rows (their saved candidate entries) and write it here "
                          "(the shipped one: pipeline/measure/choice.json)")
+    ap.add_argument("--choice-file", default="", help="the choice model --evaluate-choice weighs with (default: the shipped one)")
     ap.add_argument("--evaluate-choice", action="store_true",
                     help="the candidate choice on the rows' saved candidate entries, calibrated and hand-weighted")
     ap.add_argument("--remeasure", action="store_true",
@@ -304,7 +318,8 @@ def main() -> None:
         doc = fit_choice_file(rows, a.fit_choice, a.seed, a.rig, "benchmarks/measure_rig.py " + " ".join(sys.argv[1:]))
         print(f"wrote {a.fit_choice}: {doc['calibration']}")
     if a.evaluate_choice or a.fit_choice is not None:
-        lines += ["", "The candidate choice on these products' saved candidates:", ""] + evaluate_choice(rows)
+        lines += ["", "The candidate choice on these products' saved candidates:", ""] + evaluate_choice(
+            rows, str(a.fit_choice or a.choice_file or ""))
     print("\n".join(lines))
     if a.docs is not None:
         (a.docs / "measure-rig.md").write_text("\n".join(lines) + "\n")

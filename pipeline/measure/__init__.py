@@ -52,7 +52,7 @@ from pipeline.measure.silhouette import Profile, View, load_views, product_blob,
 from pipeline.stage import StageConfig, open_stage, option, write_json
 
 __all__ = ["MeasureConfig", "measure_views", "measure", "measure_candidate", "measure_candidates", "choose_candidate",
-           "candidate_order", "MeasureError", "EmptyViewError", "CutOffError",
+           "candidate_order", "measure_candidates_pruned", "MeasureError", "EmptyViewError", "CutOffError",
            "UnmeasurableError", "revolve_profile", "top_rim", "recessed_lid"]
 
 STAGE = "measure"
@@ -76,6 +76,9 @@ class MeasureConfig(StageConfig):
     rim_max_mm: float = option(10.0, "Tallest rim band at the top, mm.", min=1.0, max=50.0)
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
     choice: str = option("calibrated", "How the candidate archetypes are weighed (`candidate_order`): 'calibrated', the conditional logit fitted on rig captures (pipeline/measure/choice.json, `benchmarks/measure_rig.py --fit-choice`), or 'weighted', the hand-set weights below.", choices=("calibrated", "weighted"))
+    range_rule: bool = option(True, "A candidate measured with shape parameters out of their ranges loses to any that fits (profile residual under max_rms_mm) within them (`candidate_order`).")
+    choice_file: str = option("", "The calibrated choice's weights (empty: the shipped pipeline/measure/choice.json).")
+    prune_candidates: bool = option(True, "With the calibrated choice, measure a candidate only while a perfect fit could still make it the choice (`measure_candidates_pruned`): the same choice as measuring every candidate, in a fraction of the time.")
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
     fit_weight_per_mm: float = option(20.0, "Choosing among the classifier's candidates (`choose_candidate`): each scores ln(probability) - this x its front/side profile residual (mm RMS) - `top_weight_per_mm` x its top outline residual; a profile fit 0.1 mm worse costs a factor e^2 = 7.4 in the classifier's odds. Set on exact views and on reconstructions (docs/classifier.md, section The station's choice).", min=0.0, max=1000.0)
     require_features: bool = option(True, "Choosing among the candidates, leave out those whose measured parameters do not show the features that tell their archetype from its neighbours (the catalog's sampling predicate: bulges, domes, tapers of at least max(3 mm, 2%)), unless none does.")
@@ -626,11 +629,37 @@ def candidate_scores(fits: list[dict[str, Any]], cfg: MeasureConfig) -> tuple[di
     if cfg.choice == "calibrated":
         from pipeline.measure.choice import load_choice
 
-        model = load_choice()
+        model = load_choice(cfg.choice_file)
         if model is not None:
             sc = model.scores(fits)
             return {i: sc[i] for i in ok if sc[i] is not None}, ok
     return _legacy_scores(fits, ok, cfg)
+
+
+def _profile_rms(fit: dict[str, Any]) -> float:
+    return fit.get("profile_rms_mm", fit["rms_mm"])
+
+
+def _shape_bad(fit: dict[str, Any]) -> int:
+    """How many of a candidate's shape parameters were measured out of range."""
+    from pipeline.measure.choice import out_of_range
+
+    if "shape_out_of_range" in fit:
+        return int(fit["shape_out_of_range"])
+    try:
+        return out_of_range(fit["archetype"], fit.get("measured") or {})[0]
+    except Exception:  # noqa: BLE001 - an unknown archetype is as bad as out of range
+        return 1
+
+
+def _fitting(fits: list[dict[str, Any]], idx, cfg: MeasureConfig) -> list[int]:
+    """The candidates of ``idx`` that fit (profile residual under ``max_rms_mm``) within their ranges."""
+    return [i for i in idx if _shape_bad(fits[i]) == 0 and _profile_rms(fits[i]) <= cfg.max_rms_mm]
+
+
+def _nested(code: str, other: str) -> bool:
+    """Whether ``code`` is of ``other``'s family and second level (Occam's rule compares them)."""
+    return code[:2] == other[:2] and code[4:] == other[4:]
 
 
 def candidate_order(fits: list[dict[str, Any]], cfg: MeasureConfig) -> list[int]:
@@ -641,9 +670,10 @@ def candidate_order(fits: list[dict[str, Any]], cfg: MeasureConfig) -> list[int]
     fit_weight_per_mm x profile residual - top_weight_per_mm x top residual, with
     `require_features`). Then two rules:
 
-    - a candidate measured with shape parameters outside their ranges or constraints loses to
-      any that fits (profile residual under ``max_rms_mm``) within them (a five-profile bottle
-      whose twelve parameters are out of range fits a pouch's hull, yet is no bottle);
+    - with ``range_rule``, a candidate measured with shape parameters outside their ranges or
+      constraints loses to any that fits (profile residual under ``max_rms_mm``) within them (a
+      five-profile bottle whose twelve parameters are out of range fits a pouch's hull, yet is
+      no bottle);
     - Occam's rule: an archetype with more parameters can fit whatever a simpler one of the same
       family and apical part fits (a 5-profile bottle with one profile on the line through its
       neighbours is a 4-profile bottle), so among the candidates of the best one's family and
@@ -651,27 +681,16 @@ def candidate_order(fits: list[dict[str, Any]], cfg: MeasureConfig) -> list[int]
       refinement's own scatter, `NESTED_TOLERANCE`, `NESTED_MARGIN_MM`, `NESTED_TOP_MARGIN_MM`),
       the one with the fewest parameters is kept.
     """
-    from pipeline.measure.choice import out_of_range
-
     scores, ok = candidate_scores(fits, cfg)
     if not scores:
         return []
 
     def prof(i: int) -> float:
-        return fits[i].get("profile_rms_mm", fits[i]["rms_mm"])
-
-    def shape_bad(i: int) -> int:
-        if "shape_out_of_range" in fits[i]:
-            return int(fits[i]["shape_out_of_range"])
-        try:
-            return out_of_range(fits[i]["archetype"], fits[i].get("measured") or {})[0]
-        except Exception:  # noqa: BLE001 - an unknown archetype is as bad as out of range
-            return 1
+        return _profile_rms(fits[i])
 
     pool = list(scores)
-    fitting = [i for i in pool if shape_bad(i) == 0 and prof(i) <= cfg.max_rms_mm]
-    if fitting:
-        pool = [i for i in pool if shape_bad(i) == 0]
+    if cfg.range_rule and _fitting(fits, pool, cfg):
+        pool = [i for i in pool if _shape_bad(fits[i]) == 0]
     k = max(pool, key=lambda i: (scores[i], -fits[i].get("parameters", 0)))
     code = fits[k]["archetype"] or ""
     limit = prof(k) * (1 + NESTED_TOLERANCE) + NESTED_MARGIN_MM
@@ -681,8 +700,7 @@ def candidate_order(fits: list[dict[str, Any]], cfg: MeasureConfig) -> list[int]
         t = fits[i].get("top_rms_mm")
         return top_k is None or (t is not None and t <= top_k * (1 + NESTED_TOLERANCE) + NESTED_TOP_MARGIN_MM)
 
-    near = [i for i in pool if (fits[i]["archetype"] or "")[:2] == code[:2] and (fits[i]["archetype"] or "")[4:] == code[4:]
-            and prof(i) <= limit and top_as_good(i)]
+    near = [i for i in pool if _nested(fits[i]["archetype"] or "", code) and prof(i) <= limit and top_as_good(i)]
     k = min(near, key=lambda i: (fits[i].get("parameters", 0), -scores[i]))
     return [k] + sorted((i for i in scores if i != k), key=lambda i: -scores[i])
 
@@ -829,6 +847,70 @@ def measure_candidates(views: dict[str, View], codes: list[str], probs: dict[str
     return docs, fits
 
 
+def measure_candidates_pruned(views: dict[str, View], codes: list[str], probs: dict[str, float], cfg: MeasureConfig,
+                              rotational: bool | None = None, warn=None, measure_batch=None) -> tuple[list, list]:
+    """`measure_candidates` that leaves out the candidates that cannot be chosen whatever their
+    fit. The classifier's first candidates are measured first (``cfg.workers`` at a time); then
+    a candidate is measured only while the highest score it could reach with a perfect fit
+    (`pipeline.measure.choice.ChoiceModel.upper_bound`) is at least the best score among the
+    candidates measured so far that fit within their ranges, or while it is a simpler archetype
+    nested with the best one (Occam's rule could keep it). The choice is then the one measuring
+    every candidate gives. A candidate left out gets an entry with ``skipped`` (its reason).
+    Without the calibrated choice (or ``prune_candidates`` off) every candidate is measured.
+    ``measure_batch(codes) -> (docs, entries)`` replaces `measure_candidates` (a replay of saved
+    entries, say)."""
+    from pipeline.measure.choice import load_choice
+
+    if measure_batch is None:
+        def measure_batch(batch: list[str]):
+            return measure_candidates(views, batch, probs, cfg, rotational, warn)
+
+    model = load_choice(cfg.choice_file) if cfg.choice == "calibrated" and cfg.prune_candidates else None
+    if model is None or len(codes) < 2:
+        return measure_batch(codes)
+
+    def n_params(c: str) -> int:
+        try:
+            return len(_archetype(c).params)
+        except Exception:  # noqa: BLE001 - an unknown code fails in its own measurement
+            return 0
+
+    docs: list = [None] * len(codes)
+    fits: list = [None] * len(codes)
+    pending = list(range(len(codes)))
+    step = max(1, cfg.workers)
+    batch = pending[:step]
+    while batch:
+        d, f = measure_batch([codes[i] for i in batch])
+        for j, i in enumerate(batch):
+            docs[i], fits[i] = d[j], f[j]
+        pending = [i for i in pending if i not in batch]
+        if not pending:
+            break
+        now = [f if f is not None else {"archetype": codes[i], "p": probs.get(codes[i], 0.0), "skipped": "not yet"}
+               for i, f in enumerate(fits)]
+        scores, _ = candidate_scores(now, cfg)
+        fitting = _fitting(now, scores, cfg) if cfg.range_rule else list(scores)
+        if fitting:
+            bar = max(scores[i] for i in fitting)
+            best = candidate_order(now, cfg)[0]
+            keep = []
+            for i in pending:
+                ub = model.upper_bound(probs.get(codes[i], 0.0), i == 0, n_params(codes[i]))
+                if ub >= bar or (_nested(codes[i], codes[best]) and n_params(codes[i]) < n_params(codes[best])):
+                    keep.append(i)
+                else:
+                    fits[i] = {"archetype": codes[i], "p": probs.get(codes[i], 0.0),
+                               "skipped": f"not measured: its best possible score {ub:.2f} is under the {bar:.2f} of a "
+                                          "candidate that fits within its ranges"}
+            pending = keep
+        batch = pending[:step]
+    for i, f in enumerate(fits):
+        if f is None:  # pragma: no cover - every candidate is measured or skipped above
+            fits[i] = {"archetype": codes[i], "p": probs.get(codes[i], 0.0), "skipped": "not measured"}
+    return docs, fits
+
+
 def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
                   rotational: bool | None = None, candidates: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """Run the measurement stage on ``job_dir/views`` for archetype ``code``; writes
@@ -857,10 +939,10 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
                 d, f = measure_candidate(views, code, probs.get(code, 0.0), cfg, rotational)
                 docs, fits = [d], [f]
             else:
-                docs, fits = measure_candidates(views, codes, probs, cfg, rotational, st.warn)
+                docs, fits = measure_candidates_pruned(views, codes, probs, cfg, rotational, st.warn)
             if all(d is None for d in docs):
                 raise MeasureError("none of the candidate archetypes could be measured: "
-                                   + "; ".join(f"{f['archetype']}: {f['error']}" for f in fits))
+                                   + "; ".join(f"{f['archetype']}: {f.get('error') or f.get('skipped')}" for f in fits))
             order = candidate_order(fits, cfg)
             k = order[0] if order else 0
             doc = docs[k]

@@ -16,6 +16,7 @@ number of products and the command that made them.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -106,6 +107,19 @@ class ChoiceModel:
     def scores(self, fits: list[dict[str, Any]]) -> list[float | None]:
         return [None if x is None else float(self.weights @ x) for x in features(fits)]
 
+    def upper_bound(self, p: float, first: bool, parameters: int) -> float:
+        """The highest score a candidate not yet measured can reach: its probability, rank and
+        parameter count are known; its fit at best is perfect (residuals 0, nothing out of range,
+        its features shown), or whatever the weights prefer within the features' ranges."""
+        w = dict(zip(FEATURES, self.weights))
+        r = np.concatenate([np.linspace(0.0, 1.0, 201), np.linspace(1.0, 100.0, 200)])
+        prof = float(np.max(w["log_profile_rms"] * np.log(r + LOG_FLOOR_MM) + w["profile_rms"] * np.minimum(r, CLIP_MM)))
+        top = float(np.max(w["log_top_rms"] * np.log(r + LOG_FLOOR_MM) + w["top_rms"] * np.minimum(r, CLIP_MM)))
+        if max(w["log_profile_rms"], w["log_top_rms"], w["shape_out_of_range"], w["size_out_of_range"]) > 0:
+            return math.inf  # a worse fit would score higher without end: no bound
+        return (w["log_p"] * math.log(max(p, P_FLOOR)) + w["first"] * float(first) + prof + top
+                + max(0.0, w["hides_features"]) + w["complexity"] * parameters / 10.0)
+
     def probabilities(self, fits: list[dict[str, Any]]) -> list[float | None]:
         """The softmax of the scores over the candidates that were measured."""
         s = self.scores(fits)
@@ -118,9 +132,19 @@ class ChoiceModel:
         return [None if x is None else float(next(it)) for x in s]
 
 
-def load_choice(path: Path = CHOICE_PATH) -> ChoiceModel | None:
-    """The shipped (or given) choice model; None where the file is missing. A file that is not a
-    choice model raises ValueError naming it."""
+def load_choice(path: Path | str | None = None) -> ChoiceModel | None:
+    """The shipped (``path`` None or empty) or given choice model; None where the file is
+    missing. A file that is not a choice model raises ValueError naming it."""
+    path = Path(path) if path else CHOICE_PATH
+    try:
+        stamp = path.stat().st_mtime_ns
+    except OSError:
+        return None
+    return _load(str(path), stamp)
+
+
+@functools.lru_cache(maxsize=8)
+def _load(path: str, stamp: int) -> ChoiceModel | None:
     try:
         doc = json.loads(Path(path).read_text())
     except FileNotFoundError:
@@ -133,6 +157,14 @@ def load_choice(path: Path = CHOICE_PATH) -> ChoiceModel | None:
     if w.shape != (len(FEATURES),) or not np.all(np.isfinite(w)):
         raise ValueError(f"{path}: expected {len(FEATURES)} finite weights")
     return ChoiceModel(w, doc)
+
+
+#: Signs the fit keeps: a likelier candidate never scores lower, nor a better fit, nor one that
+#: keeps within its ranges and shows its features (and so a candidate not yet measured has a best
+#: possible score, `ChoiceModel.upper_bound`).
+MONOTONE = {"log_p": (0.0, None), "log_profile_rms": (None, 0.0), "profile_rms": (None, 0.0), "log_top_rms": (None, 0.0),
+            "top_rms": (None, 0.0), "shape_out_of_range": (None, 0.0), "size_out_of_range": (None, 0.0),
+            "hides_features": (None, 0.0)}
 
 
 def fit_choice(products: list[tuple[list[dict[str, Any]], str]], l2: float = 0.05) -> tuple[np.ndarray, dict[str, Any]]:
@@ -171,7 +203,7 @@ def fit_choice(products: list[tuple[list[dict[str, Any]], str]], l2: float = 0.0
 
     w0 = np.zeros(len(FEATURES))
     w0[0] = 1.0
-    res = minimize(nll, w0, jac=True, method="L-BFGS-B")
+    res = minimize(nll, w0, jac=True, method="L-BFGS-B", bounds=[MONOTONE.get(f, (None, None)) for f in FEATURES])
     w = res.x
     right = sum(int(np.argmax(X @ w) == y) for X, y in sets)
     return w, {"products": n, "right": right, "mean_nll": round(float(res.fun), 4), "converged": bool(res.success)}
