@@ -42,8 +42,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-#: Fit RMS (mm) under which an archetype fits its own product (issue bar: 95% of products).
+#: Fit RMS (mm) under which an archetype fits its own product (the bar: 95% of its products).
 FIT_BAR_MM = 0.6
+#: Choice probabilities under which --evaluate-choice counts the products sent to review.
+REVIEW_THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95)
 
 
 def _drop_images(root: Path) -> None:
@@ -235,7 +237,7 @@ def evaluate_choice(rows: list[dict], choice_file: str = "") -> list[str]:
     """The candidate choice (calibrated, where choice.json exists, and hand-weighted) on the
     rows' saved candidate entries: six-digit code, first level and family right, and how often
     the true code was among the measured candidates."""
-    from pipeline.measure import MeasureConfig, candidate_order, measure_candidates_pruned
+    from pipeline.measure import MeasureConfig, candidate_order, choice_probability, measure_candidates_pruned
 
     out = []
     prods = [(f, c) for f, c in choice_products(rows)]
@@ -243,7 +245,7 @@ def evaluate_choice(rows: list[dict], choice_file: str = "") -> list[str]:
     out.append(f"- true code among the measured candidates: {_share(among, len(prods))}")
     for how, rule in (("calibrated", True), ("calibrated", False), ("weighted", True), ("weighted", False)):
         cfg = MeasureConfig(choice=how, choice_file=choice_file, range_rule=rule)
-        got, measured, total, wrong = [], 0, 0, []
+        got, measured, total, wrong, unsure = [], 0, 0, [], []
         for f, c in prods:
             order = candidate_order(f, cfg)
             if how == "calibrated":
@@ -256,6 +258,10 @@ def evaluate_choice(rows: list[dict], choice_file: str = "") -> list[str]:
                 po = candidate_order(g, cfg)
                 if po and po[0] != (order[0] if order else None):
                     wrong.append(c)
+                if po and rule:
+                    pk = choice_probability(g, po[0], cfg)
+                    if pk is not None:
+                        unsure.append((pk, g[po[0]]["archetype"] == c))
             got.append((f[order[0]]["archetype"] if order else "") or "")
         r = [sum(g[:n] == c[:n] for g, (_, c) in zip(got, prods)) for n in (6, 4, 2)]
         first = sum((f[0].get("archetype") or "") == c for f, c in prods)
@@ -264,6 +270,13 @@ def evaluate_choice(rows: list[dict], choice_file: str = "") -> list[str]:
         if total:
             out.append(f"  - measured with pruning: {measured} of {total} candidates ({100 * measured / total:.0f}%); "
                        f"a different choice than measuring every one for {len(wrong)} products")
+        if unsure:
+            bad = sum(not ok for _, ok in unsure)
+            for t in REVIEW_THRESHOLDS:
+                sent = [ok for pk, ok in unsure if pk < t]
+                out.append(f"  - review below a choice probability of {t:g}: {_share(len(sent), len(unsure))} of the products, "
+                           f"{_share(sum(not ok for ok in sent), bad) if bad else 'no wrong code'} of the wrong codes")
+            unsure = []
     return out
 
 

@@ -77,6 +77,7 @@ class MeasureConfig(StageConfig):
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
     choice: str = option("calibrated", "How the candidate archetypes are weighed (`candidate_order`): 'calibrated', the conditional logit fitted on rig captures (pipeline/measure/choice.json, `benchmarks/measure_rig.py --fit-choice`), or 'weighted', the hand-set weights below.", choices=("calibrated", "weighted"))
     range_rule: bool = option(True, "A candidate measured with shape parameters out of their ranges loses to any that fits (profile residual under max_rms_mm) within them (`candidate_order`).")
+    review_choice_p: float = option(0.9, "With the calibrated choice, a product whose chosen candidate's probability (`choice_probability`) is under this needs review.", min=0.0, max=1.0)
     choice_file: str = option("", "The calibrated choice's weights (empty: the shipped pipeline/measure/choice.json).")
     prune_candidates: bool = option(True, "With the calibrated choice, measure a candidate only while a perfect fit could still make it the choice (`measure_candidates_pruned`): the same choice as measuring every candidate, in a fraction of the time.")
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
@@ -705,6 +706,26 @@ def candidate_order(fits: list[dict[str, Any]], cfg: MeasureConfig) -> list[int]
     return [k] + sorted((i for i in scores if i != k), key=lambda i: -scores[i])
 
 
+def choice_probability(fits: list[dict[str, Any]], k: int, cfg: MeasureConfig) -> float | None:
+    """The calibrated probability that candidate ``k`` is the product's archetype: the softmax of
+    the choice's scores over the measured candidates, each candidate left unmeasured counted at
+    its best possible score (so the figure errs low). None without the calibrated choice."""
+    import math
+
+    from pipeline.measure.choice import load_choice
+
+    model = load_choice(cfg.choice_file) if cfg.choice == "calibrated" else None
+    if model is None:
+        return None
+    sc = model.scores(fits)
+    if sc[k] is None:
+        return None
+    vals = [v for v in sc if v is not None] + [float(f["upper_bound"]) for f in fits
+                                                if f.get("upper_bound") is not None and math.isfinite(f["upper_bound"])]
+    m = max(vals)
+    return math.exp(sc[k] - m) / sum(math.exp(v - m) for v in vals)
+
+
 def choose_candidate(fits: list[dict[str, Any]], cfg: MeasureConfig) -> int:
     """Index of the candidate archetype to keep (`candidate_order`'s first; 0 when none could
     be measured).
@@ -900,7 +921,7 @@ def measure_candidates_pruned(views: dict[str, View], codes: list[str], probs: d
                 if ub >= bar or (_nested(codes[i], codes[best]) and n_params(codes[i]) < n_params(codes[best])):
                     keep.append(i)
                 else:
-                    fits[i] = {"archetype": codes[i], "p": probs.get(codes[i], 0.0),
+                    fits[i] = {"archetype": codes[i], "p": probs.get(codes[i], 0.0), "upper_bound": round(ub, 4),
                                "skipped": f"not measured: its best possible score {ub:.2f} is under the {bar:.2f} of a "
                                           "candidate that fits within its ranges"}
             pending = keep
@@ -949,6 +970,14 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
         if len(codes) > 1:
             st.results["candidates"] = fits
             st.results["chosen"] = fits[k]["archetype"]
+            pk = choice_probability(fits, k, cfg)
+            if pk is not None:
+                st.results["choice_p"] = round(pk, 4)
+                if pk < cfg.review_choice_p:
+                    doc["needs_review"] = True
+                    doc["review_reasons"].append(
+                        f"the choice of {fits[k]['archetype']} among the candidates is unsure (calibrated probability "
+                        f"{pk:.2f}, expected at least {cfg.review_choice_p:g})")
             if k != 0:
                 st.warn(f"archetype {fits[k]['archetype']} fits the silhouettes better than the classifier's "
                         f"{code} ({fits[k]['rms_mm']:.3f} against "

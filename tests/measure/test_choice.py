@@ -144,3 +144,19 @@ def test_pruned_measurement_chooses_as_measuring_every_candidate(job_factory, tm
     # without the calibrated model every candidate is measured
     _, fits2 = measure_candidates_pruned(views, codes, probs, MeasureConfig(workers=1, choice="weighted", choice_file=str(path)))
     assert not any("skipped" in f for f in fits2)
+
+
+def test_choice_probability_counts_unmeasured_candidates_at_their_best(tmp_path):
+    from pipeline.measure import choice_probability
+
+    w = np.zeros(len(C.FEATURES))
+    w[C.FEATURES.index("log_p")], w[C.FEATURES.index("log_profile_rms")] = 1.0, -1.5
+    path = tmp_path / "choice.json"
+    path.write_text(json.dumps({"features": list(C.FEATURES), "weights": list(w)}))
+    cfg = MeasureConfig(choice_file=str(path))
+    fits = [entry("040301", 0.6, 0.05, 0.1), entry("040401", 0.4, 0.05, 0.1)]
+    p0 = choice_probability(fits, 0, cfg)
+    assert np.isclose(p0, 0.6) and np.isclose(p0 + choice_probability(fits, 1, cfg), 1.0)
+    fits.append({"archetype": "050101", "p": 0.01, "skipped": "not measured", "upper_bound": 0.0})
+    assert choice_probability(fits, 0, cfg) < p0
+    assert choice_probability(fits, 0, MeasureConfig(choice="weighted")) is None
