@@ -215,6 +215,38 @@ def table(rows: list[dict]) -> list[str]:
     return lines
 
 
+def refit(root: Path, codes: set[str]) -> dict:
+    """The row of ``root`` with the candidate entries (and the true fit) of archetypes ``codes``
+    measured again on its views (the measurement of those archetypes changed); row.json
+    rewritten. The chain's own results in the row stay as they were run (``refit`` lists what
+    was measured again)."""
+    from pipeline.measure import MeasureConfig, measure_candidate
+    from pipeline.measure.silhouette import load_views
+
+    row = _read(root / "row.json")
+    job = root / "job"
+    if not (job / "views" / "views.json").is_file():
+        return row
+    views = load_views(job / "views")
+    done = []
+    for i, f in enumerate(row.get("fits") or []):
+        if f.get("archetype") in codes:
+            try:
+                row["fits"][i] = measure_candidate(views, f["archetype"], f.get("p", 0.0), MeasureConfig())[1]
+            except Exception as exc:  # noqa: BLE001 - as the stage records a candidate it cannot measure
+                row["fits"][i] = {"archetype": f["archetype"], "p": f.get("p", 0.0), "error": f"{type(exc).__name__}: {exc}"}
+            done.append(f["archetype"])
+    if row["code"] in codes:
+        try:
+            row["true"] = true_fit(job, row["code"], root / "capture" / "truth" / "mesh.ply")
+        except Exception as exc:  # noqa: BLE001
+            row["true"] = {"error": f"{type(exc).__name__}: {exc}"}
+        done.append("true")
+    row["refit"] = sorted(set(row.get("refit", [])) | set(done))
+    (root / "row.json").write_text(json.dumps(row, indent=1, default=float))
+    return row
+
+
 def choice_products(rows: list[dict]) -> list[tuple[list[dict], str]]:
     """(candidate entries the chain measured, true code) of every row that has them."""
     return [(r["fits"], r["code"]) for r in rows if r.get("fits")]
@@ -295,6 +327,8 @@ def main() -> None:
     ap.add_argument("--choice-file", default="", help="the choice model --evaluate-choice weighs with (default: the shipped one)")
     ap.add_argument("--evaluate-choice", action="store_true",
                     help="the candidate choice on the rows' saved candidate entries, calibrated and hand-weighted")
+    ap.add_argument("--refit-codes", default="",
+                    help="comma-separated archetypes whose candidate entries (and true fits) are measured again in the kept rows")
     ap.add_argument("--remeasure", action="store_true",
                     help="run the products already under --work again from the measure stage (their views kept)")
     a = ap.parse_args()
@@ -309,6 +343,9 @@ def main() -> None:
     for k, (code, i, params, seed) in enumerate(items):
         root = a.work / f"seed{a.seed}-{a.rig}" / code / f"{i:02d}"
         done = (root / "row.json").is_file()
+        if done and a.refit_codes:
+            rows.append(refit(root, set(a.refit_codes.split(","))))
+            continue
         if a.report_only or (done and not a.remeasure):
             if done:
                 rows.append(_read(root / "row.json"))

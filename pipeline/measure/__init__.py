@@ -289,16 +289,31 @@ def _one_blas_thread():
     return threadpool_limits(1, user_api="blas")
 
 
+#: Archetypes whose own top can narrow as steeply as a hull's roof over a flat top: a tapered lid
+#: rising to a ridge a few mm deep.
+LOW_LIDS = ("020103",)
+
+
 def measure(views: dict[str, View], code: str, config: MeasureConfig | None = None,
             rotational: bool | None = None) -> dict[str, Any]:
     """Measure archetype ``code`` on loaded views (front, right, top). Returns the
     measurements document (see the module docstring)."""
     with _one_blas_thread():
-        return _measure(views, code, config, rotational)
+        doc = _measure(views, code, config, rotational)
+        if code in LOW_LIDS and doc.get("roof_cut_mm") and any(not m["in_range"] for m in doc["measurements"]):
+            # what looked like a hull's roof over the flat top may be the product's own low lid (a
+            # tapered lid rising to a ridge): measured without the cut, it is kept where it fits
+            # within the ranges
+            alt = _measure(views, code, config, rotational, roof_cut=False)
+            if all(m["in_range"] for m in alt["measurements"]):
+                alt["warnings"].append(f"a {doc['roof_cut_mm']:.1f} mm narrowing over the top measured as the "
+                                       f"product's own (cut as a hull's roof, archetype {code} was out of its ranges)")
+                doc = alt
+        return doc
 
 
 def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
-             rotational: bool | None) -> dict[str, Any]:
+             rotational: bool | None, roof_cut: bool = True) -> dict[str, Any]:
     cfg = config or MeasureConfig()
     arch = _archetype(code)
     t0 = time.perf_counter()
@@ -319,9 +334,11 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
         P.z_top, P.z_bottom = P.z_top - zb, P.z_bottom - zb
     reasons: list[str] = []
     warnings: list[str] = []
-    if _flat_topped(arch):
+    roof_mm = 0.0
+    if _flat_topped(arch) and roof_cut:
         zr = max(roof_start(F), roof_start(S))
         if zr < F.z_top - 0.5:
+            roof_mm = F.z_top - zr
             warnings.append(f"a {F.z_top - zr:.1f} mm roof stands over the flat top (the reconstruction's, where no "
                             f"camera looks along the top): the top is measured at its rim, {zr:.1f} mm")
             F, S = _below(F, zr), _below(S, zr)
@@ -423,6 +440,8 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
         # (up to a fit 4 mm RMS off: a real product's hull, the YCB mustard bottle's say, can leave
         # the first fit with its shoulder twice too tall and every station below it misplaced)
         fit = _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini)
+    if arch.family == "01":
+        fit = _held_seals(arch, fit, free, F, S, rotational, cfg, warnings)
     params = dict(fit.params)
     top_fit = {}
     for name in top_names:
@@ -491,7 +510,7 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                        "message": fit.message, "top": top_fit},
         "silhouette": {"height_front_mm": round(F.height, 3), "height_side_mm": round(S.height, 3),
                        "centre_offset_mm": [round(off[0], 3), round(off[1], 3)], "rows_front": int(len(F.z))},
-        "needs_review": bool(reasons), "review_reasons": reasons, "warnings": warnings + ini.notes,
+        "needs_review": bool(reasons), "review_reasons": reasons, "warnings": warnings + ini.notes, "roof_cut_mm": round(roof_mm, 3),
         "timings_s": {"profiles": round(t1 - t0, 4), "fit": round(t2 - t1, 4)},
     }
     if rotational:
@@ -505,6 +524,34 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
         doc["profile"] = prof.round(4).tolist()
     doc["_profiles"] = (F, S)
     return doc
+
+
+#: A pouch's seal bands are the thinnest thing a station measures: on a visual hull the band
+#: above the filled body is lost in the tents the body's outline casts, so the fit can run its
+#: height down to nothing and its thickness past any film's. Fitted out of their range, they are
+#: held at the nearest end of it and the rest fitted again, where that fits about as well.
+SEALS = ("seal_height", "seal_thickness")
+SEAL_HOLD_TOLERANCE = 0.1   # share of the residual the held fit may add...
+SEAL_HOLD_MARGIN_MM = 0.05  # ...and mm
+
+
+def _held_seals(arch, fit, free, F, S, rotational, cfg, warnings):
+    """A pouch whose seal bands were fitted out of their catalog ranges, fitted again with them
+    held at the ranges' nearest ends (see `SEALS`); kept where its residual stays within
+    `SEAL_HOLD_TOLERANCE` and `SEAL_HOLD_MARGIN_MM` of the free fit's, with a warning."""
+    schema = {p.name: p for p in arch.params}
+    held = {k: min(max(fit.params[k], schema[k].min), schema[k].max) for k in SEALS
+            if k in fit.params and not schema[k].min <= fit.params[k] <= schema[k].max}
+    if not held:
+        return fit
+    start = {**fit.params, **held}
+    fit2 = refine(arch, start, [k for k in free if k not in held], F, S, rotational, cfg.max_nfev)
+    if fit2.rms_mm > fit.rms_mm * (1 + SEAL_HOLD_TOLERANCE) + SEAL_HOLD_MARGIN_MM:
+        return fit
+    for k, v in held.items():
+        warnings.append(f"{k} fitted to {fit.params[k]:.2f} mm, out of its range [{schema[k].min:g}, {schema[k].max:g}] mm: "
+                        f"the views cannot show the seal band (a visual hull's tents hide it), held at {v:g} mm")
+    return fit2
 
 
 def _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini):
