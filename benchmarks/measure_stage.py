@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
@@ -46,7 +48,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/measure-rig/seed612-default"))
     ap.add_argument("--n", type=int, default=20)
     a = ap.parse_args()
-    jobs = sorted(p.parent for p in a.work.glob("*/*/job/classify/stage.json"))
+    jobs = sorted(p.parent.parent for p in a.work.glob("*/*/job/classify/stage.json"))
     jobs = [j for j in jobs if (j / "views" / "views.json").is_file()
             and json.loads((j / "classify" / "stage.json").read_text()).get("results", {}).get("archetype")]
     # one job of every archetype first, as the rows are planned
@@ -69,9 +71,9 @@ def main() -> None:
             print(f"{job.parent.parent.name}/{job.parent.name}: every {t[False][-1]:.2f} s, pruned {t[True][-1]:.2f} s"
                   f" ({out[False]} / {out[True]})", flush=True)
     for prune in (False, True):
-        v = sorted(t[prune])
+        v = t[prune]
         print(f"{'pruned' if prune else 'every candidate'}: median {statistics.median(v):.2f} s, "
-              f"p90 {v[int(0.9 * (len(v) - 1))]:.2f} s, {n[prune]} candidates measured over {len(v)} jobs")
+              f"p90 {float(np.percentile(v, 90)):.2f} s, {n[prune]} candidates measured over {len(v)} jobs")
     print(f"same archetype chosen: {same}/{len(jobs)}")
 
 
