@@ -77,7 +77,7 @@ class MeasureConfig(StageConfig):
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
     choice: str = option("calibrated", "How the candidate archetypes are weighed (`candidate_order`): 'calibrated', the conditional logit fitted on rig captures (pipeline/measure/choice.json, `benchmarks/measure_rig.py --fit-choice`), or 'weighted', the hand-set weights below.", choices=("calibrated", "weighted"))
     range_rule: bool = option(True, "A candidate measured with shape parameters out of their ranges loses to any that fits (profile residual under max_rms_mm) within them (`candidate_order`).")
-    review_choice_p: float = option(0.9, "With the calibrated choice, a product whose chosen candidate's probability (`choice_probability`) is under this needs review.", min=0.0, max=1.0)
+    review_choice_p: float = option(0.8, "With the calibrated choice, a product whose chosen candidate's probability (`choice_probability`) is under this needs review.", min=0.0, max=1.0)
     choice_file: str = option("", "The calibrated choice's weights (empty: the shipped pipeline/measure/choice.json).")
     prune_candidates: bool = option(True, "With the calibrated choice, measure a candidate only while a perfect fit could still make it the choice (`measure_candidates_pruned`): the same choice as measuring every candidate, in a fraction of the time.")
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
@@ -755,8 +755,9 @@ def candidate_order(fits: list[dict[str, Any]], cfg: MeasureConfig) -> list[int]
 
 def choice_probability(fits: list[dict[str, Any]], k: int, cfg: MeasureConfig) -> float | None:
     """The calibrated probability that candidate ``k`` is the product's archetype: the softmax of
-    the choice's scores over the measured candidates, each candidate left unmeasured counted at
-    its best possible score (so the figure errs low). None without the calibrated choice."""
+    the choice's scores over the measured candidates (a candidate left unmeasured could not have
+    outscored the choice with a perfect fit; its real share is smaller still, and left out). None
+    without the calibrated choice."""
     import math
 
     from pipeline.measure.choice import load_choice
@@ -767,8 +768,7 @@ def choice_probability(fits: list[dict[str, Any]], k: int, cfg: MeasureConfig) -
     sc = model.scores(fits)
     if sc[k] is None:
         return None
-    vals = [v for v in sc if v is not None] + [float(f["upper_bound"]) for f in fits
-                                                if f.get("upper_bound") is not None and math.isfinite(f["upper_bound"])]
+    vals = [v for v in sc if v is not None]
     m = max(vals)
     return math.exp(sc[k] - m) / sum(math.exp(v - m) for v in vals)
 

@@ -146,7 +146,7 @@ def test_pruned_measurement_chooses_as_measuring_every_candidate(job_factory, tm
     assert not any("skipped" in f for f in fits2)
 
 
-def test_choice_probability_counts_unmeasured_candidates_at_their_best(tmp_path):
+def test_choice_probability_is_the_softmax_over_the_measured_candidates(tmp_path):
     from pipeline.measure import choice_probability
 
     w = np.zeros(len(C.FEATURES))
@@ -158,5 +158,7 @@ def test_choice_probability_counts_unmeasured_candidates_at_their_best(tmp_path)
     p0 = choice_probability(fits, 0, cfg)
     assert np.isclose(p0, 0.6) and np.isclose(p0 + choice_probability(fits, 1, cfg), 1.0)
     fits.append({"archetype": "050101", "p": 0.01, "skipped": "not measured", "upper_bound": 0.0})
-    assert choice_probability(fits, 0, cfg) < p0
+    assert np.isclose(choice_probability(fits, 0, cfg), p0)
+    fits.append(entry("050101", 0.4, 0.05, 0.1))
+    assert np.isclose(choice_probability(fits, 0, cfg), 0.6 / 1.4)
     assert choice_probability(fits, 0, MeasureConfig(choice="weighted")) is None
