@@ -209,6 +209,17 @@ def table(rows: list[dict]) -> list[str]:
                  f"{np.mean([d['mean'] for d in alld]):.3f} mm" if alld else ""),
               f"- the chain (`station process`): six-digit code {_share(chain[0], chain[3])}, first level "
               f"{_share(chain[1], chain[3])}, family {_share(chain[2], chain[3])}"]
+    ok = [r for r in rows if r.get("ok")]
+    if ok:
+        cat = sum(bool(r.get("catalogable")) for r in ok)
+        rev = [r for r in ok if r.get("needs_review")]
+        wrong = [r for r in ok if (r.get("archetype") or "") != r["code"]]
+        caught = sum(1 for r in wrong if r.get("needs_review"))
+        devs = [r["deviation_mm"]["mean"] for r in ok if (r.get("deviation_mm") or {}).get("mean") is not None]
+        lines.append(f"- the chain: catalogable {_share(cat, len(ok))}; needs review {_share(len(rev), len(ok))}; "
+                     f"wrong codes sent to review {_share(caught, len(wrong)) if wrong else 'no wrong code'}; "
+                     + (f"mean of the per-product mean deviations {np.mean(devs):.3f} mm, median {np.median(devs):.3f} mm "
+                        f"over the {len(devs)} products with a model" if devs else "no model validated"))
     fails = [r for r in rows if not r.get("ok")]
     if fails:
         lines.append(f"- failed in the chain: {len(fails)} (" + "; ".join(f"{r['code']}: {r['error'][:120]}" for r in fails[:8]) + ")")
@@ -315,7 +326,7 @@ def evaluate_choice(rows: list[dict], choice_file: str = "") -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--per-archetype", type=int, default=10)
-    ap.add_argument("--seed", type=int, default=611)
+    ap.add_argument("--seed", default="611", help="data seed (with --report-only, several comma-separated: their rows together)")
     ap.add_argument("--rig", default="default")
     ap.add_argument("--codes", default="", help="comma-separated archetype codes (default: all)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/measure-rig"))
@@ -334,14 +345,19 @@ def main() -> None:
     a = ap.parse_args()
     from pipeline.classify.train import training_seeds
 
-    if a.seed in {s for t in (1, 2, 3) for s in training_seeds(t)}:
-        sys.exit(f"--seed {a.seed} is a training seed; choose another")
+    seeds = [int(x) for x in str(a.seed).split(",") if x]
+    if len(seeds) != 1 and not a.report_only:
+        sys.exit("several --seed values only with --report-only")
+    if set(seeds) & {s for t in (1, 2, 3) for s in training_seeds(t)}:
+        sys.exit(f"--seed {a.seed}: a training seed; choose another")
+    if a.fit_choice is not None and len(seeds) != 1:
+        sys.exit("--fit-choice fits on the rows of one data seed")
     codes = [c for c in a.codes.split(",") if c] or None
-    items = plan(a.per_archetype, a.seed, codes)
+    items = [(s_, it) for s_ in seeds for it in plan(a.per_archetype, s_, codes)]
     rows = []
     t0 = time.time()
-    for k, (code, i, params, seed) in enumerate(items):
-        root = a.work / f"seed{a.seed}-{a.rig}" / code / f"{i:02d}"
+    for k, (data_seed, (code, i, params, seed)) in enumerate(items):
+        root = a.work / f"seed{data_seed}-{a.rig}" / code / f"{i:02d}"
         done = (root / "row.json").is_file()
         if done and a.refit_codes:
             rows.append(refit(root, set(a.refit_codes.split(","))))
@@ -365,7 +381,7 @@ def main() -> None:
              f"the simulated `{a.rig}` rig, processed as `station process` processes it, and measured with its true "
              "code on the same views; the deviation is of the truth mesh's vertices to that model.", ""] + table(rows)
     if a.fit_choice is not None:
-        doc = fit_choice_file(rows, a.fit_choice, a.seed, a.rig, "benchmarks/measure_rig.py " + " ".join(sys.argv[1:]))
+        doc = fit_choice_file(rows, a.fit_choice, seeds[0], a.rig, "benchmarks/measure_rig.py " + " ".join(sys.argv[1:]))
         print(f"wrote {a.fit_choice}: {doc['calibration']}")
     if a.evaluate_choice or a.fit_choice is not None:
         lines += ["", "The candidate choice on these products' saved candidates:", ""] + evaluate_choice(
