@@ -1,6 +1,6 @@
 """Classifier cascade benchmark: latency per product and the real scans through the simulated rig.
 
-    .venv/bin/python benchmarks/classify.py [--products 20] [--real ../shared/validation/real-scans]
+    .venv/bin/python benchmarks/classify.py [--products 20] [--real validation/real-scans]
                                             [--work /tmp/classify-bench] [--rig default --rig ci] [--json out.json]
 
 Latency: the whole cascade (silhouette PNGs of the views stage at 0.2 mm/px read from disk,
@@ -119,7 +119,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--products", type=int, default=20)
     ap.add_argument("--seed", type=int, default=99)
-    ap.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[2] / "shared/validation/real-scans")
+    ap.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[1] / "validation" / "real-scans")
     ap.add_argument("--rig", action="append", choices=tuple(RIG_VOXEL_MM),
                     help="simulated rig preset for the real scans; repeat for several (default: default and ci)")
     ap.add_argument("--voxel", type=float, default=None,

@@ -13,7 +13,7 @@ Acceptance: parameter error median < 0.3 mm and p95 < 1.0 mm; deviation median <
 mean < 0.5 mm; measure + model < 1 s median (wall-clock; the CPU time of the process is printed
 beside it, the figure that compares on a machine whose cores are shared).
 
-With `--real DIR` (a folder with manifest.json, e.g. ../shared/validation/real-scans), the
+With `--real DIR` (a folder with manifest.json, e.g. validation/real-scans), the
 catalogable YCB scans (and with `--kit` the catalogable KIT ones) are put in the product frame
 as the views stage puts a reconstruction (`pipeline.views.orient.product_pose`), measured with
 the codes below and compared with the scan.

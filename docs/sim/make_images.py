@@ -42,7 +42,7 @@ for i, (code, look) in enumerate((("010102", "glossy"), ("020102", "matte"), ("0
     tiles.append(t)
 cv2.imwrite(str(HERE / "families.jpg"), np.hstack(tiles), [cv2.IMWRITE_JPEG_QUALITY, 80])
 
-scan = HERE.parents[2] / "shared" / "validation" / "real-scans" / "YcbMustardBottle.ply"
+scan = HERE.parents[1] / "validation" / "real-scans" / "YcbMustardBottle.ply"
 if scan.exists():
     c = simulate_capture(tmp / "scan", str(scan), rig="ci", seed=3, depth=False)
     pair = [cv2.imread(str(c / "images" / "c10_t00.png")), cv2.imread(str(c / "truth" / "masks" / "c10_t00.png"))]

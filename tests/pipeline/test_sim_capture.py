@@ -16,9 +16,9 @@ from tests.pipeline import synth
 def sim_capture(tmp_path_factory):
     capture = pytest.importorskip("sim.capture")
     root = tmp_path_factory.mktemp("simcap")
-    scan = Path(__file__).resolve().parents[3] / "shared" / "validation" / "real-scans" / "YcbTomatoSoupCan.ply"
-    if not scan.is_file():
-        pytest.skip(f"real scans not present at {scan.parent}")
+    from tests.sim.conftest import REAL_SCANS
+
+    scan = REAL_SCANS / "YcbTomatoSoupCan.ply"
     try:
         capture.simulate_capture(root, scan, rig="ci", seed=3, depth=False)
     except Exception as exc:  # no headless OpenGL on this machine

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REAL_SCANS = Path(__file__).resolve().parents[3] / "shared" / "validation" / "real-scans"
+#: The real scanned products (YCB, KIT) with their manifest, kept in the repository.
+REAL_SCANS = Path(__file__).resolve().parents[2] / "validation" / "real-scans"
 
 
 def catalog_code() -> str:

@@ -176,7 +176,6 @@ def test_lights_off_is_dark():
     assert np.array_equal(scene.render_view("c05", 0.0, None, s), scene.render_view("c05", 0.0, None, s))
 
 
-@pytest.mark.skipif(not (REAL_SCANS / "YcbMustardBottle.ply").exists(), reason="real scans not present")
 def test_cli_mesh_capture_of_real_scan(tmp_path):
     from typer.testing import CliRunner
 

@@ -10,7 +10,7 @@ import pytest
 
 from station.bench import BenchConfig, BenchError, run_bench, summarize
 
-SCANS = Path(__file__).resolve().parents[3] / "shared" / "validation" / "real-scans"
+from tests.sim.conftest import REAL_SCANS as SCANS
 REAL = ("YcbTomatoSoupCan.ply", "YcbCrackerBox.ply")
 # Regression guards for the whole chain at 320x240 on 25 views (about 0.8 px per mm).
 # Measured: synthetic products with their code given 0.33 and 0.35 mm mean deviation; the
@@ -22,8 +22,6 @@ MAX_SYNTHETIC_MEAN_MM = 1.0
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    if not (SCANS / "YcbTomatoSoupCan.ply").is_file():
-        pytest.skip(f"real scans not present at {SCANS}")
     root = tmp_path_factory.mktemp("bench")
     real = root / "real"
     real.mkdir()
