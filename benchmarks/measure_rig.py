@@ -283,7 +283,7 @@ def evaluate_choice(rows: list[dict], choice_file: str = "") -> list[str]:
     from pipeline.measure import MeasureConfig, candidate_order, choice_probability, measure_candidates_pruned
 
     out = []
-    prods = [(f, c) for f, c in choice_products(rows)]
+    prods = choice_products(rows)
     among = sum(any(x.get("archetype") == c and "rms_mm" in x for x in f) for f, c in prods)
     out.append(f"- true code among the measured candidates: {_share(among, len(prods))}")
     for how, rule in (("calibrated", True), ("calibrated", False), ("weighted", True), ("weighted", False)):

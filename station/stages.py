@@ -20,7 +20,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from pipeline.errors import PipelineError
+
 StageFn = Callable[[Path, Any], None]
+
+#: Packages whose errors are the station's own: their message is the reason, no traceback.
+OWN_PACKAGES = ("pipeline", "catalog", "station", "sim", "drivers")
 
 
 @dataclass(frozen=True)
@@ -31,6 +36,32 @@ class Stage:
     state: str
     run: StageFn
     remodel: bool = False    # re-run from here when the operator overrides archetype/parameters
+
+
+class StageFailure(PipelineError):
+    """A stage failed on this product with an error that is not one of the pipeline's own (a
+    fault in a library, say): its type and message, and the stage, as the job's reason."""
+
+    def __init__(self, stage: str, message: str, record: dict[str, Any]):
+        super().__init__(message)
+        self.stage = stage
+        self.record = record
+
+
+def stage_failure(stage: str, exc: BaseException) -> StageFailure:
+    """The report's ``error`` record of stage ``stage`` failing with ``exc``, as a StageFailure:
+    ``{"stage", "type", "message"}`` and, for an error that is not the pipeline's own, the
+    innermost frames of its traceback (for the developers; never shown as the reason)."""
+    import traceback
+
+    own = exc.__class__.__module__.split(".")[0] in OWN_PACKAGES
+    message = str(exc) or type(exc).__name__
+    if not own:
+        message = f"{type(exc).__name__}: {message}"
+    record: dict[str, Any] = {"stage": stage, "type": type(exc).__name__, "message": message}
+    if not own:
+        record["traceback"] = traceback.format_exception(type(exc), exc, exc.__traceback__, limit=-6)
+    return StageFailure(stage, f"{stage}: {message}", record)
 
 
 def finished(job_dir: Path, name: str) -> bool:

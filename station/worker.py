@@ -26,7 +26,7 @@ from typing import Any
 
 from pipeline.stage import write_json
 from station.db import Store
-from station.stages import Stage, compose_report, first_unfinished, load_stages
+from station.stages import Stage, compose_report, first_unfinished, load_stages, stage_failure
 
 log = logging.getLogger("station.worker")
 
@@ -204,22 +204,19 @@ class Worker:
 
     def _fail(self, job_id: int, st: Stage, exc: Exception, timings: dict, dt: float) -> None:
         device = getattr(exc, "device", None)
-        reason = str(exc) or type(exc).__name__
-        known = exc.__class__.__module__.split(".")[0] in ("drivers", "pipeline", "station", "sim", "catalog")
-        if not known:
-            reason = f"{type(exc).__name__}: {reason}"
+        failure = stage_failure(st.name, exc)
+        reason = failure.record["message"]
+        if "traceback" in failure.record:  # not one of our errors
             log.error("job %s stage %s:\n%s", job_id, st.name, traceback.format_exc())
         timings = dict(timings, **{st.name: round(dt, 3)})
         if st.name != "capture":
             # the report keeps what the stages before found, with the failure named
-            from station.process import stage_failure
-
             try:
                 job = self.store.get(job_id)
                 job_dir = Path(job.folder)
                 if job_dir.is_dir():
                     write_json(job_dir / "report.json", compose_report(job_dir, self.stages, job.public(),
-                                                                       error=stage_failure(st.name, exc).record))
+                                                                       error=failure.record))
             except Exception:  # noqa: BLE001 - the job's state below is what must not be lost
                 log.exception("report of failed job %s", job_id)
         self.store.update(job_id, state="failed", error=f"{st.name}: {reason}", failed_stage=st.name,

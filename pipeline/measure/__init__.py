@@ -643,8 +643,8 @@ well (a one-profile bottle's ellipse is not a five-profile bottle's superellipse
 profiles of both fit)."""
 
 
-def _legacy_scores(fits: list[dict[str, Any]], ok: list[int], cfg: MeasureConfig) -> tuple[dict[int, float], list[int]]:
-    """The hand-weighted score (``choice = "weighted"``) and the candidates it considers."""
+def _legacy_scores(fits: list[dict[str, Any]], ok: list[int], cfg: MeasureConfig) -> dict[int, float]:
+    """The hand-weighted score (``choice = "weighted"``) of the candidates it considers."""
     import math
 
     def prof(i: int) -> float:
@@ -668,11 +668,11 @@ def _legacy_scores(fits: list[dict[str, Any]], ok: list[int], cfg: MeasureConfig
             if min(misfit(i, w) for i in shown) <= min(misfit(i, w) for i in ok) + cfg.fit_weight_per_mm * cfg.feature_release_mm:
                 ok = shown
     worst_top = worst_top_of(ok)
-    return {i: math.log(max(fits[i].get("p", 0.0), cfg.min_candidate_p)) - misfit(i, worst_top) for i in ok}, ok
+    return {i: math.log(max(fits[i].get("p", 0.0), cfg.min_candidate_p)) - misfit(i, worst_top) for i in ok}
 
 
-def candidate_scores(fits: list[dict[str, Any]], cfg: MeasureConfig) -> tuple[dict[int, float], list[int]]:
-    """(candidate index -> score, the indices the choice considers) under ``cfg.choice``."""
+def candidate_scores(fits: list[dict[str, Any]], cfg: MeasureConfig) -> dict[int, float]:
+    """Candidate index -> score under ``cfg.choice``, for the candidates the choice considers."""
     ok = [i for i, f in enumerate(fits) if "rms_mm" in f and not f.get("error")]
     if cfg.choice == "calibrated":
         from pipeline.measure.choice import load_choice
@@ -680,7 +680,7 @@ def candidate_scores(fits: list[dict[str, Any]], cfg: MeasureConfig) -> tuple[di
         model = load_choice(cfg.choice_file)
         if model is not None:
             sc = model.scores(fits)
-            return {i: sc[i] for i in ok if sc[i] is not None}, ok
+            return {i: sc[i] for i in ok if sc[i] is not None}
     return _legacy_scores(fits, ok, cfg)
 
 
@@ -729,7 +729,7 @@ def candidate_order(fits: list[dict[str, Any]], cfg: MeasureConfig) -> list[int]
       refinement's own scatter, `NESTED_TOLERANCE`, `NESTED_MARGIN_MM`, `NESTED_TOP_MARGIN_MM`),
       the one with the fewest parameters is kept.
     """
-    scores, ok = candidate_scores(fits, cfg)
+    scores = candidate_scores(fits, cfg)
     if not scores:
         return []
 
@@ -957,7 +957,7 @@ def measure_candidates_pruned(views: dict[str, View], codes: list[str], probs: d
             break
         now = [f if f is not None else {"archetype": codes[i], "p": probs.get(codes[i], 0.0), "skipped": "not yet"}
                for i, f in enumerate(fits)]
-        scores, _ = candidate_scores(now, cfg)
+        scores = candidate_scores(now, cfg)
         fitting = _fitting(now, scores, cfg) if cfg.range_rule else list(scores)
         if fitting:
             bar = max(scores[i] for i in fitting)
@@ -973,9 +973,6 @@ def measure_candidates_pruned(views: dict[str, View], codes: list[str], probs: d
                                           "candidate that fits within its ranges"}
             pending = keep
         batch = pending[:step]
-    for i, f in enumerate(fits):
-        if f is None:  # pragma: no cover - every candidate is measured or skipped above
-            fits[i] = {"archetype": codes[i], "p": probs.get(codes[i], 0.0), "skipped": "not measured"}
     return docs, fits
 
 
