@@ -6,15 +6,16 @@ the `Rig` (`drivers.rig`) runs a capture with them. Real drivers: `SerialTrigger
 `HotFolderCamera`, `OpenCVCamera`. Wire protocols: ``drivers/PROTOCOL.md``. Errors:
 `drivers.errors` (rooted in `DriverError`).
 """
-from drivers.errors import (CameraTimeout, CaptureError, ConfigError, DeviceDisconnected, DeviceFault,
-                            DeviceNotFound, DeviceRefused, DeviceTimeout, DriverError, ProtocolError)
+from drivers.errors import (CameraTimeout, CaptureAborted, CaptureError, ConfigError, DeviceAborted,
+                            DeviceDisconnected, DeviceFault, DeviceNotFound, DeviceRefused, DeviceTimeout, DriverError,
+                            ProtocolError)
 from drivers.interfaces import (Camera, FireReport, Frame, Identity, LightController, LightStatusReport, Shot,
                                 TriggerBox, Turntable, TurntablePosition)
-from drivers.rig import CapturePlan, CaptureResult, Rig, view_name
+from drivers.rig import Abort, CapturePlan, CaptureResult, Rig, emergency_stop, view_name
 
 __all__ = [
-    "CameraTimeout", "CaptureError", "ConfigError", "DeviceDisconnected", "DeviceFault", "DeviceNotFound",
-    "DeviceRefused", "DeviceTimeout", "DriverError", "ProtocolError",
+    "CameraTimeout", "CaptureAborted", "CaptureError", "ConfigError", "DeviceAborted", "DeviceDisconnected",
+    "DeviceFault", "DeviceNotFound", "DeviceRefused", "DeviceTimeout", "DriverError", "ProtocolError",
     "Camera", "FireReport", "Frame", "Identity", "LightController", "LightStatusReport", "Shot", "TriggerBox",
-    "Turntable", "TurntablePosition", "CapturePlan", "CaptureResult", "Rig", "view_name",
+    "Turntable", "TurntablePosition", "Abort", "CapturePlan", "CaptureResult", "Rig", "emergency_stop", "view_name",
 ]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.errors import CameraTimeout, ConfigError, DeviceNotFound, ProtocolError
+from drivers.errors import CameraTimeout, ConfigError, DeviceAborted, DeviceNotFound, ProtocolError
 from drivers.interfaces import Camera, Frame, Identity, Shot
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -105,6 +105,8 @@ class HotFolderCamera(Camera):
                     continue
                 self._taken.add(n)
                 return Frame(img, st.st_mtime, None, str(p))
+            if self._cancelled.is_set():
+                raise DeviceAborted(self.name, f"view {shot.view} not collected: the shot was cancelled")
             if time.monotonic() > deadline:
                 raise CameraTimeout(self.name, f"no image matching {self.pattern!r} arrived in {self.folder} "
                                     f"within {timeout:.3g} s of view {shot.view}")
@@ -171,6 +173,8 @@ class OpenCVCamera(Camera):
                 if img.ndim == 2:
                     img = np.repeat(img[:, :, None], 3, axis=2)
                 return Frame(np.ascontiguousarray(img[:, :, ::-1]), time.time(), self._do_get_exposure(), str(self.source))
+            if self._cancelled.is_set():
+                raise DeviceAborted(self.name, f"view {shot.view} not collected: the shot was cancelled")
             if time.monotonic() > deadline:
                 raise CameraTimeout(self.name, f"no frame from {self.source!r} within {timeout:.3g} s of view {shot.view}")
             time.sleep(0.01)

@@ -13,7 +13,10 @@ was expected, so the station can turn it into a job state without a traceback::
      |                        Modbus exception response)
      +-- DeviceFault          the device reports a fault (over-temperature, stall, ...)
      +-- DeviceDisconnected   the link dropped (cable unplugged); the next call reconnects
+     +-- DeviceAborted        an operation was cut short by an abort (e-stop): a fire sequence
+     |                        ended ABORTED, a move stopped and left the axis un-homed
      +-- CaptureError         a rig capture failed; wraps the device error (``cause``)
+          +-- CaptureAborted  the capture was aborted (e-stop); what it took is kept
 """
 from __future__ import annotations
 
@@ -78,6 +81,10 @@ class DeviceDisconnected(DriverError):
     """The link to the device dropped; the next call tries to reconnect."""
 
 
+class DeviceAborted(DriverError):
+    """An operation was cut short by an abort request (the e-stop), not by a device fault."""
+
+
 class CaptureError(DriverError):
     """A rig capture failed.
 
@@ -90,3 +97,14 @@ class CaptureError(DriverError):
         self.cause = cause
         self.captured = list(captured or [])
         super().__init__(device, message)
+
+
+class CaptureAborted(CaptureError):
+    """The capture was aborted (the e-stop): the devices were stopped, no further frame was
+    taken, and the views saved before it are on disk, listed in capture.json (``status``
+    ``aborted``). ``reason`` is the abort's reason (the e-stop's)."""
+
+    def __init__(self, device: str, message: str, reason: str = "", cause: BaseException | None = None,
+                 captured: list[str] | None = None):
+        self.reason = reason
+        super().__init__(device, message, cause, captured)

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import abc
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence
 
 import numpy as np
 
-from drivers.errors import ConfigError, DeviceFault, DeviceTimeout
+from drivers.errors import ConfigError, DeviceAborted, DeviceFault, DeviceRefused, DeviceTimeout
 
 
 @dataclass(frozen=True)
@@ -124,11 +125,30 @@ class TriggerBox(Device):
             raise self._bad(f"pulse width {width_us!r} us outside [{lo}, {hi}] us")
         self._do_set_pulse(int(width_us))
 
-    def fire(self, timeout: float = 2.0) -> FireReport:
-        """Fire every enabled channel (each after its delay); returns when the box reports done."""
+    def fire(self, timeout: float = 2.0, cancel: threading.Event | None = None) -> FireReport:
+        """Fire every enabled channel (each after its delay); returns when the box reports done.
+
+        `DeviceAborted` when the sequence was cut short (`abort`, the hardware e-stop input) or
+        when ``cancel`` is set before the fire is sent (checked at the last moment, so a fire
+        never starts after an abort that has been acknowledged).
+        """
         if not timeout > 0:
             raise self._bad(f"fire timeout {timeout!r} s must be > 0")
-        return self._do_fire(float(timeout))
+        if cancel is not None and cancel.is_set():
+            raise DeviceAborted(self.name, "fire not sent: an abort was requested")
+        return self._do_fire(float(timeout), cancel)
+
+    def abort(self) -> None:
+        """Cut the fire sequence in progress short (channels not yet pulsed stay low); callable
+        from any thread, also while another thread waits in `fire` (which then raises
+        `DeviceAborted`). Harmless when idle."""
+        self._do_abort()
+
+    def estop_input(self) -> dict:
+        """The hardware e-stop input: ``{"asserted": bool, "count": int}``; ``count`` counts
+        the times it was asserted since power-up, so a press shorter than the polling interval
+        is not missed. While it is asserted the box refuses to fire (``ERR 10 ESTOP``)."""
+        return self._do_estop_input()
 
     def status(self) -> dict:
         return self._do_status()
@@ -139,6 +159,12 @@ class TriggerBox(Device):
     def _do_state(self) -> dict:
         st = self.status()
         st["delays_us"] = [self.delay(c) for c in range(self.channels)]
+        try:
+            st["estop_input"] = self.estop_input()["asserted"]
+        except DeviceRefused as exc:
+            if exc.code != 1:         # UNKNOWN_COMMAND: a firmware without the e-stop input
+                raise
+            st["estop_input"] = None
         return st
 
     @abc.abstractmethod
@@ -152,7 +178,11 @@ class TriggerBox(Device):
     @abc.abstractmethod
     def _do_set_pulse(self, width_us: int) -> None: ...
     @abc.abstractmethod
-    def _do_fire(self, timeout: float) -> FireReport: ...
+    def _do_fire(self, timeout: float, cancel: threading.Event | None) -> FireReport: ...
+    @abc.abstractmethod
+    def _do_abort(self) -> None: ...
+    @abc.abstractmethod
+    def _do_estop_input(self) -> dict: ...
     @abc.abstractmethod
     def _do_status(self) -> dict: ...
     @abc.abstractmethod
@@ -255,35 +285,54 @@ class Turntable(Device):
     accel_range = (0.1, 36000.0)
     poll_s = 0.005
 
-    def home(self, timeout: float = 30.0) -> TurntablePosition:
+    def home(self, timeout: float = 30.0, cancel: threading.Event | None = None) -> TurntablePosition:
         self._do_home()
-        return self.wait_in_position(timeout, what="homing")
+        return self.wait_in_position(timeout, what="homing", cancel=cancel)
 
-    def move_to(self, deg: float, wait: bool = True, timeout: float = 30.0) -> TurntablePosition | None:
-        """Absolute move; ``deg`` is wrapped to [0, 360). Waits until in position by default."""
+    def move_to(self, deg: float, wait: bool = True, timeout: float = 30.0,
+                cancel: threading.Event | None = None) -> TurntablePosition | None:
+        """Absolute move; ``deg`` is wrapped to [0, 360). Waits until in position by default
+        (``cancel``: see `wait_in_position`). A move after an `abort` is refused until the
+        axis is homed again (`DeviceRefused`, ``NOT_HOMED``)."""
         if not isinstance(deg, (int, float, np.floating, np.integer)) or not math.isfinite(float(deg)):
             raise self._bad(f"angle {deg!r} must be a finite number of degrees")
         target = float(deg) % 360.0
-        self._do_move(target)
+        try:
+            self._do_move(target)
+        except DeviceRefused as exc:
+            if exc.code != 8:       # LineError.NOT_HOMED
+                raise
+            raise DeviceRefused(self.name, f"move to {target:.2f} deg refused: the axis is not homed "
+                                "(never homed, or an abort / e-stop stopped it); home it before moving "
+                                f"({exc.detail})", exc.code) from None
         if wait:
-            return self.wait_in_position(timeout, target=target)
+            return self.wait_in_position(timeout, target=target, cancel=cancel)
         return None
 
     def position(self) -> TurntablePosition:
         return self._do_position()
 
     def wait_in_position(self, timeout: float, target: float | None = None,
-                         what: str = "move") -> TurntablePosition:
-        """Poll until in position; `DeviceFault` on stall/limit, `DeviceTimeout` after ``timeout``."""
+                         what: str = "move", cancel: threading.Event | None = None) -> TurntablePosition:
+        """Poll until in position; `DeviceFault` on stall/limit, `DeviceTimeout` after ``timeout``.
+
+        `DeviceAborted` when the axis stopped un-homed (an `abort`, the e-stop) or when
+        ``cancel`` is set (checked at every poll; the caller stops the axis).
+        """
         deadline = time.monotonic() + timeout
+        aim = f" (target {target:.2f} deg)" if target is not None else ""
         while True:
             pos = self._do_position()
             if pos.state == "FAULT" or pos.fault != "NONE":
-                raise DeviceFault(self.name, f"{what} failed: {pos.fault} fault at {pos.deg:.2f} deg"
-                                  + (f" (target {target:.2f} deg)" if target is not None else ""),
+                raise DeviceFault(self.name, f"{what} failed: {pos.fault} fault at {pos.deg:.2f} deg{aim}",
                                   (pos.fault,))
+            if pos.state == "IDLE" and not pos.homed:
+                raise DeviceAborted(self.name, f"{what} stopped at {pos.deg:.2f} deg{aim} before it completed: "
+                                    "the axis is not homed any more (aborted); home it before the next move")
             if pos.in_position:
                 return pos
+            if cancel is not None and cancel.is_set():
+                raise DeviceAborted(self.name, f"{what} abandoned at {pos.deg:.2f} deg{aim}: an abort was requested")
             if time.monotonic() > deadline:
                 raise DeviceTimeout(self.name, f"{what} not in position after {timeout:.3g} s "
                                     f"(at {pos.deg:.2f} deg, state {pos.state})")
@@ -306,7 +355,14 @@ class Turntable(Device):
         return self._do_get_motion()
 
     def stop(self) -> None:
+        """Controlled stop; the axis stays homed (a stopped homing leaves it un-homed)."""
         self._do_stop()
+
+    def abort(self) -> None:
+        """Emergency stop (``ABORT``): the axis stops in place, from any state, and is left
+        un-homed: every move is refused (``NOT_HOMED``) until it is homed again. Callable from
+        any thread, also while another one waits for a move (which then raises `DeviceAborted`)."""
+        self._do_abort()
 
     def clear_fault(self) -> None:
         self._do_clear()
@@ -330,6 +386,8 @@ class Turntable(Device):
     def _do_get_motion(self) -> dict: ...
     @abc.abstractmethod
     def _do_stop(self) -> None: ...
+    @abc.abstractmethod
+    def _do_abort(self) -> None: ...
     @abc.abstractmethod
     def _do_clear(self) -> None: ...
 
@@ -368,11 +426,19 @@ class Camera(Device):
         self.camera_id = camera_id
         self.trigger_channel = trigger_channel
         self._shot: Shot | None = None
+        self._cancelled = threading.Event()
 
     def arm(self, shot: Shot) -> None:
         """Prepare to receive the image of ``shot``; the trigger fires after this returns."""
         self._shot = shot
+        self._cancelled.clear()
         self._do_arm(shot)
+
+    def cancel(self) -> None:
+        """Give up the armed shot (an abort), from any thread: a `collect` waiting for it raises
+        `DeviceAborted` where the backend polls (hot folder, VideoCapture); a `collect` not yet
+        started raises at once."""
+        self._cancelled.set()
 
     def collect(self, timeout: float = 5.0) -> Frame:
         """The image of the armed shot; `CameraTimeout` naming this camera when none comes."""
@@ -380,6 +446,8 @@ class Camera(Device):
             raise self._bad("collect() called before arm()")
         if not timeout > 0:
             raise self._bad(f"collect timeout {timeout!r} s must be > 0")
+        if self._cancelled.is_set():
+            raise DeviceAborted(self.name, f"view {self._shot.view} not collected: the shot was cancelled")
         frame = self._do_collect(self._shot, float(timeout))
         img = frame.image
         if not (isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3):

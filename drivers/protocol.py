@@ -3,7 +3,9 @@
 See ``drivers/PROTOCOL.md`` for the full description. Line protocol (trigger box and
 turntable): one ASCII command a line, ``\\n`` terminated (a preceding ``\\r`` is ignored);
 every command is answered by exactly one line, ``OK[ <data>]`` or ``ERR <n> <NAME>``;
-``FIRE`` is acknowledged with ``OK <seq>`` and later completed by ``DONE <seq>``.
+``FIRE`` is acknowledged with ``OK <seq>`` and later completed by ``DONE <seq>`` (or by
+``ABORTED <seq>`` when an ``ABORT`` or the hardware e-stop input cut the sequence short).
+``ABORT`` is the one command the host may send while a ``FIRE`` awaits its completion.
 """
 from __future__ import annotations
 
@@ -28,6 +30,8 @@ class LineError(enum.IntEnum):
     STORAGE = 7
     NOT_HOMED = 8
     FAULT = 9
+    ESTOP = 10
+
 
 
 ERROR_TEXT = {
@@ -40,6 +44,7 @@ ERROR_TEXT = {
     LineError.STORAGE: "settings could not be written to non-volatile memory",
     LineError.NOT_HOMED: "axis not homed",
     LineError.FAULT: "a fault is latched; send CLEAR",
+    LineError.ESTOP: "the hardware e-stop input is asserted",
 }
 
 
@@ -49,7 +54,7 @@ def format_error(code: LineError) -> str:
 
 @dataclass(frozen=True)
 class Reply:
-    """One parsed reply line: ``kind`` is ``OK``, ``ERR`` or ``DONE``."""
+    """One parsed reply line: ``kind`` is ``OK``, ``ERR``, ``DONE`` or ``ABORTED``."""
 
     kind: str
     data: str = ""
@@ -71,6 +76,8 @@ def parse_reply(line: bytes) -> Reply | None:
         return Reply("OK", text[3:])
     if text.startswith("DONE "):
         return Reply("DONE", text[5:])
+    if text.startswith("ABORTED "):
+        return Reply("ABORTED", text[8:])
     if text.startswith("ERR "):
         parts = text.split(" ", 2)
         if len(parts) >= 2 and parts[1].isdigit():
@@ -92,6 +99,8 @@ def parse_kv(data: str) -> dict[str, str]:
 TRIGGER_CHANNELS = 8
 TRIGGER_MAX_DELAY_US = 1_000_000
 TRIGGER_PULSE_US = (10, 100_000)  # accepted pulse width range
+#: The command that cuts a fire sequence short; the only one accepted while a FIRE is pending.
+ABORT_COMMAND = "ABORT"
 
 # ---------------------------------------------------------------- turntable
 #: Positions travel as integer centidegrees, 0..35999.

@@ -4,6 +4,11 @@ One command at a time (a lock spans the command and its answer, and for ``FIRE``
 completion too), stale bytes flushed before each command, garbage lines skipped and
 counted, idempotent commands retried once after a timeout or a garbled reply, and the port
 reopened on the next command after the link dropped (cable unplugged and plugged back).
+
+The one exception to one-at-a-time is `LineLink.interrupt` (``ABORT``, the e-stop): sent at
+once from any thread, out of band while a ``FIRE`` awaits its completion (the thread
+awaiting it then reads the abort's reply too, so the line stays in step), else as soon as
+the command in progress is answered.
 """
 from __future__ import annotations
 
@@ -14,9 +19,9 @@ from typing import Callable, TypeVar
 
 import serial
 
-from drivers.errors import (DeviceDisconnected, DeviceNotFound, DeviceRefused, DeviceTimeout,
+from drivers.errors import (DeviceAborted, DeviceDisconnected, DeviceNotFound, DeviceRefused, DeviceTimeout,
                             ProtocolError)
-from drivers.protocol import DEFAULT_BAUD, MAX_LINE, LineError, Reply, parse_reply
+from drivers.protocol import ABORT_COMMAND, DEFAULT_BAUD, MAX_LINE, LineError, Reply, parse_reply
 
 T = TypeVar("T")
 
@@ -49,6 +54,12 @@ class LineLink:
         self._port: serial.SerialBase | None = None
         self._lock = threading.RLock()
         self._was_open = False
+        # Out-of-band commands (`interrupt`): the write lock guards every write and the two
+        # fields below; ``_awaiting`` is the command whose completion is being read (FIRE),
+        # ``_oob`` counts the out-of-band commands written meanwhile whose replies are due.
+        self._wlock = threading.Lock()
+        self._awaiting: str | None = None
+        self._oob = 0
 
     # ---------------------------------------------------------------- port
     def open(self) -> None:
@@ -122,37 +133,82 @@ class LineLink:
                 continue
             return reply
 
-    def _exchange(self, command: str, done: bool, done_timeout: float) -> tuple[Reply, Reply | None]:
+    def _exchange(self, command: str, done: bool, done_timeout: float,
+                  cancel: threading.Event | None = None) -> tuple[Reply, Reply | None]:
         self.open()
         port = self._port
         assert port is not None
         try:
-            port.reset_input_buffer()
-            port.write(command.encode("ascii") + b"\n")
-            port.flush()
+            with self._wlock:
+                if cancel is not None and cancel.is_set():
+                    # checked under the write lock: an abort either sees this command awaiting
+                    # its completion (and cuts it) or this command sees the abort (and is not sent)
+                    raise DeviceAborted(self.name, f"{command!r} not sent: an abort was requested")
+                port.reset_input_buffer()
+                port.write(command.encode("ascii") + b"\n")
+                port.flush()
+                if done:
+                    self._awaiting = command
         except (serial.SerialException, OSError, termios.error) as exc:
             raise self._dropped(exc, f"sending {command!r}") from exc
-        reply = self._read_reply(time.monotonic() + self.timeout, command, ("OK", "ERR"))
-        if reply.kind == "ERR":
+        try:
+            reply = self._read_reply(time.monotonic() + self.timeout, command, ("OK", "ERR"))
+            if reply.kind == "ERR":
+                try:
+                    name = LineError(reply.code).name
+                except ValueError:
+                    name = f"unknown error {reply.code}"
+                raise DeviceRefused(self.name, f"refused {command!r}: ERR {reply.code} {name}", reply.code)
+            completion = None
+            if done:
+                completion = self._read_completion(time.monotonic() + done_timeout, command)
+                if completion.data != reply.data:
+                    raise ProtocolError(self.name, f"{command!r} acknowledged as {reply.data!r} "
+                                        f"but completed as {completion.data!r}")
+                if completion.kind == "ABORTED":
+                    raise DeviceAborted(self.name, f"{command} {reply.data} was cut short (ABORTED {completion.data}): "
+                                        "an abort or the hardware e-stop input stopped it")
+            return reply, completion
+        finally:
+            if done:
+                self._settle_oob()
+
+    def _read_completion(self, deadline: float, command: str) -> Reply:
+        """``DONE``/``ABORTED`` of ``command``; the replies of out-of-band commands that arrive
+        first are taken as theirs."""
+        while True:
+            r = self._read_reply(deadline, command + " completion", ("DONE", "ABORTED", "OK", "ERR"))
+            if r.kind in ("DONE", "ABORTED"):
+                return r
+            with self._wlock:
+                if self._oob > 0:
+                    self._oob -= 1
+                    continue
+            self.warn(f"discarded unexpected {r.kind} {r.data!r} while waiting for the completion of {command!r}")
+
+    def _settle_oob(self) -> None:
+        """After a completion: read the replies still due to out-of-band commands."""
+        with self._wlock:
+            self._awaiting = None
+            due, self._oob = self._oob, 0
+        for _ in range(due):
+            if self._port is None:
+                return
             try:
-                name = LineError(reply.code).name
-            except ValueError:
-                name = f"unknown error {reply.code}"
-            raise DeviceRefused(self.name, f"refused {command!r}: ERR {reply.code} {name}", reply.code)
-        completion = None
-        if done:
-            completion = self._read_reply(time.monotonic() + done_timeout, command + " completion", ("DONE",))
-            if completion.data != reply.data:
-                raise ProtocolError(self.name, f"{command!r} acknowledged as {reply.data!r} "
-                                    f"but completed as {completion.data!r}")
-        return reply, completion
+                self._read_reply(time.monotonic() + self.timeout, ABORT_COMMAND, ("OK", "ERR"))
+            except DeviceTimeout:
+                self.warn(f"no reply to an out-of-band {ABORT_COMMAND!r} within {self.timeout:.3g} s")
+            except DeviceDisconnected:
+                return
 
     def command(self, command: str, parse: Callable[[Reply], T] | None = None, idempotent: bool = True,
-                done: bool = False, done_timeout: float = 2.0) -> T | Reply:
+                done: bool = False, done_timeout: float = 2.0, cancel: threading.Event | None = None) -> T | Reply:
         """Send one command and return its parsed answer.
 
         ``parse`` turns the OK reply into a value and raises `ProtocolError` for a malformed one.
-        ``done`` waits for the ``DONE <seq>`` completion after the acknowledgement.
+        ``done`` waits for the ``DONE <seq>`` completion after the acknowledgement (`DeviceAborted`
+        when it comes as ``ABORTED <seq>``). ``cancel``: when set, the command is not sent
+        (`DeviceAborted`); checked at the last moment, under the lock an `interrupt` takes.
         """
         if "\n" in command or len(command) > MAX_LINE:
             raise ProtocolError(self.name, f"command {command!r} is not one line of at most {MAX_LINE} characters")
@@ -160,13 +216,45 @@ class LineLink:
         with self._lock:
             for attempt in range(attempts):
                 try:
-                    reply, _ = self._exchange(command, done, done_timeout)
+                    reply, _ = self._exchange(command, done, done_timeout, cancel)
                     return parse(reply) if parse else reply
                 except (DeviceTimeout, ProtocolError) as exc:
                     if attempt + 1 >= attempts:
                         raise
                     self.warn(f"retrying {command!r} after: {exc.detail}")
         raise AssertionError("unreachable")
+
+    def interrupt(self, command: str = ABORT_COMMAND, parse: Callable[[Reply], T] | None = None,
+                  wait_s: float | None = None) -> T | Reply | None:
+        """Send ``command`` (``ABORT``) now, from any thread.
+
+        While a ``FIRE`` awaits its completion the line is written out of band (the protocol
+        allows ``ABORT`` then) and None is returned: the thread awaiting the completion reads
+        its reply. Otherwise it is sent as an ordinary (retried) command as soon as the command
+        in progress is answered; `DeviceTimeout` when the link stays busy for ``wait_s``
+        (default: as long as a command and its retries may take).
+        """
+        wait = self.timeout * (1 + self.retries) + 0.1 if wait_s is None else float(wait_s)
+        deadline = time.monotonic() + wait
+        while True:
+            with self._wlock:
+                port = self._port
+                if self._awaiting is not None and port is not None:
+                    try:
+                        port.write(command.encode("ascii") + b"\n")
+                        port.flush()
+                    except (serial.SerialException, OSError, termios.error) as exc:
+                        raise DeviceDisconnected(self.name, f"link to {self.url} dropped while sending "
+                                                 f"{command!r}: {exc}") from exc
+                    self._oob += 1
+                    return None
+            if self._lock.acquire(timeout=0.002):
+                try:
+                    return self.command(command, parse)
+                finally:
+                    self._lock.release()
+            if time.monotonic() > deadline:
+                raise DeviceTimeout(self.name, f"could not send {command!r}: the link stayed busy for {wait:.3g} s")
 
 
 def kv_or_fail(name: str, reply: Reply, keys: tuple[str, ...]) -> dict[str, str]:

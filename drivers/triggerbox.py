@@ -1,6 +1,7 @@
 """Trigger box driver over the line protocol (``drivers/PROTOCOL.md``, trigger box)."""
 from __future__ import annotations
 
+import threading
 import time
 
 from drivers.errors import ProtocolError
@@ -61,15 +62,29 @@ class SerialTriggerBox(TriggerBox):
     def _do_set_pulse(self, width_us: int) -> None:
         self.link.command(f"PULSE {width_us}", self._ok)
 
-    def _do_fire(self, timeout: float) -> FireReport:
+    def _do_fire(self, timeout: float, cancel: threading.Event | None) -> FireReport:
         mask = self._do_get_mask()
         channels = tuple(c for c in range(self.channels) if mask >> c & 1)
         delays = tuple(self._do_get_delay(c) for c in channels)
         t0 = time.time()
-        # Not retried: a second FIRE would expose the cameras twice.
+        # Not retried: a second FIRE would expose the cameras twice. ``cancel`` is checked under
+        # the link's write lock, the one `abort` takes: no FIRE leaves after an abort.
         seq = self.link.command("FIRE", lambda r: int_or_fail(self.name, r.data, "fire sequence number"),
-                                idempotent=False, done=True, done_timeout=timeout)
+                                idempotent=False, done=True, done_timeout=timeout, cancel=cancel)
         return FireReport(seq, channels, delays, t0, time.time())
+
+    def _do_abort(self) -> None:
+        # out of band while a FIRE awaits its completion (its reply is read by that thread)
+        self.link.interrupt("ABORT", self._ok)
+
+    def _do_estop_input(self) -> dict:
+        def parse(r: Reply) -> dict:
+            kv = kv_or_fail(self.name, r, ("STATE", "COUNT"))
+            if kv["STATE"] not in ("0", "1"):
+                raise ProtocolError(self.name, f"e-stop input state {kv['STATE']!r}, expected 0 or 1")
+            return {"asserted": kv["STATE"] == "1", "count": int_or_fail(self.name, kv["COUNT"], "e-stop count")}
+
+        return self.link.command("ESTOP?", parse)
 
     def _do_status(self) -> dict:
         def parse(r: Reply) -> dict:

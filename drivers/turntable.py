@@ -64,6 +64,9 @@ class SerialTurntable(Turntable):
     def _do_stop(self) -> None:
         self.link.command("STOP", self._ok)
 
+    def _do_abort(self) -> None:
+        self.link.interrupt("ABORT", self._ok)
+
     def _do_clear(self) -> None:
         self.link.command("CLEAR", self._ok)
 

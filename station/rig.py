@@ -7,7 +7,11 @@ the product on the plate; the real rig opens the configured devices and writes t
 calibration of ``settings.calibration`` as the capture's ``rig.json``.
 
 One process owns the rig (the capture worker); it reports the devices' health to the
-database and switches the lights off when the e-stop is engaged.
+database and stops the rig when the e-stop is engaged: `RigBackend.abort` aborts the capture
+in progress and at once sends ``ABORT`` to the trigger box and the turntable (which then
+needs homing; every capture homes it first) and switches the lights off. The trigger box's
+hardware e-stop input (`RigBackend.estop_input`) is polled by the worker, which engages the
+station's e-stop when it is asserted.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.errors import CaptureError, DriverError
+from drivers.rig import Abort, emergency_stop
 
 _backend_lock = threading.Lock()
 _backend: "RigBackend | None" = None
@@ -50,11 +55,43 @@ class RigBackend:
     that the stages after the capture do not decode the images again; off in a process that
     only captures (worker role ``capture``)."""
 
+    _pending_abort: Abort | None = None
+    _current_abort: Abort | None = None
+
     def _on_frame(self):
         return keep_frame if self.keep_frames else None
 
     def capture(self, out_dir: Path, sku: str, job_id: int) -> Any:
         raise NotImplementedError
+
+    # ---------------------------------------------------------------- e-stop
+    def arm_abort(self) -> Abort:
+        """A fresh abort for the next capture: the worker takes it before it starts watching
+        the e-stop, so that an e-stop engaged before the capture begins still aborts it."""
+        self._pending_abort = ab = Abort()
+        return ab
+
+    def _take_abort(self) -> Abort:
+        ab, self._pending_abort = self._pending_abort or Abort(), None
+        self._current_abort = ab
+        return ab
+
+    def abort(self, reason: str) -> list[str]:
+        """The e-stop, from any thread: abort the capture in progress (or the one about to
+        start) and stop the devices now (`drivers.rig.emergency_stop`). Returns the errors of
+        the devices that could not be stopped."""
+        for ab in (self._pending_abort, self._current_abort):
+            if ab is not None:
+                ab.trip(reason)
+        return emergency_stop(*self._stoppable())
+
+    def _stoppable(self) -> tuple:
+        """(trigger box, turntable, lights, cameras) to stop."""
+        raise NotImplementedError
+
+    def estop_input(self) -> dict:
+        """The trigger box's hardware e-stop input, ``{"asserted": bool, "count": int}``."""
+        return self._stoppable()[0].estop_input()
 
     def health(self) -> list[dict[str, Any]]:
         raise NotImplementedError
@@ -82,6 +119,7 @@ class SimRigBackend(RigBackend):
                                     speed_deg_s=3600.0, accel_deg_s2=36000.0)
         self.trigger, self.lights, self.turntable = self.emulated.drivers(timeout=s.timeout_s)
         self.camera_faults: set[str] = set()   # camera ids that deliver no image (fault injection)
+        self._cams: list = []                  # the cameras of the capture in progress
 
     def _product(self, sku: str):
         import numpy as np
@@ -110,11 +148,15 @@ class SimRigBackend(RigBackend):
             cam.deliver = cam.camera_id not in self.camera_faults
         plan = CapturePlan(angles_deg=list(self.rig.turntable_deg), light_levels=scene.light_levels(None),
                            settle_s=0.0, image_timeout_s=self.settings.sim.image_timeout_s, move_timeout_s=10, home_timeout_s=10)
-        rig = Rig(self.trigger, self.lights, self.turntable, cams, plan, idle_after_s=0)
+        rig = Rig(self.trigger, self.lights, self.turntable, cams, plan, idle_after_s=0, simulated=True)
+        abort = self._take_abort()
+        self._cams = cams
         try:
             result = rig.capture(out_dir, product=scene.product.name, seed=seed, sku=sku,
-                                 light_names=[li.name for li in self.rig.lights], on_frame=self._on_frame())
+                                 light_names=[li.name for li in self.rig.lights], on_frame=self._on_frame(),
+                                 abort=abort)
         finally:
+            self._cams = []
             rig._cancel_idle()
             for cam in cams:
                 cam.close()
@@ -137,6 +179,9 @@ class SimRigBackend(RigBackend):
 
     def lights_off(self) -> None:
         self.lights.idle()
+
+    def _stoppable(self) -> tuple:
+        return self.trigger, self.turntable, self.lights, list(self._cams)
 
     def close(self) -> None:
         for d in (self.trigger, self.lights, self.turntable):
@@ -183,7 +228,8 @@ class RealRigBackend(RigBackend):
         self.rig = rig_from_config(settings.rig, self.plan)
 
     def capture(self, out_dir: Path, sku: str, job_id: int):
-        result = self.rig.capture(out_dir, product=sku, sku=sku, rig_json=self.calibration, on_frame=self._on_frame())
+        result = self.rig.capture(out_dir, product=sku, sku=sku, rig_json=self.calibration, on_frame=self._on_frame(),
+                                  abort=self._take_abort())
         from pipeline.reconstruct.capture import BACKGROUND_DIR
 
         copy_background(Path(self.settings.calibration).parent / BACKGROUND_DIR, Path(out_dir))
@@ -198,6 +244,10 @@ class RealRigBackend(RigBackend):
 
     def lights_off(self) -> None:
         self.rig.lights_idle()
+
+    def _stoppable(self) -> tuple:
+        r = self.rig
+        return r.trigger, r.turntable, r.lights, list(r.cameras)
 
     def close(self) -> None:
         self.rig.close()
@@ -227,8 +277,10 @@ def close_backend() -> None:
 def capture_job(job_dir: Path, settings) -> None:
     """The capture stage: the rig captures into ``job_dir/capture`` (atomically).
 
-    A failed capture keeps what it saved in ``job_dir/capture-failed-<n>`` and raises the
-    `drivers.CaptureError` naming the device.
+    A failed or aborted capture keeps what it saved in ``job_dir/capture-failed-<n>`` (its
+    capture.json says ``status`` ``failed`` or ``aborted``) and raises the
+    `drivers.CaptureError` naming the device (`drivers.CaptureAborted` for an abort), with
+    ``kept`` = that folder. ``capture/`` is not written: a retry captures again.
     """
     from pipeline.stage import open_stage
 
@@ -239,9 +291,10 @@ def capture_job(job_dir: Path, settings) -> None:
     with open_stage(job_dir, "capture", inputs={"sku": sku, "simulated": rig.simulated}, config=None) as st:
         try:
             res = rig.capture(st.dir, sku, job_id)
-        except CaptureError:
+        except CaptureError as exc:
             n = 1 + sum(1 for _ in job_dir.glob("capture-failed-*"))
             shutil.copytree(st.dir, job_dir / f"capture-failed-{n}")
+            exc.kept = job_dir / f"capture-failed-{n}"
             raise
         st.results.update({"views": len(res.views), "duration_s": round(res.duration_s, 3)})
         st.warnings.extend(res.warnings)

@@ -5,6 +5,12 @@ implements the wire protocol of ``drivers/PROTOCOL.md``; `SimTriggerBox` is the
 `drivers.TriggerBox` backend that calls the model directly (no bytes). Fire listeners are
 called once per channel at its delay (``listener(channel, seq, t)``), which is how the
 simulated cameras know when they were exposed.
+
+``ABORT`` (and asserting the hardware e-stop input, `TriggerBoxModel.set_estop_input`, which
+tests call as an operator would press the button wired to the box) cuts a sequence in
+progress: the channels not yet pulsed stay low and it completes with ``ABORTED <seq>``.
+While the input is asserted ``FIRE`` answers ``ERR 10 ESTOP``. ``aborts`` records the
+monotonic time of every abort.
 """
 from __future__ import annotations
 
@@ -12,7 +18,7 @@ import threading
 import time
 from typing import Callable
 
-from drivers.errors import DeviceRefused, DeviceTimeout
+from drivers.errors import DeviceAborted, DeviceRefused, DeviceTimeout
 from drivers.interfaces import FireReport, Identity, TriggerBox
 from drivers.protocol import (TRIGGER_CHANNELS, TRIGGER_MAX_DELAY_US, TRIGGER_PULSE_US, LineError,
                               format_error)
@@ -46,10 +52,17 @@ class TriggerBoxModel:
         self.saved: dict | None = None
         self.storage_fails = False       # knob: SAVE answers ERR 7
         self.busy = False
+        self.estop_asserted = False      # the hardware e-stop input (set_estop_input)
+        self.estop_count = 0             # times it was asserted since power-up
+        self.aborts: list[float] = []    # monotonic time of every ABORT (and e-stop input)
+        self.aborted_seqs: list[int] = []
         self._sink: Callable[[str], None] | None = None
         self._listeners: list[FireListener] = []
-        self._lock = threading.Lock()
+        # re-entrant: fire listeners run under it and may assert the e-stop input
+        self._lock = threading.RLock()
         self._done = threading.Condition(self._lock)
+        self._cut = threading.Event()    # set when the sequence in progress is cut short
+        self._seq = 0
 
     # ---- events
     def set_event_sink(self, sink: Callable[[str], None] | None) -> None:
@@ -94,33 +107,72 @@ class TriggerBoxModel:
         """Start a fire sequence; returns its number. Completion is `wait_done` / ``DONE <seq>``."""
         with self._lock:
             self._idle_or_busy()
+            if self.estop_asserted:
+                raise LineCommandError(LineError.ESTOP)
             if self.mask == 0:
                 raise LineCommandError(LineError.NO_CHANNELS)
             self.fires += 1
-            seq = self.fires
+            seq = self._seq = self.fires
             self.busy = True
+            self._cut = cut = threading.Event()
         plan = sorted((self.delays[c], c) for c in range(self.channels) if self.mask >> c & 1)
-        threading.Thread(target=self._run_fire, args=(seq, plan), daemon=True,
+        threading.Thread(target=self._run_fire, args=(seq, plan, cut), daemon=True,
                          name="trigger box fire").start()
         return seq
 
-    def _run_fire(self, seq: int, plan: list[tuple[int, int]]) -> None:
-        t0 = time.monotonic()
+    def _run_fire(self, seq: int, plan: list[tuple[int, int]], cut: threading.Event) -> None:
+        with self._lock:       # the delays count from when the FIRE handler is done (its ack sent)
+            t0 = time.monotonic()
         for delay_us, ch in plan:
             wait = t0 + delay_us * 1e-6 - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            t = time.time()
-            for fn in list(self._listeners):
-                fn(ch, seq, t)
+            if wait > 0 and cut.wait(wait):
+                return
+            with self._lock:               # an abort cannot slip between this check and the pulse
+                if cut.is_set():
+                    return
+                t = time.time()
+                for fn in list(self._listeners):
+                    fn(ch, seq, t)
         wait = t0 + (plan[-1][0] + self.pulse_us) * 1e-6 - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
+        if wait > 0 and cut.wait(wait):
+            return
         with self._lock:
+            if cut.is_set():
+                return
             self.busy = False
             self._done.notify_all()
+            if self._sink:                 # under the lock: DONE always precedes a later ABORT's OK
+                self._sink(f"DONE {seq}")
+
+    def _cut_sequence(self) -> None:
+        """Cut the sequence in progress short (lock held): ``ABORTED <seq>``."""
+        self.aborts.append(time.monotonic())
+        if not self.busy:
+            return
+        self._cut.set()
+        self.busy = False
+        self.aborted_seqs.append(self._seq)
+        self._done.notify_all()
         if self._sink:
-            self._sink(f"DONE {seq}")
+            self._sink(f"ABORTED {self._seq}")
+
+    def abort(self) -> None:
+        """``ABORT``: cut the sequence in progress (if any) short. Accepted in every state."""
+        with self._lock:
+            self._cut_sequence()
+
+    def set_estop_input(self, asserted: bool) -> None:
+        """The hardware e-stop input (the button wired to the box): asserting it cuts a
+        sequence in progress and makes FIRE answer ``ERR 10 ESTOP`` until it is released."""
+        with self._lock:
+            if asserted and not self.estop_asserted:
+                self.estop_count += 1
+            self.estop_asserted = bool(asserted)
+            if asserted:
+                self._cut_sequence()
+
+    def estop_text(self) -> str:
+        return f"STATE={int(self.estop_asserted)} COUNT={self.estop_count}"
 
     def wait_done(self, timeout: float) -> bool:
         with self._lock:
@@ -176,12 +228,21 @@ class TriggerBoxModel:
             # The acknowledgement leaves before the sequence starts, so it precedes DONE.
             with self._lock:
                 self._idle_or_busy()
+                if self.estop_asserted:
+                    raise LineCommandError(LineError.ESTOP)
                 if self.mask == 0:
                     raise LineCommandError(LineError.NO_CHANNELS)
-            if self._sink:
-                self._sink(f"OK {self.fires + 1}")
-            self.fire()
+                if self._sink:
+                    self._sink(f"OK {self.fires + 1}")
+                self.fire()
             return None  # type: ignore[return-value]
+        if cmd == "ABORT":
+            need(0)
+            self.abort()           # ABORTED <seq> (if a sequence was cut) leaves before this OK
+            return "OK"
+        if cmd == "ESTOP?":
+            need(0)
+            return "OK " + self.estop_text()
         if cmd == "STATUS?":
             need(0)
             return "OK " + self.status_text()
@@ -225,15 +286,27 @@ class SimTriggerBox(TriggerBox):
     def _do_set_pulse(self, width_us: int) -> None:
         self._call(self.model.set_pulse, width_us)
 
-    def _do_fire(self, timeout: float) -> FireReport:
+    def _do_fire(self, timeout: float, cancel: threading.Event | None) -> FireReport:
         m = self.model
         channels = tuple(c for c in range(m.channels) if m.mask >> c & 1)
         delays = tuple(m.delays[c] for c in channels)
         t0 = time.time()
-        seq = self._call(m.fire)
+        with m._lock:          # the lock ABORT takes: no fire starts after an abort
+            if cancel is not None and cancel.is_set():
+                raise DeviceAborted(self.name, "fire not sent: an abort was requested")
+            seq = self._call(m.fire)
         if not m.wait_done(timeout):
             raise DeviceTimeout(self.name, f"fire {seq} not completed within {timeout:.3g} s")
+        if seq in m.aborted_seqs:
+            raise DeviceAborted(self.name, f"fire {seq} was cut short: an abort or the hardware e-stop "
+                                "input stopped it")
         return FireReport(seq, channels, delays, t0, time.time())
+
+    def _do_abort(self) -> None:
+        self.model.abort()
+
+    def _do_estop_input(self) -> dict:
+        return {"asserted": self.model.estop_asserted, "count": self.model.estop_count}
 
     def _do_status(self) -> dict:
         m = self.model

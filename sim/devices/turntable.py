@@ -3,6 +3,11 @@
 Same line conventions as the trigger box (``drivers/PROTOCOL.md``, turntable). Positions
 travel in centidegrees. Knobs: ``stall_next_move`` (the next move stops half-way with a
 STALL fault), ``limit_deg`` (a limit switch: a move across it stops there with LIMIT).
+
+``ABORT`` (the e-stop) stops the axis in place at once, from any state, and leaves it
+un-homed: ``MOVE`` answers ``ERR 8 NOT_HOMED`` and ``STATUS?`` reports ``INPOS=0 HOMED=0``
+until ``HOME`` has completed. ``aborts`` records ``(monotonic time, position deg, was
+moving)`` of every abort.
 """
 from __future__ import annotations
 
@@ -61,6 +66,8 @@ class TurntableModel:
         self._lock = threading.Lock()
         self._pos = start_deg            # position when the current move started (or at rest)
         self._move: tuple | None = None  # (t0, start, signed distance, T, s, kind, stop_at)
+        self.aborted = False             # stopped by ABORT, needs homing (INPOS=0)
+        self.aborts: list[tuple[float, float, bool]] = []
         self._sink = None
 
     def set_event_sink(self, sink) -> None:
@@ -128,6 +135,7 @@ class TurntableModel:
                 raise LineCommandError(LineError.FAULT)
             if self._move is not None:
                 raise LineCommandError(LineError.BUSY)
+            self.aborted = False
             self._start(0.0, "HOMING")
 
     def move(self, deg: float) -> None:
@@ -153,6 +161,21 @@ class TurntableModel:
                 if kind == "HOMING":
                     self.homed = False
 
+    def abort(self) -> None:
+        """``ABORT``: stop in place now (any state) and forget the home position."""
+        with self._lock:
+            self._update()
+            moving = self._move is not None
+            if moving:
+                self._pos = self._pos_now()
+                self._move = None
+            self.homed = False
+            self.aborted = True
+            self.aborts.append((time.monotonic(), self._pos, moving))
+
+    def in_position(self) -> bool:
+        return self.state() == "IDLE" and not self.aborted
+
     def clear(self) -> None:
         with self._lock:
             self._update()
@@ -171,7 +194,7 @@ class TurntableModel:
     def status_text(self) -> str:
         st = self.state()
         pos = round(self.position_deg() * U)
-        inpos = int(st == "IDLE")
+        inpos = int(st == "IDLE" and not self.aborted)
         return f"STATE={st} POS={pos} INPOS={inpos} HOMED={int(self.homed)} FAULT={self.fault}"
 
     # ---- wire protocol
@@ -214,6 +237,10 @@ class TurntableModel:
             need(0)
             self.stop()
             return "OK"
+        if cmd == "ABORT":
+            need(0)
+            self.abort()
+            return "OK"
         if cmd == "CLEAR":
             need(0)
             self.clear()
@@ -246,7 +273,7 @@ class SimTurntable(Turntable):
     def _do_position(self) -> TurntablePosition:
         m = self.model
         st = m.state()
-        return TurntablePosition(m.position_deg(), st == "IDLE", st, m.homed, m.fault)
+        return TurntablePosition(m.position_deg(), st == "IDLE" and not m.aborted, st, m.homed, m.fault)
 
     def _do_set_speed(self, v: float) -> None:
         self._call(self.model.set_speed, round(v * U) / U)
@@ -259,6 +286,9 @@ class SimTurntable(Turntable):
 
     def _do_stop(self) -> None:
         self.model.stop()
+
+    def _do_abort(self) -> None:
+        self.model.abort()
 
     def _do_clear(self) -> None:
         self.model.clear()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers.cameras import HotFolderCamera, OpenCVCamera
-from drivers.errors import CameraTimeout, ConfigError, DeviceFault, DeviceRefused
+from drivers.errors import CameraTimeout, ConfigError, DeviceAborted, DeviceFault, DeviceRefused
 from drivers.interfaces import Shot
 from drivers.protocol import LineError
 from sim.cameras import SimCamera
@@ -75,6 +75,42 @@ class TestTriggerBoxContract:
         with pytest.raises(DeviceRefused, match="STORAGE"):
             tb.save_settings()
 
+    def test_abort_cuts_a_fire_short(self, trigger_backend):
+        tb, m = trigger_backend.device, trigger_backend.model
+        seen = []
+        m.add_fire_listener(lambda ch, seq, t: seen.append(ch))
+        tb.set_enabled([0, 1])
+        tb.set_delay(1, 300_000)
+        threading.Timer(0.05, tb.abort).start()      # from another thread, while fire() waits
+        t0 = time.monotonic()
+        with pytest.raises(DeviceAborted, match="cut short"):
+            tb.fire(timeout=2.0)
+        assert time.monotonic() - t0 < 0.25
+        time.sleep(0.3)
+        assert seen == [0] and tb.status()["state"] == "IDLE"    # channel 1 never pulsed
+        tb.abort()                                              # idle: harmless
+        tb.set_delay(1, 0)
+        assert tb.fire(timeout=1.0).seq == 2 and seen == [0, 0, 1]
+
+    def test_fire_not_sent_once_cancelled(self, trigger_backend):
+        ev = threading.Event()
+        ev.set()
+        with pytest.raises(DeviceAborted, match="not sent"):
+            trigger_backend.device.fire(cancel=ev)
+        assert trigger_backend.model.fires == 0
+
+    def test_hardware_estop_input(self, trigger_backend):
+        tb, m = trigger_backend.device, trigger_backend.model
+        assert tb.estop_input() == {"asserted": False, "count": 0}
+        m.set_estop_input(True)
+        assert tb.estop_input() == {"asserted": True, "count": 1} and tb.state()["estop_input"] is True
+        with pytest.raises(DeviceRefused, match="ESTOP") as ei:
+            tb.fire()
+        assert ei.value.code == LineError.ESTOP
+        m.set_estop_input(False)
+        assert tb.estop_input() == {"asserted": False, "count": 1}
+        assert tb.fire(timeout=1.0).seq == 1
+
 
 class TestTurntableContract:
     def test_identity_and_state(self, turntable_backend):
@@ -128,6 +164,39 @@ class TestTurntableContract:
         m.limit_deg = 200.0
         with pytest.raises(DeviceFault, match="LIMIT fault at 200.00 deg"):
             tt.move_to(250, timeout=2)
+
+    def test_abort_stops_in_place_and_needs_homing(self, turntable_backend):
+        tt, m = turntable_backend.device, turntable_backend.model
+        tt.home(timeout=2)
+        tt.set_speed(180.0)
+        tt.set_accel(1800.0)
+        tt.move_to(90.0, wait=False)
+        time.sleep(0.2)
+        tt.abort()
+        p = tt.position()
+        assert p.state == "IDLE" and not p.homed and not p.in_position and 5 < p.deg < 60
+        time.sleep(0.05)
+        assert tt.position().deg == p.deg                      # stopped in place
+        assert m.aborts[-1][2] is True
+        with pytest.raises(DeviceRefused, match="not homed") as ei:
+            tt.move_to(10)
+        assert ei.value.code == LineError.NOT_HOMED
+        with pytest.raises(DeviceAborted, match="not homed any more"):
+            tt.wait_in_position(1)
+        tt.set_speed(1800.0)
+        tt.set_accel(36000.0)
+        assert tt.home(timeout=2).homed
+        assert tt.move_to(10, timeout=2).deg == 10.0
+
+    def test_abort_wakes_a_waiting_move(self, turntable_backend):
+        tt = turntable_backend.device
+        tt.home(timeout=2)
+        tt.set_speed(90.0)
+        threading.Timer(0.1, tt.abort).start()
+        t0 = time.monotonic()
+        with pytest.raises(DeviceAborted):
+            tt.move_to(180.0, timeout=5)
+        assert time.monotonic() - t0 < 0.4
 
     def test_validation(self, turntable_backend):
         tt = turntable_backend.device
