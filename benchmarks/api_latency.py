@@ -1,5 +1,8 @@
 """API latency of the station service over real HTTP (uvicorn, SQLite).
 
+0. A small queue: ``station serve`` in its own process (the tests' quick stages, no workers),
+   three queued jobs; p50 / p95 of ``GET /api/v1/jobs``, ``GET /api/v1/jobs/{id}``, ``GET /``
+   and the job page, printed as a table (``--queued-only``: this one alone).
 1. Listing 1,000 jobs: a database of 1,000 jobs, ``GET /api/v1/jobs?limit=1000`` (and the
    dashboard's default page of 100, one job, the queue page), median / p95 of N requests.
 2. Responsiveness while a job processes: ``station serve`` (its capture worker and one
@@ -7,7 +10,7 @@
    product; the API is polled every 0.1 s while the job runs, and the latencies are compared
    with the idle ones.
 
-    .venv/bin/python benchmarks/api_latency.py [--requests 50] [--no-process]
+    .venv/bin/python benchmarks/api_latency.py [--requests 50] [--no-process] [--queued-only]
 """
 from __future__ import annotations
 
@@ -48,6 +51,57 @@ def summary(ms: list[float]) -> str:
     ms = sorted(ms)
     p95 = ms[min(len(ms) - 1, int(round(0.95 * (len(ms) - 1))))]
     return f"median {statistics.median(ms):7.2f} ms   p95 {p95:7.2f} ms   max {ms[-1]:7.2f} ms   (n={len(ms)})"
+
+
+def percentile(ms: list[float], q: float) -> float:
+    ms = sorted(ms)
+    return ms[min(len(ms) - 1, int(round(q * (len(ms) - 1))))]
+
+
+def wait_up(c: httpx.Client, proc: subprocess.Popen, timeout: float = 60) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise SystemExit(f"station serve exited with {proc.returncode}")
+        try:
+            if c.get("/api/v1/health").status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise SystemExit("station serve did not answer within 60 s")
+
+
+def bench_queued(n_requests: int) -> None:
+    """``station serve`` (no workers, the tests' quick stages) with three queued jobs."""
+    with tempfile.TemporaryDirectory() as d:
+        port = free_port()
+        env = dict(os.environ, STATION_DATA_DIR=d, STATION_PORT=str(port), STATION_SPAWN_WORKERS="false",
+                   STATION_STAGES="tests.station.fakestages:STAGES", PYTHONPATH=str(ROOT))
+        env.pop("STATION_HOST", None)
+        proc = subprocess.Popen([sys.executable, "-m", "station", "serve"], env=env, cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as c:
+                wait_up(c, proc)
+                ids = [c.post("/api/v1/captures", json={"sku": f"BENCH-{i}"}).raise_for_status().json()["id"]
+                       for i in range(3)]
+                listing = c.get("/api/v1/jobs").json()
+                assert listing["total"] == 3 and all(j["state"] == "queued" for j in listing["jobs"]), listing
+                rows = [("GET /api/v1/jobs", "/api/v1/jobs"), ("GET /api/v1/jobs/{id}", f"/api/v1/jobs/{ids[1]}"),
+                        ("GET / (queue page)", "/"), ("GET /jobs/{id} (job page)", f"/jobs/{ids[1]}")]
+                for _, url in rows:
+                    timed(c, url, 5)                     # warm up
+                results = [(name, timed(c, url, n_requests)) for name, url in rows]
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+    print(f"station serve on 127.0.0.1 (own process, SQLite, no workers), 3 queued jobs, "
+          f"{n_requests} sequential requests each, one keep-alive connection:")
+    print(f"  {'request':28s} {'p50 ms':>8s} {'p95 ms':>8s} {'max ms':>8s}")
+    for name, ms in results:
+        print(f"  {name:28s} {percentile(ms, 0.5):8.2f} {percentile(ms, 0.95):8.2f} {max(ms):8.2f}")
+    print()
 
 
 def fill(store, n: int, folder_root: str) -> None:
@@ -144,7 +198,11 @@ def main() -> None:
     ap.add_argument("--no-process", action="store_true", help="Skip the responsiveness run (the whole pipeline).")
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--queued-only", action="store_true", help="Only the small queue (three queued jobs).")
     a = ap.parse_args()
+    bench_queued(a.requests)
+    if a.queued_only:
+        return
     bench_listing(a.requests)
     if not a.no_process:
         bench_while_processing(a.width, a.height)

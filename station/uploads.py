@@ -3,20 +3,28 @@
 Refused, with nothing left behind: an archive over the size limit (413); a member whose path
 is absolute, climbs out with ``..``, or is a link, device or fifo (400); more members or more
 unpacked bytes than allowed (413); a folder without ``rig.json`` or ``images/`` (422); a
-file under ``images/`` that does not decode as an 8-bit RGB image (422); a ``rig.json`` or
-``capture.json`` that is not JSON (422). A single top folder around the capture is removed.
+file under ``images/`` that does not decode as an 8-bit RGB image (422); an image larger
+than ``max_image_px`` pixels, or images larger than ``max_capture_px`` in all (413: the
+sizes are read from the image headers before any image is decoded, so a small file that
+would decode to gigabytes is refused without decoding it); a ``rig.json`` or ``capture.json``
+that is not JSON (422). A single top folder around the capture is removed.
 """
 from __future__ import annotations
 
 import json
 import shutil
+import struct
 import tarfile
+import warnings
 import zipfile
 from pathlib import Path, PurePosixPath
 
 from station.errors import UploadError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+#: Defaults of the settings ``max_image_megapixels`` and ``max_capture_megapixels``, in pixels.
+MAX_IMAGE_PX = 100_000_000
+MAX_CAPTURE_PX = 4_000_000_000
 
 
 def _safe_name(name: str) -> PurePosixPath:
@@ -49,7 +57,8 @@ def _members_tar(tf: tarfile.TarFile):
         yield m.name, m.isdir(), m.size, lambda m=m: tf.extractfile(m)
 
 
-def unpack(archive: Path, dest: Path, max_unpacked: int, max_members: int) -> Path:
+def unpack(archive: Path, dest: Path, max_unpacked: int, max_members: int, *,
+           max_image_px: int = MAX_IMAGE_PX, max_capture_px: int = MAX_CAPTURE_PX) -> Path:
     """Unpack ``archive`` into the new folder ``dest`` with every check; returns the capture root."""
     dest.mkdir(parents=True)
     try:
@@ -64,7 +73,7 @@ def unpack(archive: Path, dest: Path, max_unpacked: int, max_members: int) -> Pa
             with tf:
                 _extract(_members_tar(tf), dest, max_unpacked, max_members)
         root = _capture_root(dest)
-        check_capture(root)
+        check_capture(root, max_image_px, max_capture_px)
         return root
     except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError) as exc:
         shutil.rmtree(dest, ignore_errors=True)
@@ -109,8 +118,9 @@ def _capture_root(dest: Path) -> Path:
     return dest
 
 
-def check_capture(root: Path) -> None:
-    """A capture folder (capture folder contract): ``rig.json``, ``images/`` of decodable images."""
+def check_capture(root: Path, max_image_px: int = MAX_IMAGE_PX, max_capture_px: int = MAX_CAPTURE_PX) -> None:
+    """A capture folder (capture folder contract): ``rig.json``, ``images/`` of decodable images
+    within the pixel limits (checked on every header before the first image is decoded)."""
     import cv2
     import numpy as np
 
@@ -126,12 +136,84 @@ def check_capture(root: Path) -> None:
     files = sorted(p for p in images.rglob("*") if p.is_file()) if images.is_dir() else []
     if not files:
         raise UploadError("the capture has no images/ folder with images", 422)
+    total = 0
     for p in files:
         rel = p.relative_to(root)
         if p.suffix.lower() not in IMAGE_SUFFIXES:
             raise UploadError(f"{rel} is not an image file (expected {', '.join(IMAGE_SUFFIXES)})", 422)
+        size = image_size(p, max_image_px)
+        if size is None:
+            raise UploadError(f"{rel} does not decode as an image (no image header)", 422)
+        w, h = size
+        if w * h > max_image_px:
+            raise UploadError(f"{rel} is {w}x{h} pixels ({w * h / 1e6:g} megapixels); the limit is "
+                              f"{max_image_px / 1e6:g} megapixels per image (max_image_megapixels)", 413)
+        total += w * h
+        if total > max_capture_px:
+            raise UploadError(f"the capture's images are more than {max_capture_px / 1e6:g} megapixels in all "
+                              f"(max_capture_megapixels; reached at {rel})", 413)
+    for p in files:
+        rel = p.relative_to(root)
         img = cv2.imdecode(np.fromfile(str(p), np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None or img.ndim not in (2, 3) or img.size == 0:
             raise UploadError(f"{rel} does not decode as an image", 422)
         if img.dtype != np.uint8:
             raise UploadError(f"{rel} is {img.dtype}; expected an 8-bit image", 422)
+
+
+def image_size(path: Path, max_px: int = MAX_IMAGE_PX) -> tuple[int, int] | None:
+    """(width, height) from the image's header, without decoding it; None when it has none.
+
+    PNG (IHDR) and JPEG (the SOF segment) are read here; other formats by Pillow's header
+    parsers (which decode nothing either). An image Pillow itself deems a decompression bomb
+    gives a size over ``max_px``.
+    """
+    with open(path, "rb") as f:
+        head = f.read(32)
+        if head.startswith(b"\x89PNG\r\n\x1a\n"):
+            if len(head) < 24 or head[12:16] != b"IHDR":
+                return None
+            return struct.unpack(">II", head[16:24])
+        if head.startswith(b"\xff\xd8"):
+            return _jpeg_size(f)
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                return im.size
+    except Image.DecompressionBombError:
+        return max_px + 1, 1
+    except Exception:  # noqa: BLE001 - not an image Pillow knows
+        return None
+
+
+def _jpeg_size(f) -> tuple[int, int] | None:
+    f.seek(2)
+    while True:
+        b = f.read(1)
+        while b and b != b"\xff":          # garbage between segments
+            b = f.read(1)
+        while b == b"\xff":                # fill bytes
+            b = f.read(1)
+        if not b:
+            return None
+        marker = b[0]
+        if marker in (0x01, *range(0xD0, 0xD8)):      # no length
+            continue
+        if marker in (0xD9, 0xDA):                     # end of image, start of scan: no frame header
+            return None
+        raw = f.read(2)
+        if len(raw) < 2:
+            return None
+        length = struct.unpack(">H", raw)[0]
+        if length < 2:
+            return None
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            seg = f.read(5)
+            if len(seg) < 5:
+                return None
+            h, w = struct.unpack(">HH", seg[1:5])
+            return w, h
+        f.seek(length - 2, 1)

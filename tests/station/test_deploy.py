@@ -74,14 +74,14 @@ def test_service_from_the_example_configuration_with_emulated_devices(tmp_path, 
         assert text.count(str(tmp_path)) >= 6          # every address was stood in for
         cfg = tmp_path / "station.toml"
         cfg.write_text(text)
-        monkeypatch.setenv("STATION_TOKEN", "example-token")
+        monkeypatch.setenv("STATION_TOKEN", "example-station-token-0001")
         settings = load_settings(cfg, stages=FAKE_STAGES, poll_s=0.05, health_s=0.5)
         assert not settings.simulated and settings.host == "0.0.0.0"
         tether = Tether(folders, {c.id: c.trigger_channel for c in settings.rig.cameras}, emu.turntable_model)
         emu.trigger_model.add_fire_listener(tether.on_fire)
         st = Station(settings)
         try:
-            auth = {"Authorization": "Bearer example-token"}
+            auth = {"Authorization": "Bearer example-station-token-0001"}
             assert st.client.post("/api/v1/captures", json={"sku": "REAL-1"}).status_code == 401
             r = st.client.post("/api/v1/captures", json={"sku": "REAL-1"}, headers=auth)
             assert r.status_code == 202

@@ -31,12 +31,32 @@ def devices(store: StoreDep, settings: SettingsDep) -> dict:
             "ok": bool(devs) and all(d["ok"] for d in devs)}
 
 
-@router.post("/rig/estop", dependencies=[OperatorDep])
-def engage_estop(store: StoreDep, body: Estop | None = None) -> dict:
-    """Engage the e-stop: the lights go off and captures are refused until it is cleared."""
-    value = {"reason": (body.reason if body else "operator"), "at": time.time()}
-    store.set_flag("estop", value)
+@router.post("/rig/estop", openapi_extra={"requestBody": {"required": False, "content": {
+    "application/json": {"schema": Estop.model_json_schema()}}}})
+async def engage_estop(request: Request, store: StoreDep) -> dict:
+    """Engage the e-stop: the capture worker aborts a capture in progress (the trigger box and
+    the turntable get their ABORT commands; the capture is kept as aborted), the lights go off,
+    and captures are refused until it is cleared.
+
+    Never refused (fail-safe): no login, no token, from any page, with any body or none; the
+    ``reason`` of a JSON body ``{"reason": ...}`` is recorded when there is one. Clearing it
+    (DELETE) is an operator action."""
+    value = {"reason": await _estop_reason(request), "at": time.time()}
+    await run_in_threadpool(store.set_flag, "estop", value)
     return {"estop": value}
+
+
+async def _estop_reason(request: Request) -> str:
+    raw = b""
+    try:
+        async for chunk in request.stream():
+            raw += chunk
+            if len(raw) > 4096:
+                break
+        reason = json.loads(raw)["reason"]
+    except Exception:  # noqa: BLE001 - whatever the body, the e-stop is engaged
+        return "operator"
+    return reason[:500] if isinstance(reason, str) and reason.strip() else "operator"
 
 
 @router.delete("/rig/estop", dependencies=[OperatorDep])
