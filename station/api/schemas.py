@@ -1,9 +1,14 @@
 """Request and response bodies of the REST API."""
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, field_validator
+
+from station.stages import relative_paths
+
+#: A parameter value: a finite number (true/false, text, NaN and Infinity are refused).
+ParamValue = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 
 
 class CaptureCreate(BaseModel):
@@ -34,6 +39,12 @@ class JobPublic(BaseModel):
     finished_at: str | None
     updated_ts: float
 
+    @field_validator("error")
+    @classmethod
+    def _relative_paths(cls, v: str | None) -> str | None:
+        """Paths in the reason are relative to the job folder (never where the server keeps it)."""
+        return relative_paths(v) if v else v
+
 
 class JobDetail(JobPublic):
     report: dict[str, Any] | None = None
@@ -53,7 +64,9 @@ class Rerun(BaseModel):
 
 class Override(BaseModel):
     archetype: str | None = Field(None, description="Six-digit archetype code.")
-    parameters: dict[str, float] | None = Field(None, description="Parameter name -> value (mm).")
+    parameters: dict[str, ParamValue] | None = Field(
+        None, description="Parameter name -> value (a finite number, in the parameter's unit), checked against the "
+                          "archetype's schema (the one given, else the job's): name, range and constraints.")
 
 
 class Review(BaseModel):

@@ -88,3 +88,30 @@ def station(settings):
     st = Station(settings)
     yield st
     st.close()
+
+
+class served:
+    """``with served(app) as url:`` the app on a free loopback port under uvicorn (a thread)."""
+
+    def __init__(self, app, wait_s: float = 20.0):
+        import socket
+
+        import uvicorn
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.wait_s = wait_s
+
+    def __enter__(self) -> str:
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        t_end = time.monotonic() + self.wait_s
+        while not self.server.started and time.monotonic() < t_end:
+            time.sleep(0.02)
+        return f"http://127.0.0.1:{self.port}"
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=10)

@@ -6,9 +6,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
-import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -24,17 +21,9 @@ pytestmark = [pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="chromium i
 REAL = bool(os.environ.get("STATION_SCREENSHOT"))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def server(tmp_path, product_mesh):
-    import uvicorn
-
-    from tests.station.conftest import Station, make_settings
+    from tests.station.conftest import Station, make_settings, served
 
     if REAL:
         # the picture for the README: the whole real pipeline on a catalog product
@@ -44,18 +33,12 @@ def server(tmp_path, product_mesh):
     else:
         settings = make_settings(tmp_path, product_mesh)
     station = Station(settings)
-    port = _free_port()
-    srv = uvicorn.Server(uvicorn.Config(station.app, host="127.0.0.1", port=port, log_level="warning"))
-    t = threading.Thread(target=srv.run, daemon=True)
-    t.start()
-    t_end = time.monotonic() + 20
-    while not srv.started and time.monotonic() < t_end:
-        time.sleep(0.05)
-    station.start_worker()
-    yield f"http://127.0.0.1:{port}", station
-    srv.should_exit = True
-    t.join(timeout=10)
-    station.close()
+    try:
+        with served(station.app) as url:
+            station.start_worker()
+            yield url, station
+    finally:
+        station.close()
 
 
 def test_dashboard_capture_to_done_and_job_page(server, tmp_path):

@@ -224,7 +224,7 @@ def test_override_remodels_and_review(station):
     m = trimesh.load(io.BytesIO(stl), file_type="stl")
     assert m.extents[0] == pytest.approx(66.0, abs=0.5)
     r = station.client.post(f"/api/v1/jobs/{jid}/review", json={"decision": "reject", "note": "label side wrong"})
-    assert r.json()["state"] == "needs_review" and r.json()["review"] == "rejected"
+    assert r.json()["state"] == "rejected" and r.json()["review"] == "rejected"
     r = station.client.post(f"/api/v1/jobs/{jid}/review", json={"decision": "approve"})
     assert r.json()["state"] == "done" and r.json()["review"] == "approved"
     assert station.client.post(f"/api/v1/jobs/{jid}/review", json={"decision": "maybe"}).status_code == 422

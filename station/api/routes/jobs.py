@@ -13,7 +13,7 @@ from fastapi.responses import FileResponse, Response
 from starlette.background import BackgroundTask
 
 from station import jobs as ops
-from station.api.deps import OperatorDep, SettingsDep, StagesDep, StoreDep
+from station.api.deps import JobFilePath, JobId, Offset, OperatorDep, SettingsDep, StagesDep, StoreDep
 from station.api.schemas import CaptureCreate, JobDetail, JobList, JobPublic, Override, Rerun, Review
 from station.db import STATES
 from station.errors import UploadError
@@ -81,7 +81,7 @@ async def upload_capture(request: Request, store: StoreDep, settings: SettingsDe
 @router.get("/jobs", response_model=None, responses={200: {"model": JobList}})
 def list_jobs(store: StoreDep, state: str | None = Query(None, description="State(s), comma separated."),
               sku: str | None = Query(None, max_length=128, description="SKU contains."),
-              limit: int = Query(100, ge=1, le=5000), offset: int = Query(0, ge=0),
+              limit: int = Query(100, ge=1, le=5000), offset: Offset = 0,
               order: str = Query("newest", pattern="^(newest|oldest)$")) -> Response:
     if state:
         bad = [s for s in state.split(",") if s not in STATES]
@@ -94,28 +94,36 @@ def list_jobs(store: StoreDep, state: str | None = Query(None, description="Stat
 
 
 @router.get("/jobs/{job_id}", response_model=JobDetail)
-def get_job(job_id: int, store: StoreDep) -> dict:
+def get_job(job_id: JobId, store: StoreDep) -> dict:
     return detail(store, _job_or_404(store, job_id))
 
 
 @router.post("/jobs/{job_id}/retry", response_model=JobPublic, dependencies=[OperatorDep])
-def retry_job(job_id: int, store: StoreDep, stages: StagesDep) -> dict:
+def retry_job(job_id: JobId, store: StoreDep, stages: StagesDep) -> dict:
     return ops.retry(store, stages, job_id).public()
 
 
 @router.post("/jobs/{job_id}/rerun", response_model=JobPublic, dependencies=[OperatorDep])
-def rerun_job(job_id: int, body: Rerun, store: StoreDep, stages: StagesDep) -> dict:
+def rerun_job(job_id: JobId, body: Rerun, store: StoreDep, stages: StagesDep) -> dict:
     return ops.rerun(store, stages, job_id, body.stage).public()
 
 
 @router.post("/jobs/{job_id}/override", response_model=JobPublic, dependencies=[OperatorDep])
-def override_job(job_id: int, body: Override, store: StoreDep, stages: StagesDep) -> dict:
-    """Set the archetype and/or parameters by hand; the job is re-modelled (earlier stages kept)."""
+def override_job(job_id: JobId, body: Override, store: StoreDep, stages: StagesDep) -> dict:
+    """Set the archetype and/or parameters by hand; the job is re-modelled (earlier stages kept).
+    Each parameter is checked against the archetype's schema (the one given, else the job's):
+    422 names the field."""
     return ops.override(store, stages, job_id, body.archetype, body.parameters).public()
 
 
+@router.delete("/jobs/{job_id}/override", response_model=JobPublic, dependencies=[OperatorDep])
+def clear_override_job(job_id: JobId, store: StoreDep, stages: StagesDep) -> dict:
+    """Clear the operator's archetype and parameters; the job is re-modelled from the measured values."""
+    return ops.clear_override(store, stages, job_id).public()
+
+
 @router.post("/jobs/{job_id}/review", response_model=JobPublic, dependencies=[OperatorDep])
-def review_job(job_id: int, body: Review, store: StoreDep) -> dict:
+def review_job(job_id: JobId, body: Review, store: StoreDep) -> dict:
     return ops.review(store, job_id, body.decision, body.note).public()
 
 
@@ -128,14 +136,14 @@ def _inside(folder: Path, rel: str) -> Path:
 
 
 @router.get("/jobs/{job_id}/files/{path:path}")
-def job_file(job_id: int, path: str, store: StoreDep) -> FileResponse:
+def job_file(job_id: JobId, path: JobFilePath, store: StoreDep) -> FileResponse:
     """One file of the job folder (images, views, stage.json, ...)."""
     job = _job_or_404(store, job_id)
     return FileResponse(_inside(Path(job.folder), path))
 
 
 @router.get("/jobs/{job_id}/outputs/{kind}")
-def job_output(job_id: int, kind: str, store: StoreDep, settings: SettingsDep):
+def job_output(job_id: JobId, kind: str, store: StoreDep, settings: SettingsDep):
     """Download an output: step, glb, obj, stl, report, or zip (the whole job folder)."""
     job = _job_or_404(store, job_id)
     folder = Path(job.folder)

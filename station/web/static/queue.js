@@ -2,7 +2,33 @@
 "use strict";
 const rows = new Map();
 const tbody = document.querySelector("#jobs tbody");
-function fmtTime(j) { const t = j.timings_s || {}; const s = Object.values(t).reduce((a, b) => a + (+b || 0), 0); return s ? s.toFixed(1) + " s" : ""; }
+const STAGES = (document.getElementById("jobs").dataset.stages || "").split(",").filter(Boolean);
+const ACTIVE = ["capturing", "reconstructing", "classifying", "measuring", "modeling"];
+const running = j => j.state === "queued" || ACTIVE.includes(j.state);
+function duration(s) {
+  if (!(s >= 0)) return "";
+  if (s < 60) return `${s.toFixed(1)} s`;
+  if (s < 3600) return `${Math.floor(s / 60)} min ${String(Math.floor(s % 60)).padStart(2, "0")} s`;
+  return `${Math.floor(s / 3600)} h ${String(Math.floor(s % 3600 / 60)).padStart(2, "0")} min`;
+}
+function fmtTime(j) {  // a running job: elapsed since it was created; a finished one: created to finished
+  const c = Date.parse(j.created_at || "");
+  const end = running(j) ? Date.now() : Date.parse(j.finished_at || "");
+  return isNaN(c) || isNaN(end) ? "" : duration(Math.max(0, (end - c) / 1000));
+}
+function stageOf(j) {  // what the job runs, waits for, or failed at
+  if (j.state === "queued") return { text: j.next_stage || "", title: j.next_stage ? `waiting for ${j.next_stage}` : "" };
+  if (ACTIVE.includes(j.state)) return { text: j.stage || j.next_stage || "", title: "running" };
+  if (j.state === "failed") return { text: j.failed_stage || j.stage || "", title: "failed here" };
+  return { text: "", title: "" };
+}
+function progress(j) {  // stages done of all
+  const n = STAGES.length;
+  if (!n) return "";
+  const done = j.next_stage && STAGES.includes(j.next_stage) ? STAGES.indexOf(j.next_stage) : (j.next_stage ? 0 : n);
+  return `<progress max="${n}" value="${done}" class="${esc(j.state)}" title="${done} of ${n} stages done"></progress>` +
+    ` <span class="muted small">${done}/${n}</span>`;
+}
 function renderJob(j) {
   let tr = rows.get(j.id);
   if (!tr) {
@@ -12,10 +38,17 @@ function renderJob(j) {
     if (!newer.length) tbody.insertBefore(tr, first); else tbody.appendChild(tr);
     rows.set(j.id, tr);
   }
-  tr.innerHTML = `<td><a href="/jobs/${j.id}">${j.id}</a></td><td>${esc(j.sku)}</td><td>${esc(j.name)}</td>` +
-    `<td><span class="state ${esc(j.state)}" data-state="${esc(j.state)}">${esc(j.state)}</span></td><td>${esc(j.stage || j.next_stage || "")}</td>` +
-    `<td>${esc(j.archetype || "")}</td><td>${fmtTime(j)}</td><td class="error">${esc(j.error || "")}</td>`;
+  tr.job = j;
+  const stage = stageOf(j), reason = relPaths(j.error || "");
+  tr.innerHTML = `<td><a href="/jobs/${j.id}">${j.id}</a></td>` +
+    `<td class="sku"><span class="trunc" title="${esc(j.sku)}">${esc(j.sku)}</span></td>` +
+    `<td class="name"><span class="trunc" title="${esc(j.name)}">${esc(j.name)}</span></td>` +
+    `<td><span class="state ${esc(j.state)}" data-state="${esc(j.state)}">${esc(j.state)}</span></td>` +
+    `<td class="stage" title="${esc(stage.title)}">${esc(stage.text)}</td><td class="progress">${progress(j)}</td>` +
+    `<td>${esc(j.archetype || "")}</td><td class="time">${fmtTime(j)}</td>` +
+    `<td class="error reason" title="${esc(reason)}">${esc(reason)}</td>`;
 }
+setInterval(() => rows.forEach(tr => { if (tr.job && running(tr.job)) tr.querySelector(".time").textContent = fmtTime(tr.job); }), 1000);
 function renderCounts(c) {
   document.getElementById("counts").textContent = Object.entries(c || {}).filter(([, n]) => n).map(([k, n]) => `${k} ${n}`).join(" · ");
 }

@@ -15,6 +15,15 @@ function toast(msg) {
   const t = document.getElementById("toast"); t.textContent = msg; t.style.display = "block";
   clearTimeout(toast._t); toast._t = setTimeout(() => { t.style.display = "none"; }, 5000);
 }
+// A path into a job folder (<data dir>/jobs/<6 digits>/...) relative to it, as the server writes reasons.
+const JOB_PATH = /(?<![\w.~\/])\/(?:[^\s'"()\[\]{}<>,;:\/]+\/)*?jobs\/\d{6}(?=[\/\s'"()\[\]{}<>,;:]|\.(?:\s|$)|$)((?:\/[^\s'"()\[\]{}<>,;:]*)?)/g;
+function relPaths(s) {
+  return String(s ?? "").replace(JOB_PATH, (m, rest) => {
+    rest = rest.replace(/^\/+|\/+$/g, "").replace(/^\.[^\/]+\.tmp-[^\/]*(\/|$)/, "");   // a stage's run folder in it
+    const t = rest.replace(/\.+$/, "");
+    return (t || "the job folder") + rest.slice(t.length);
+  });
+}
 function esc(s) { return String(s ?? "").replace(/[&<>"']/g, c => ({"&":"&amp;","<":"&lt;",">":"&gt;",'"':"&quot;","'":"&#39;"}[c])); }
 function showEstop(estop) {
   const s = document.getElementById("estop-state"), clear = document.getElementById("estop-clear");
