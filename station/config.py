@@ -21,11 +21,16 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 from drivers.config import RigConfig
 from station.errors import SettingsError
 
+#: Shortest operator token `Settings.check` accepts.
+MIN_TOKEN_LENGTH = 16
+
 
 class SimSettings(BaseModel):
     """The simulated rig used when ``[rig]`` names no device."""
 
-    preset: Literal["default", "ci"] = Field("ci", description="Rig preset of the simulator (sim.rig.rig_preset).")
+    preset: Literal["default", "ci"] = Field("default", description="Rig preset of the simulator "
+                                             "(sim.rig.rig_preset): the station's own rig, the one "
+                                             "`station bench` measures; ``ci`` is the reduced one of the tests.")
     width: int | None = Field(None, ge=32, le=8192, description="Camera width, px (None: the preset's).")
     height: int | None = Field(None, ge=32, le=8192, description="Camera height, px (None: the preset's).")
     turntable_deg: list[float] | None = Field(None, description="Turntable positions, degrees (None: the preset's).")
@@ -55,8 +60,30 @@ class Settings(BaseSettings):
     max_upload_mb: float = Field(512.0, gt=0, description="Largest accepted upload, MiB.")
     max_unpacked_mb: float = Field(2048.0, gt=0, description="Largest total size of an upload's unpacked files, MiB.")
     max_members: int = Field(20000, ge=1, description="Most files an uploaded archive may hold.")
+    max_image_megapixels: float = Field(100.0, gt=0, description="Largest image of an upload (width x height, "
+                                        "megapixels), read from the image header before anything is decoded.")
+    max_capture_megapixels: float = Field(4000.0, gt=0, description="Largest total of an upload's images "
+                                          "(megapixels).")
+    allowed_hosts: list[str] = Field(default_factory=lambda: ["localhost", "127.0.0.1", "::1"],
+                                     description="Names the station answers to (the Host header); requests "
+                                     "naming another host are refused (DNS rebinding). `host` and IP addresses "
+                                     "are always accepted; \"*\" accepts any name.")
+    trusted_proxies: list[str] = Field(default_factory=list, description="Addresses of reverse proxies whose "
+                                       "X-Forwarded-For / X-Forwarded-Proto headers are believed (the client's "
+                                       "address for the login limit, https for the Secure cookie).")
+    login_attempts: int = Field(5, ge=1, le=1000, description="Failed logins (or wrong API tokens) from one "
+                                "address before it has to wait; each further failure doubles the wait.")
+    login_lockout_max_s: float = Field(300.0, gt=0, description="Longest wait after failed logins, s.")
+    session_hours: float = Field(12.0, gt=0, le=24 * 31, description="How long a dashboard login lasts, hours.")
     lease_s: float = Field(15.0, gt=0, description="A running job whose worker has not reported for this "
                            "long is taken over by another worker (resumed from its last finished stage).")
+    estop_watch_s: float = Field(0.05, gt=0, le=0.4, description="How often the capture worker looks at the "
+                                 "e-stop (the station's flag, the trigger box's hardware input) while a capture "
+                                 "runs, s: an engaged e-stop stops the rig within this plus the stop commands' "
+                                 "round trip (the bound is 0.5 s).")
+    max_crashes: int = Field(3, ge=1, le=100, description="A job whose worker crashed this many times while "
+                             "running it (taken over after its lease expired or its process died) fails with "
+                             "that reason instead of being run again.")
     poll_s: float = Field(0.5, gt=0, description="How often idle workers and the live feed look for changes, s.")
     health_s: float = Field(10.0, gt=0, description="How often the capture worker checks the devices when idle, s.")
     review_confidence: float = Field(0.6, ge=0, le=1, description="Jobs classified with less confidence go "
@@ -108,6 +135,10 @@ class Settings(BaseSettings):
 
     def check(self) -> None:
         """Refuse combinations that would be unsafe or cannot work."""
+        if self.token is not None and len(self.token.get_secret_value().strip()) < MIN_TOKEN_LENGTH:
+            raise SettingsError(f"token is {len(self.token.get_secret_value().strip())} characters long; the station "
+                                f"token needs at least {MIN_TOKEN_LENGTH} so that it cannot be guessed (e.g. "
+                                "`python -c 'import secrets; print(secrets.token_urlsafe(24))'`)")
         if not self.loopback and self.token is None:
             raise SettingsError(f"host {self.host!r} is not a loopback address: set a token "
                                 "(STATION_TOKEN or `token = ...`) so that operator actions need a login")

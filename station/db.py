@@ -7,26 +7,37 @@ processing workers) opens its own engine on the same URL; SQLite runs in WAL mod
 readers never wait for the writer.
 
 Job states: ``queued`` -> ``capturing`` -> ``reconstructing`` -> ``classifying`` ->
-``measuring`` -> ``modeling`` -> ``done`` | ``needs_review``; any of them -> ``failed``.
+``measuring`` -> ``modeling`` -> ``done`` | ``needs_review``; any of them -> ``failed``; an
+operator's review: ``done`` | ``needs_review`` -> ``done`` (approved) | ``rejected``.
 A job's ``next_stage`` names the first stage not finished yet; a worker claims a queued job,
-runs its stages from there and heartbeats; a job whose worker stops heartbeating is taken
-over by another worker.
+runs its stages from there and heartbeats; a job whose worker stops heartbeating (or is a
+process of this machine that died) is taken over by another worker. The claim is a lease:
+owner (``worker``, ``owner_pid``, ``owner_host``, ``owner_boot``), ``heartbeat_at`` and
+``generation``, the fencing token every write of the owner is checked against (`Store.commit`,
+`Store.heartbeat`); ``crashes`` counts the take-overs since the job last finished.
+An older database gets the columns it lacks when it is opened (`upgrade_schema`).
 """
 from __future__ import annotations
 
 import functools
 import json
+import logging
+import os
+import socket
 import time
+from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import JSON, Float, Integer, String, Text, create_engine, event, func, literal, select, type_coerce, update
+from sqlalchemy import (JSON, Float, Integer, String, Text, create_engine, event, func, inspect, literal, select, text,
+                        type_coerce, update)
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 STATES = ("queued", "capturing", "reconstructing", "classifying", "measuring", "modeling",
-          "done", "needs_review", "failed")
+          "done", "needs_review", "failed", "rejected")
 ACTIVE_STATES = ("capturing", "reconstructing", "classifying", "measuring", "modeling")
-FINAL_STATES = ("done", "needs_review", "failed")
+FINAL_STATES = ("done", "needs_review", "failed", "rejected")
 
 
 def now() -> float:
@@ -48,6 +59,62 @@ def iso(t: float | None) -> str | None:
     h, r = divmod(r, 3600)
     m, s = divmod(r, 60)
     return f"{_day(days)}T{h:02d}:{m:02d}:{s:02d}.{ms:03d}+00:00"
+
+
+log = logging.getLogger("station.db")
+
+
+class LeaseLost(Exception):
+    """The job is no longer this worker's: another one has taken it over (or it was handed
+    back), so whatever this worker would still write about it is dropped."""
+
+
+@functools.lru_cache(maxsize=1)
+def boot_id() -> str:
+    """This machine's boot id (Linux; empty elsewhere): a process id means something only
+    within one boot."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as fh:
+            return fh.read().strip()
+    except OSError:
+        return ""
+
+
+def pid_running(pid: int) -> bool:
+    """Whether process ``pid`` of this machine still runs (an exited one not yet reaped does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rpartition(")")[2].split()[0] not in ("Z", "X")
+    except (OSError, IndexError):
+        return True
+
+
+@dataclass(frozen=True)
+class Owner:
+    """Who holds a job's lease: the worker's name and the process it runs in (pid, host, boot id)."""
+
+    name: str
+    pid: int
+    host: str
+    boot: str
+
+    @classmethod
+    def here(cls, name: str) -> "Owner":
+        """A worker ``name`` of this process."""
+        return cls(name, os.getpid(), socket.gethostname(), boot_id())
+
+
+def owner_gone(pid: int | None, host: str | None, boot: str | None) -> bool:
+    """Whether a lease's owner is known to be dead: a process of this machine (same host name
+    and boot id) that no longer runs. An owner elsewhere is never known dead: its lease expires."""
+    return (pid is not None and bool(boot) and host == socket.gethostname() and boot == boot_id()
+            and not pid_running(pid))
 
 
 class Base(DeclarativeBase):
@@ -74,8 +141,13 @@ class Job(Base):
     review: Mapped[str | None] = mapped_column(String(16), nullable=True)   # approved | rejected
     review_note: Mapped[str | None] = mapped_column(Text, nullable=True)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
-    worker: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    worker: Mapped[str | None] = mapped_column(String(64), nullable=True)   # the lease: owner's name,
     heartbeat_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    owner_pid: Mapped[int | None] = mapped_column(Integer, nullable=True)       # its process,
+    owner_host: Mapped[str | None] = mapped_column(String(255), nullable=True)  # host
+    owner_boot: Mapped[str | None] = mapped_column(String(64), nullable=True)   # and boot id
+    generation: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # fencing token
+    crashes: Mapped[int] = mapped_column(Integer, default=0, server_default="0")  # since it last finished
     created_at: Mapped[float] = mapped_column(Float, default=now)
     updated_at: Mapped[float] = mapped_column(Float, default=now, index=True)
     started_at: Mapped[float | None] = mapped_column(Float, nullable=True)
@@ -146,8 +218,50 @@ def make_engine(url: str) -> Engine:
             cur.execute("PRAGMA synchronous=NORMAL")
             cur.execute("PRAGMA busy_timeout=30000")
             cur.close()
-    Base.metadata.create_all(engine)
+    for attempt in range(3):
+        try:
+            Base.metadata.create_all(engine)
+            break
+        except DBAPIError:        # another process created a table meanwhile: look again
+            if attempt == 2:
+                raise
+    upgrade_schema(engine)
     return engine
+
+
+def upgrade_schema(engine: Engine) -> list[str]:
+    """Add to the tables of an older database the columns this version has and it lacks
+    (``ALTER TABLE ... ADD COLUMN``, with the column's server default); returns those added as
+    ``table.column``. Columns are only ever added here: nothing is renamed, changed or dropped.
+    Safe when several processes open the database at once."""
+    added = []
+    q = engine.dialect.identifier_preparer.quote
+    for table in Base.metadata.sorted_tables:
+        insp = inspect(engine)
+        if not insp.has_table(table.name):
+            continue
+        have = {c["name"] for c in insp.get_columns(table.name)}
+        for col in table.columns:
+            if col.name in have:
+                continue
+            ddl = f"ALTER TABLE {q(table.name)} ADD COLUMN {q(col.name)} {col.type.compile(dialect=engine.dialect)}"
+            if col.server_default is not None:
+                ddl += f" DEFAULT {col.server_default.arg}" + ("" if col.nullable else " NOT NULL")
+            try:
+                with engine.begin() as conn:
+                    conn.execute(text(ddl))
+            except DBAPIError:
+                if col.name not in {c["name"] for c in inspect(engine).get_columns(table.name)}:
+                    raise
+                continue      # another process added it meanwhile
+            added.append(f"{table.name}.{col.name}")
+    if added:
+        log.info("database upgraded: added %s", ", ".join(added))
+    return added
+
+
+#: The columns of a job nobody holds.
+_NO_OWNER: dict[str, Any] = dict(worker=None, heartbeat_at=None, owner_pid=None, owner_host=None, owner_boot=None)
 
 
 class Store:
@@ -240,40 +354,114 @@ class Store:
         with self.session() as s, s.begin():
             s.execute(update(Job).where(Job.id == job_id).values(**values))
 
-    def claim(self, worker: str, capture: bool, lease_s: float) -> Job | None:
-        """Take the oldest job that is queued (``capture``: waiting for the rig; else waiting for
-        processing) or whose worker stopped heartbeating ``lease_s`` ago. Atomic across processes."""
+    def commit(self, job_id: int, fence: int, **values: Any) -> bool:
+        """`update` by the job's owner: written only while ``fence`` is still the job's
+        generation, in one ``UPDATE ... WHERE id = ? AND generation = ?``. False: the job has
+        been taken over (or handed back) and nothing was written."""
+        values["updated_at"] = now()
+        with self.session() as s, s.begin():
+            cur = s.execute(update(Job).where(Job.id == job_id, Job.generation == fence).values(**values))
+            return cur.rowcount == 1
+
+    def release(self, job_id: int, fence: int, **values: Any) -> bool:
+        """The owner lets the job go (``values``: its new state, next stage...): the lease is
+        cleared and the generation moves on, so that nothing of this owner's is written any
+        more. False: it was no longer the owner."""
+        return self.commit(job_id, fence, **{**values, **_NO_OWNER, "generation": Job.generation + 1})
+
+    def heartbeat(self, job_id: int, fence: int) -> bool:
+        """The owner's heartbeat: extends the lease only while ``fence`` is still the job's
+        generation (a worker that lost the job never extends its new owner's lease)."""
+        with self.session() as s, s.begin():
+            cur = s.execute(update(Job).where(Job.id == job_id, Job.generation == fence).values(heartbeat_at=now()))
+            return cur.rowcount == 1
+
+    def claim(self, worker: str | Owner, capture: bool, lease_s: float) -> Job | None:
+        """Take the oldest job this worker may run, atomically across processes, and return it
+        with its lease: ``generation`` one more than before (the fencing token of every write
+        of the new owner: `commit`, `heartbeat`), the owner (name, pid, host, boot id) and the
+        heartbeat set. ``capture``: jobs waiting for the rig; else those waiting for processing.
+
+        A job is free when it is queued and nobody holds it. A job held by a worker (running,
+        or claimed and not started) is taken over when that worker is gone: its heartbeat is
+        ``lease_s`` old, or it is a process of this machine that no longer runs. A take-over
+        is a crash of the job's worker: ``crashes`` and ``attempts`` count it (the worker fails
+        a job whose crashes reach ``max_crashes``)."""
+        owner = worker if isinstance(worker, Owner) else Owner.here(worker)
+        host, boot = socket.gethostname(), boot_id()
         for _ in range(5):
+            stale = now() - lease_s
+            cond = (Job.next_stage == "capture") if capture else (Job.next_stage != "capture")
+            free = (Job.state == "queued") & Job.worker.is_(None)
+            held = Job.state.in_(ACTIVE_STATES) | ((Job.state == "queued") & Job.worker.is_not(None))
+            maybe_gone = (Job.heartbeat_at.is_(None) | (Job.heartbeat_at < stale)
+                          | ((Job.owner_host == host) & (Job.owner_boot == boot)))
+            q = (select(Job.id, Job.generation, Job.state, Job.worker, Job.heartbeat_at, Job.owner_pid,
+                        Job.owner_host, Job.owner_boot)
+                 .where(cond, Job.next_stage.is_not(None)).where(free | (held & maybe_gone))
+                 .order_by(Job.id.asc()).limit(64))
             with self.session() as s:
-                stale = now() - lease_s
-                cond = (Job.next_stage == "capture") if capture else (Job.next_stage != "capture")
-                q = (select(Job.id, Job.state, Job.heartbeat_at)
-                     .where(cond, Job.next_stage.is_not(None))
-                     .where((Job.state == "queued") | (Job.state.in_(ACTIVE_STATES) & (Job.heartbeat_at < stale)))
-                     .order_by(Job.id.asc()).limit(1))
-                row = s.execute(q).first()
-            if row is None:
+                rows = s.execute(q).all()
+            pick = None
+            for r in rows:
+                if r.state == "queued" and r.worker is None:
+                    pick = (r, None)
+                elif r.heartbeat_at is None or r.heartbeat_at < stale:
+                    pick = (r, f"its lease expired ({lease_s:g} s without a heartbeat)")
+                elif owner_gone(r.owner_pid, r.owner_host, r.owner_boot):
+                    pick = (r, f"its process {r.owner_pid} is gone")
+                if pick is not None:
+                    break
+            if pick is None:
                 return None
-            jid, st, hb = row
+            r, why = pick
+            t = now()
+            where = [Job.id == r.id, Job.generation == r.generation, Job.state == r.state]
+            where.append(Job.heartbeat_at == r.heartbeat_at if r.heartbeat_at is not None
+                         else Job.heartbeat_at.is_(None))
+            where.append(Job.worker == r.worker if r.worker is not None else Job.worker.is_(None))
+            values: dict[str, Any] = dict(generation=Job.generation + 1, worker=owner.name, owner_pid=owner.pid,
+                                          owner_host=owner.host, owner_boot=owner.boot, heartbeat_at=t,
+                                          updated_at=t, started_at=func.coalesce(Job.started_at, t))
+            if why is not None:
+                values.update(crashes=Job.crashes + 1, attempts=Job.attempts + 1)
             with self.session() as s, s.begin():
-                cur = s.execute(update(Job).where(Job.id == jid, Job.state == st,
-                                                  (Job.heartbeat_at == hb) if hb is not None else Job.heartbeat_at.is_(None))
-                                .values(worker=worker, heartbeat_at=now(), updated_at=now(),
-                                        started_at=func.coalesce(Job.started_at, now())))
+                cur = s.execute(update(Job).where(*where).values(**values))
                 if cur.rowcount == 1:
-                    return s.get(Job, jid)
+                    job = s.get(Job, r.id)
+            if cur.rowcount == 1:
+                if why is not None:
+                    log.warning("job %s: %s takes it over from %s, %s (crash %d of the job)", r.id, owner.name,
+                                r.worker, why, job.crashes)
+                return job
         return None
 
-    def heartbeat(self, worker: str, job_id: int) -> None:
-        with self.session() as s, s.begin():
-            s.execute(update(Job).where(Job.id == job_id, Job.worker == worker).values(heartbeat_at=now()))
-
-    def requeue_orphans(self) -> int:
-        """Put every running job back in the queue (the service starts and owns every worker)."""
-        with self.session() as s, s.begin():
-            cur = s.execute(update(Job).where(Job.state.in_(ACTIVE_STATES))
-                            .values(state="queued", worker=None, heartbeat_at=None, updated_at=now()))
-            return cur.rowcount
+    def requeue_orphans(self, lease_s: float | None = None) -> int:
+        """Put back in the queue the running jobs whose worker is gone (`station serve` on
+        start): the lease expired (no heartbeat for ``lease_s``) or the owner is a process of
+        this machine that no longer runs. A job still held by a live worker stays its own;
+        one of a worker elsewhere that does not report any more is re-queued once its lease
+        has expired. ``lease_s`` None: every running job (the caller knows that no worker
+        runs). Each counts as a crash of its job. Returns how many were re-queued."""
+        held = Job.state.in_(ACTIVE_STATES) | ((Job.state == "queued") & Job.worker.is_not(None))
+        with self.session() as s:
+            rows = s.execute(select(Job.id, Job.generation, Job.heartbeat_at, Job.owner_pid, Job.owner_host,
+                                    Job.owner_boot, Job.worker).where(held)).all()
+        n = 0
+        stale = None if lease_s is None else now() - lease_s
+        for r in rows:
+            expired = stale is None or r.heartbeat_at is None or r.heartbeat_at < stale
+            if not expired and not owner_gone(r.owner_pid, r.owner_host, r.owner_boot):
+                log.info("job %s is still held by %s (process %s on %s): it stays its own", r.id, r.worker,
+                         r.owner_pid, r.owner_host)
+                continue
+            hb = Job.heartbeat_at == r.heartbeat_at if r.heartbeat_at is not None else Job.heartbeat_at.is_(None)
+            with self.session() as s, s.begin():
+                cur = s.execute(update(Job).where(Job.id == r.id, Job.generation == r.generation, hb)
+                                .values(state="queued", generation=Job.generation + 1, crashes=Job.crashes + 1,
+                                        attempts=Job.attempts + 1, updated_at=now(), **_NO_OWNER))
+                n += cur.rowcount
+        return n
 
     def position(self, job_id: int) -> int:
         with self.session() as s:

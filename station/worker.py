@@ -2,16 +2,36 @@
 
 Roles:
 - ``capture``: the one process that owns the rig. Takes jobs waiting for their capture, in
-  order, captures them and hands them on to processing; switches the lights off when the
-  e-stop is engaged, refuses to capture until it is cleared, and reports device health.
+  order, captures them and hands them on to processing; stops the rig when the e-stop is
+  engaged (the capture in progress is aborted, the trigger box and the turntable get ABORT,
+  the lights go off; the trigger box's hardware e-stop input engages it too), refuses to
+  capture until it is cleared, and reports device health.
 - ``process``: runs the pipeline stages of captured jobs (``settings.workers`` of them).
 - ``all``: both in one loop (a single-process station, and the tests).
 
+One job, one owner: a worker holds the job it runs through a lease (`station.db.Store.claim`):
+its name and process (pid, host, boot id), a heartbeat every ``settings.lease_s / 3`` and the
+job's ``generation``, a fencing token one higher at every claim, take-over and release. Every
+write of the owner is fenced by it: each change of the job's row is one ``UPDATE ... WHERE
+id = ? AND generation = ?``, the heartbeat too, and a stage's outputs reach the job folder only
+after that check. Each run of a stage works in a private folder of its own
+(`station.stages.open_run`: ``.<stage>.tmp-g<generation>-<random>/``, the job's other
+entries linked in), and its outputs are moved into the job folder when it finishes
+(`station.stages.commit_run`, after the fenced check, which also renews the lease), so two
+runs never share a file. A worker that finds the job is
+no longer its own (`station.db.LeaseLost`: its heartbeat or a fenced write refused) drops what
+it was doing, logs why and stops working on the job.
+
 A job resumes at its first unfinished stage (`station.stages.first_unfinished`), so a worker
 that dies mid-job loses at most the stage it was running: another worker takes the job over
-when its heartbeat is ``settings.lease_s`` old, and ``station serve`` re-queues running jobs
-when it starts. A failing stage leaves the job ``failed`` with the reason (and the device,
-for a capture) and ``next_stage`` at that stage, so a retry runs from there.
+when its heartbeat is ``settings.lease_s`` old, or at once when its owner is a process of this
+machine that no longer runs. A take-over counts as a crash (``crashes``, and ``attempts``): the
+job whose workers crashed ``settings.max_crashes`` times fails with that reason instead of
+being run again. ``station serve`` starts its workers with ``parent_pid``: a worker whose
+service process is gone hands its job back and exits (`run_workers`); on start the service
+re-queues only the running jobs whose worker is gone. A failing stage leaves the job
+``failed`` with the reason (and the device, for a capture) and ``next_stage`` at that stage,
+so a retry runs from there.
 """
 from __future__ import annotations
 
@@ -25,12 +45,22 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.stage import write_json
-from station.db import Store
-from station.stages import Stage, compose_report, first_unfinished, load_stages, stage_failure
+from station.db import Job, LeaseLost, Owner, Store
+from station.stages import (Stage, clear_leftovers, commit_run, compose_report, drop_run, first_unfinished, load_stages,
+                            open_run, stage_failure)
 
 log = logging.getLogger("station.worker")
 
 ROLES = ("capture", "process", "all")
+
+#: How often the capture worker looks at the e-stop while a capture runs, s, when the settings
+#: do not say (`Settings.estop_watch_s`).
+ESTOP_WATCH_S = 0.05
+#: After the trigger box's hardware e-stop input could not be read, wait this long before the
+#: next try, s (an unreachable box must not slow the worker's loop down).
+ESTOP_INPUT_RETRY_S = 2.0
+#: The reason the station's e-stop gets when the trigger box's hardware input engages it.
+HARDWARE_ESTOP_REASON = "hardware e-stop input of the trigger box"
 
 
 def _min_confidence(report: dict[str, Any]) -> float | None:
@@ -51,7 +81,12 @@ class Worker:
         self.role = role
         self.stages = stages if stages is not None else load_stages(settings.stages)
         self.name = name or f"{socket.gethostname()}:{os.getpid()}:{role}:{threading.get_ident() % 10000}"
+        self.owner = Owner.here(self.name)
+        self._held: tuple[int, int, str | None] | None = None   # job id, generation, running stage
+        self._run_dir: Path | None = None
         self._estop_handled = False
+        self._estop_count: int | None = None      # the trigger box's e-stop input count, last read
+        self._estop_input_retry_at = 0.0
         self._stop: threading.Event | None = None
         self._next_health = 0.0
         self.jobs_run = 0
@@ -77,25 +112,60 @@ class Worker:
             self._rig_housekeeping()
         job = None
         if rig_role and self.store.flag("estop") is None:
-            job = self.store.claim(self.name, capture=True, lease_s=self.settings.lease_s)
+            job = self.store.claim(self.owner, capture=True, lease_s=self.settings.lease_s)
         if job is None and self.role in ("process", "all"):
-            job = self.store.claim(self.name, capture=False, lease_s=self.settings.lease_s)
+            job = self.store.claim(self.owner, capture=False, lease_s=self.settings.lease_s)
         if job is None:
             return False
-        self.run_job(job.id)
+        self.run_job(job)
         self.jobs_run += 1
         return True
 
     def _rig_housekeeping(self) -> None:
-        engaged = self.store.flag("estop") is not None
+        self._estop_input_engaged()        # the trigger box's hardware input engages the e-stop
+        flag = self.store.flag("estop")
+        engaged = flag is not None
         if engaged and not self._estop_handled:
-            self._with_rig(lambda rig: rig.lights_off())
+            self._stop_rig(_estop_reason(flag))
             self._estop_handled = True
             self._next_health = 0.0
         elif not engaged:
             self._estop_handled = False
         if time.monotonic() >= self._next_health:
             self.report_health()
+
+    def _stop_rig(self, reason: str) -> None:
+        """The e-stop: abort the capture in progress and stop the rig's devices at once
+        (`station.rig.RigBackend.abort`: trigger box and turntable ABORT, lights off)."""
+        try:
+            errors = self._with_rig(lambda rig: rig.abort(reason)) or []
+        except Exception:  # noqa: BLE001 - an unreachable rig: nothing to stop, the e-stop stays engaged
+            log.exception("e-stop: the rig could not be reached")
+            return
+        for err in errors:
+            log.error("e-stop: could not stop %s", err)
+
+    def _estop_input_engaged(self) -> bool:
+        """Read the trigger box's hardware e-stop input; when it is asserted (or was, since the
+        last read: its count changed) engage the station's e-stop, reason
+        `HARDWARE_ESTOP_REASON`. While the input stays asserted a cleared e-stop is engaged
+        again. Returns whether the input is or was asserted."""
+        from station.rig import backend
+
+        if time.monotonic() < self._estop_input_retry_at:
+            return False
+        try:
+            st = backend(self.settings).estop_input()
+        except Exception as exc:  # noqa: BLE001 - an unreachable box (or rig) must not stop the worker's loop
+            self._estop_input_retry_at = time.monotonic() + ESTOP_INPUT_RETRY_S
+            log.debug("e-stop input not read: %s", exc)
+            return False
+        last, self._estop_count = self._estop_count, int(st["count"])
+        pressed = bool(st["asserted"]) or (last is not None and st["count"] != last)
+        if pressed and self.store.flag("estop") is None:
+            self.store.set_flag("estop", {"reason": HARDWARE_ESTOP_REASON, "at": time.time()})
+            log.warning("e-stop engaged by the %s", HARDWARE_ESTOP_REASON)
+        return pressed
 
     def _with_rig(self, fn) -> Any:
         from drivers.errors import DriverError
@@ -119,93 +189,213 @@ class Worker:
         self._next_health = time.monotonic() + self.settings.health_s
 
     # ------------------------------------------------------------------ one job
-    def run_job(self, job_id: int) -> None:
-        job = self.store.get(job_id)
+    def run_job(self, job: Job) -> None:
+        """Run the stages of ``job`` (as `Store.claim` returned it: this worker's lease of its
+        ``generation``) from its first unfinished one."""
+        gen = job.generation
         job_dir = Path(job.folder)
-        job_dir.mkdir(parents=True, exist_ok=True)
-        if not (job_dir / "job.json").is_file():
-            write_json(job_dir / "job.json", {"id": job.id, "sku": job.sku, "name": job.name, "source": job.source})
-        names = [s.name for s in self.stages]
-        start = first_unfinished(job_dir, self.stages)   # resume after the last finished stage
-        timings = dict(job.timings or {})
-        beat = threading.Event()
-        hb = threading.Thread(target=self._heartbeat, args=(job_id, beat), daemon=True)
+        self._held = (job.id, gen, job.next_stage)
+        beat, lost = threading.Event(), threading.Event()
+        hb = threading.Thread(target=self._heartbeat, args=(job.id, gen, beat, lost), daemon=True)
         hb.start()
+        st: Stage | None = None
         try:
+            if job.crashes >= self.settings.max_crashes:
+                self._fail_crashed(job, gen)
+                return
+            job_dir.mkdir(parents=True, exist_ok=True)
+            if not (job_dir / "job.json").is_file():
+                write_json(job_dir / "job.json", {"id": job.id, "sku": job.sku, "name": job.name, "source": job.source})
+            names = [s.name for s in self.stages]
+            start = first_unfinished(job_dir, self.stages)   # resume after the last finished stage
+            timings = dict(job.timings or {})
             for st in self.stages[names.index(start):] if start else []:
-                if self._stop is not None and self._stop.is_set():
-                    # stopping: hand the job back between two stages; it resumes here
-                    self.store.update(job_id, state="queued", next_stage=st.name, worker=None, heartbeat_at=None)
+                if lost.is_set():
+                    raise self._lost(job.id, gen)
+                if ((self._stop is not None and self._stop.is_set())        # stopping: hand the job back
+                        or (st.name == "capture" and self.role == "process")   # or on to the other role,
+                        or (st.name != "capture" and self.role == "capture")):
+                    # between two stages: it resumes here
+                    if not self.store.release(job.id, gen, state="queued", next_stage=st.name):
+                        raise self._lost(job.id, gen)
                     return
-                if st.name == "capture" and self.role == "process":
-                    self.store.update(job_id, state="queued", next_stage="capture", worker=None, heartbeat_at=None)
-                    return
-                if st.name != "capture" and self.role == "capture":
-                    self.store.update(job_id, state="queued", next_stage=st.name, worker=None, heartbeat_at=None)
-                    return
-                self.store.update(job_id, state=st.state, stage=st.name, next_stage=st.name, error=None,
-                                  failed_stage=None, failed_device=None)
-                _clear_leftovers(job_dir, st.name)
+                self._held = (job.id, gen, st.name)
+                self._commit(job.id, gen, state=st.state, stage=st.name, next_stage=st.name, error=None,
+                             failed_stage=None, failed_device=None)
+                clear_leftovers(job_dir, [st.name], gen, idle_s=self.settings.lease_s)
                 t0 = time.perf_counter()
+                run = self._run_dir = open_run(job_dir, st.name, gen, {"pid": self.owner.pid, "host": self.owner.host,
+                                                                       "boot": self.owner.boot, "worker": self.name})
                 try:
-                    if st.name == "capture":
-                        self._capture(job_dir, st)
-                    else:
-                        st.run(job_dir, self.settings)
+                    try:
+                        if st.name == "capture":
+                            self._capture(run, st)
+                        else:
+                            st.run(run, self.settings)
+                    except Exception:
+                        commit_run(run, job_dir, st.name, lambda: self._fence(job.id, gen), failed=True)
+                        raise
+                    commit_run(run, job_dir, st.name, lambda: self._fence(job.id, gen))
+                except LeaseLost:
+                    raise
                 except Exception as exc:  # noqa: BLE001 - every error becomes the job's reason
-                    self._fail(job_id, st, exc, timings, time.perf_counter() - t0)
+                    self._fail(job.id, gen, st, exc, timings, time.perf_counter() - t0, run)
                     return
+                finally:
+                    self._run_dir = None
+                    drop_run(run)
                 timings[st.name] = round(time.perf_counter() - t0, 3)
                 later = names[names.index(st.name) + 1:]
-                self.store.update(job_id, timings=timings, next_stage=later[0] if later else None)
-            self._finish(job_id, job_dir, timings)
+                self._commit(job.id, gen, timings=timings, next_stage=later[0] if later else None)
+            self._finish(job.id, gen, job_dir, timings)
+        except LeaseLost as exc:
+            log.warning("worker %s: %s; it drops what it was doing (stage %s) and stops working on the job",
+                        self.name, exc, st.name if st is not None else "-")
         finally:
             beat.set()
             hb.join(timeout=5)
+            self._held = None
+
+    def _commit(self, job_id: int, gen: int, **values: Any) -> None:
+        """A change of the job's row by its owner of ``gen``; `LeaseLost` when it is not that any more."""
+        if not self.store.commit(job_id, gen, **values):
+            raise self._lost(job_id, gen)
+
+    def _fence(self, job_id: int, gen: int) -> None:
+        """Check, atomically in SQL, that the job is still this worker's (and extend the lease)
+        before anything of a stage's is written into its folder; `LeaseLost` when it is not."""
+        if not self.store.heartbeat(job_id, gen):
+            raise self._lost(job_id, gen)
+
+    def _lost(self, job_id: int, gen: int) -> LeaseLost:
+        cur = self.store.get(job_id)
+        if cur is None:
+            return LeaseLost(f"job {job_id} no longer exists")
+        holder = f"taken over by {cur.worker}" if cur.worker else f"handed back ({cur.state})"
+        return LeaseLost(f"job {job_id} is no longer this worker's: {holder}, generation {cur.generation} "
+                         f"(this worker held {gen})")
+
+    def abandon(self, reason: str) -> None:
+        """Hand the job this worker runs back to the queue at the stage it was running, at once
+        (the running stage's result will be refused): the worker's process is about to exit."""
+        held = self._held
+        if held is None:
+            return
+        job_id, gen, stage = held
+        if self.store.release(job_id, gen, state="queued", next_stage=stage):
+            log.warning("worker %s: %s: job %s handed back (it resumes at %s)", self.name, reason, job_id, stage)
+        drop_run(self._run_dir)
 
     def _capture(self, job_dir: Path, st: Stage) -> None:
-        """The capture stage, watched: an e-stop engaged meanwhile switches the lights off at
-        once (the light driver is thread-safe) and fails the capture, which is kept."""
+        """The capture stage, watched: every ``settings.estop_watch_s`` the station's e-stop flag and the
+        trigger box's hardware e-stop input are looked at; when the e-stop is engaged the rig
+        is stopped at once (`_stop_rig`: the capture is aborted, no further frame is taken, the
+        turntable stops and needs homing, the lights go off) and the capture fails with the
+        e-stop as the reason. What it took is kept in ``capture-failed-<n>/``, its capture.json
+        ``status: "aborted"``."""
+        from drivers.errors import CaptureAborted
+
         from station.errors import EstopEngaged
 
-        tripped, done = threading.Event(), threading.Event()
+        tripped, done, lock = threading.Event(), threading.Event(), threading.Lock()
+        why: list[str] = []
+        watch_s = float(getattr(self.settings, "estop_watch_s", ESTOP_WATCH_S))
 
-        def watch() -> None:
-            while not done.wait(0.1):
-                if self.store.flag("estop") is not None:
-                    tripped.set()
-                    self._with_rig(lambda rig: rig.lights_off())
-                    self._estop_handled = True
+        def trip(flag: dict[str, Any]) -> None:
+            with lock:
+                if tripped.is_set():
                     return
+                why.append(str(flag.get("reason") or "engaged"))
+                tripped.set()
+            self._stop_rig(_estop_reason(flag))
+            self._estop_handled = True
+
+        def watch_flag() -> None:
+            while not done.is_set():
+                try:
+                    flag = self.store.flag("estop")
+                    if flag is not None:
+                        trip(flag)
+                        return
+                except Exception:  # noqa: BLE001 - the watch must outlive a database hiccup
+                    log.exception("e-stop watch")
+                done.wait(watch_s)
+
+        def watch_input() -> None:
+            while not done.wait(watch_s) and not tripped.is_set():
+                try:
+                    if self._estop_input_engaged():
+                        trip({"reason": HARDWARE_ESTOP_REASON})
+                        return
+                except Exception:  # noqa: BLE001
+                    log.exception("e-stop input watch")
 
         # A worker that only captures hands no frames on: the stages after it run elsewhere.
         self._with_rig(lambda rig: setattr(rig, "keep_frames", self.role == "all"))
-        w = threading.Thread(target=watch, daemon=True, name="estop-watch")
-        w.start()
+        self._with_rig(lambda rig: rig.arm_abort())      # an e-stop from now on aborts this capture
+        watchers = [threading.Thread(target=watch_flag, daemon=True, name="estop-watch"),
+                    threading.Thread(target=watch_input, daemon=True, name="estop-input-watch")]
+        for w in watchers:
+            w.start()
+        aborted: CaptureAborted | None = None
         try:
             st.run(job_dir, self.settings)
+        except CaptureAborted as exc:
+            aborted = exc
         finally:
             done.set()
-            w.join(timeout=5)
-        if tripped.is_set():
+            for w in watchers:
+                w.join(timeout=5)
+        if aborted is not None:
+            if not tripped.is_set() and self._estop_input_engaged():
+                trip({"reason": HARDWARE_ESTOP_REASON})   # cut short by the box's input
+            if not tripped.is_set():
+                raise aborted
+            kept = getattr(aborted, "kept", None)
+            where = f"kept in {Path(kept).name}/" if kept is not None else "kept"
+            raise EstopEngaged(f"the e-stop was engaged during the capture ({why[0]}): the rig was stopped and the "
+                               f"capture aborted; the {len(aborted.captured)} views taken are {where} (capture.json "
+                               f"status aborted); clear the e-stop and retry") from aborted
+        if tripped.is_set():       # engaged as the capture finished: it is kept, not used
             n = 1 + sum(1 for _ in job_dir.glob("capture-failed-*"))
             if (job_dir / "capture").is_dir():
                 (job_dir / "capture").rename(job_dir / f"capture-failed-{n}")
-            raise EstopEngaged(f"the e-stop was engaged during the capture: lights switched off, the capture "
-                               f"is kept in capture-failed-{n}/; clear the e-stop and retry")
+                _mark_aborted(job_dir / f"capture-failed-{n}" / "capture.json", _estop_reason({"reason": why[0]}))
+            raise EstopEngaged(f"the e-stop was engaged as the capture finished ({why[0]}): the rig was stopped, "
+                               f"the capture is kept in capture-failed-{n}/; clear the e-stop and retry")
 
-    def _heartbeat(self, job_id: int, stop: threading.Event) -> None:
+    def _heartbeat(self, job_id: int, gen: int, stop: threading.Event, lost: threading.Event) -> None:
         period = max(0.1, self.settings.lease_s / 3.0)
         while not stop.wait(period):
+            run = self._run_dir
+            if run is not None:
+                try:
+                    os.utime(run)          # the run's folder is alive (`station.stages.clear_leftovers`)
+                except OSError:
+                    pass
+            if lost.is_set():
+                continue
             try:
-                self.store.heartbeat(self.name, job_id)
+                ok = self.store.heartbeat(job_id, gen)
             except Exception:  # noqa: BLE001
                 log.exception("heartbeat of job %s", job_id)
+                continue
+            if not ok and not stop.is_set():
+                lost.set()
+                log.warning("worker %s: job %s was taken over by another worker (generation %d is not the job's "
+                            "any more): this worker stops working on it", self.name, job_id, gen)
 
-    def _fail(self, job_id: int, st: Stage, exc: Exception, timings: dict, dt: float) -> None:
+    def _fail(self, job_id: int, gen: int, st: Stage, exc: Exception, timings: dict, dt: float,
+              run: Path | None = None) -> None:
         device = getattr(exc, "device", None)
         failure = stage_failure(st.name, exc)
+        if run is not None:
+            # the stage ran in its run folder: the paths it names are the job folder's
+            run = Path(run)
+            failure.record["message"] = (failure.record["message"].replace(str(run), str(run.parent))
+                                         .replace(f"{run.name}/", "").replace(run.name, "the job folder"))
         reason = failure.record["message"]
+        self._fence(job_id, gen)
         if "traceback" in failure.record:  # not one of our errors
             log.error("job %s stage %s:\n%s", job_id, st.name, traceback.format_exc())
         timings = dict(timings, **{st.name: round(dt, 3)})
@@ -219,38 +409,84 @@ class Worker:
                                                                        error=failure.record))
             except Exception:  # noqa: BLE001 - the job's state below is what must not be lost
                 log.exception("report of failed job %s", job_id)
-        self.store.update(job_id, state="failed", error=f"{st.name}: {reason}", failed_stage=st.name,
-                          failed_device=device, next_stage=st.name, timings=timings, worker=None,
-                          heartbeat_at=None, finished_at=time.time())
+        if not self.store.release(job_id, gen, state="failed", error=f"{st.name}: {reason}", failed_stage=st.name,
+                                  failed_device=device, next_stage=st.name, timings=timings, crashes=0,
+                                  finished_at=time.time()):
+            raise self._lost(job_id, gen)
         if st.name == "capture":
             self._next_health = 0.0
 
-    def _finish(self, job_id: int, job_dir: Path, timings: dict) -> None:
+    def _fail_crashed(self, job: Job, gen: int) -> None:
+        """Fail a job whose workers crashed ``max_crashes`` times on it, with that reason."""
+        stage = job.stage or job.next_stage or "?"
+        reason = (f"the worker crashed {job.crashes} times on this job (last in stage {stage}); it is not run "
+                  f"again by itself (max_crashes = {self.settings.max_crashes}): see the workers' log for the "
+                  f"cause, then retry it")
+        log.error("job %s: %s", job.id, reason)
+        self._fence(job.id, gen)
+        job_dir = Path(job.folder)
+        try:
+            if job_dir.is_dir() and stage != "capture":
+                error = {"stage": stage, "type": "WorkerCrashed", "message": reason}
+                write_json(job_dir / "report.json", compose_report(job_dir, self.stages, job.public(), error=error))
+        except Exception:  # noqa: BLE001
+            log.exception("report of failed job %s", job.id)
+        if not self.store.release(job.id, gen, state="failed", error=reason, failed_stage=stage, failed_device=None,
+                                  next_stage=job.next_stage or stage, crashes=0, finished_at=time.time()):
+            raise self._lost(job.id, gen)
+
+    def _finish(self, job_id: int, gen: int, job_dir: Path, timings: dict) -> None:
         job = self.store.get(job_id)
         report = compose_report(job_dir, self.stages, job.public())
+        self._fence(job_id, gen)
         if report.get("written_by") == "station":
             write_json(job_dir / "report.json", report)
         conf = _min_confidence(report)
         review = (report.get("catalogable") is False or bool(report.get("needs_review"))
                   or (conf is not None and conf < self.settings.review_confidence))
-        self.store.update(job_id, state="needs_review" if review else "done", next_stage=None, stage=None,
-                          archetype=report.get("archetype"), confidence=conf, timings=timings, worker=None,
-                          heartbeat_at=None, finished_at=time.time())
+        if not self.store.release(job_id, gen, state="needs_review" if review else "done", next_stage=None, stage=None,
+                                  archetype=report.get("archetype"), confidence=conf, timings=timings, crashes=0,
+                                  finished_at=time.time()):
+            raise self._lost(job_id, gen)
+        clear_leftovers(job_dir, [], gen + 1, idle_s=self.settings.lease_s)
 
 
-def _clear_leftovers(job_dir: Path, name: str) -> None:
-    """Remove the temporary folders a stage killed mid-run left behind (`pipeline.stage.open_stage`)."""
-    import shutil
-
-    for p in list(job_dir.glob(f".{name}.tmp-*")) + list(job_dir.glob(f".{name}.old-*")):
-        shutil.rmtree(p, ignore_errors=True)
+def _estop_reason(flag: dict[str, Any]) -> str:
+    """The abort reason of an engaged e-stop (its flag in the store)."""
+    return f"e-stop: {flag.get('reason') or 'engaged'}"
 
 
-def run_workers(settings, role: str, count: int = 1, stop: threading.Event | None = None) -> None:
-    """Run ``count`` workers of ``role`` as threads until ``stop`` is set (the `station worker` command)."""
+def _mark_aborted(capture_json: Path, reason: str) -> None:
+    """Mark a capture that finished as the e-stop was engaged as aborted (all its views kept)."""
+    import json
+
+    try:
+        meta = json.loads(capture_json.read_text())
+        meta.update(status="aborted", error=f"aborted as the capture finished: {reason}",
+                    aborted={"reason": reason, "while": "finishing the capture", "not_collected": []})
+        write_json(capture_json, meta)
+    except (OSError, ValueError):
+        log.exception("marking %s aborted", capture_json)
+
+
+#: Exit status of a worker process whose service process is gone.
+EXIT_PARENT_GONE = 3
+
+
+def run_workers(settings, role: str, count: int = 1, stop: threading.Event | None = None,
+                parent_pid: int | None = None) -> None:
+    """Run ``count`` workers of ``role`` as threads until ``stop`` is set (the `station worker` command).
+
+    ``parent_pid``: the process that started this one (`station serve`). When it is gone,
+    however it died, the workers hand their jobs back at once and the process exits
+    (`EXIT_PARENT_GONE`) without waiting for the stage running: a worker of a service that
+    is gone never goes on with a job that the service's next start gives to another."""
     stop = stop or threading.Event()
     store = Store(settings.db_url)
-    workers = [Worker(settings, store, role) for _ in range(count)]
+    host, pid = socket.gethostname(), os.getpid()
+    workers = [Worker(settings, store, role, name=f"{host}:{pid}:{role}:{i}") for i in range(count)]
+    if parent_pid is not None:
+        threading.Thread(target=_watch_parent, args=(parent_pid, workers), name="parent-watch", daemon=True).start()
     threads = [threading.Thread(target=w.run, args=(stop,), name=f"worker-{i}", daemon=True)
                for i, w in enumerate(workers)]
     for t in threads:
@@ -268,3 +504,25 @@ def run_workers(settings, role: str, count: int = 1, stop: threading.Event | Non
 
         close_backend()
         store.close()
+
+
+def _watch_parent(parent_pid: int, workers: list[Worker], period_s: float = 0.2) -> None:
+    """Until the parent process is gone (this process is handed to another parent); then hand
+    every job back and exit at once."""
+    while os.getppid() == parent_pid:
+        time.sleep(period_s)
+    reason = f"the service process {parent_pid} is gone"
+    log.warning("worker process %s: %s: handing its jobs back and exiting", os.getpid(), reason)
+    for w in workers:
+        try:
+            w.abandon(reason)
+        except Exception:  # noqa: BLE001 - exit anyway: the lease then expires
+            log.exception("worker %s: handing its job back", w.name)
+    if any(w.role in ("capture", "all") for w in workers):
+        from station.rig import close_backend
+
+        t = threading.Thread(target=close_backend, daemon=True)   # the rig's devices, if it can be quick
+        t.start()
+        t.join(timeout=2)
+    logging.shutdown()
+    os._exit(EXIT_PARENT_GONE)

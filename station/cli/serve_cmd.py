@@ -30,7 +30,8 @@ def _settings(config: Optional[Path]):
 
 
 def _die_with_parent() -> None:
-    """In the child: get SIGTERM when the service process dies, however it dies (Linux)."""
+    """In the child: get SIGTERM when the service process dies, however it dies (Linux). The
+    worker also watches its parent (``--parent-pid``): gone, it hands its job back and exits."""
     try:
         import ctypes
 
@@ -44,10 +45,14 @@ def _exit_on_signal(signum, frame) -> None:
 
 
 class Supervisor:
-    """Starts the worker processes and starts again any that exits while the service runs."""
+    """Starts the worker processes and starts again any that exits while the service runs.
+    Each worker exits by itself when this process is gone (``--parent-pid``)."""
 
     def __init__(self, config: Optional[Path], settings):
-        base = [sys.executable, "-m", "station", "worker"] + (["--config", str(config)] if config else [])
+        import os
+
+        base = ([sys.executable, "-m", "station", "worker", "--parent-pid", str(os.getpid())]
+                + (["--config", str(config)] if config else []))
         # one process per processing worker: the stages are CPU-bound
         self.commands = [base + ["--role", "capture"]] + [base + ["--role", "process"]] * settings.workers
         self.procs: list[subprocess.Popen | None] = [None] * len(self.commands)
@@ -103,7 +108,10 @@ def serve(
     except SettingsError as exc:
         fail(str(exc), EXIT_BAD_INPUT)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    requeued = application.state.store.requeue_orphans()
+    # a job is re-queued only once its worker is known gone (a process of this machine that no
+    # longer runs) or its lease has expired; the workers of a service killed before hand theirs
+    # back by themselves, and the new workers take over any other when its lease expires
+    requeued = application.state.store.requeue_orphans(lease_s=settings.lease_s)
     if requeued:
         log.info("re-queued %d interrupted jobs; they resume from their last finished stage", requeued)
     sup = Supervisor(config, settings) if settings.spawn_workers else None
@@ -134,6 +142,8 @@ def worker(
     config: Optional[Path] = typer.Option(None, "--config", help="TOML configuration file."),
     role: str = typer.Option("all", "--role", help="capture (owns the rig), process (pipeline stages) or all."),
     count: int = typer.Option(1, "--count", min=1, max=64, help="Worker threads of this role."),
+    parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True,
+                                             help="Exit (handing the jobs back) when this process is gone."),
 ) -> None:
     """Run queue workers until stopped (SIGTERM or Ctrl-C)."""
     from station.worker import ROLES, run_workers
@@ -147,4 +157,4 @@ def worker(
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    run_workers(settings, role, count, stop)
+    run_workers(settings, role, count, stop, parent_pid=parent_pid)

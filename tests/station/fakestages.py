@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import numpy as np
 import trimesh
 
 from pipeline.stage import open_stage
-from station.stages import Stage, capture_stage
+from station.stages import Stage, capture_stage, stage_options
 
 ORTHO = {"front": (0, 2), "rear": (0, 2), "left": (1, 2), "right": (1, 2), "top": (0, 1), "bottom": (0, 1)}
 
@@ -29,7 +30,7 @@ def check_images(job_dir: Path, settings) -> None:
         if not imgs:
             raise RuntimeError("no images")
         st.results.update({"images": len(imgs), "mean_level": float(np.mean(levels))})
-        hold = job_dir.parent.parent / "hold-reconstruct"
+        hold = Path(settings.data_dir) / "hold-reconstruct"
         while hold.exists():          # the restart test stops the worker here
             time.sleep(0.05)
 
@@ -93,3 +94,31 @@ def broken_model(job_dir: Path, settings) -> None:
 
 #: The same stages with a model stage that fails.
 FAILING_MODEL = [s if s.name != "model" else Stage("model", "modeling", broken_model, remodel=True) for s in STAGES]
+
+
+def slow_measure(job_dir: Path, settings) -> None:
+    """'measure' that takes its time: ``[pipeline.measure] sleep_s``, and as long as the file
+    ``<data_dir>/hold-measure-<thread name>`` exists. Each run appends ``start <who>`` and
+    ``end <who>`` (``<pid>:<thread name>``) to ``<data_dir>/measure-runs.log`` and records
+    who it was in its outputs, written before and after the wait."""
+    data = Path(settings.data_dir)
+    who = f"{os.getpid()}:{threading.current_thread().name}"
+
+    def note(event: str) -> None:
+        with open(data / "measure-runs.log", "a") as fh:
+            fh.write(f"{event} {who}\n")
+
+    note("start")
+    with open_stage(job_dir, "measure", {"capture": str(job_dir / "capture")}, None) as st:
+        (st.dir / "measurements.json").write_text(json.dumps({"by": who}))
+        t_end = time.monotonic() + float(stage_options(settings, "measure").get("sleep_s", 0.0))
+        hold = data / f"hold-measure-{threading.current_thread().name}"
+        while time.monotonic() < t_end or hold.exists():
+            time.sleep(0.02)
+        (st.dir / "parameters.json").write_text(json.dumps({"height": 120.0, "by": who}))
+        st.results.update({"by": who})
+    note("end")
+
+
+#: A captured job's slow stage between the capture and the model (the lease tests).
+SLOW = [STAGES[0], Stage("measure", "measuring", slow_measure), STAGES[3]]

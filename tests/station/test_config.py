@@ -26,6 +26,7 @@ def test_embedded_default_is_sqlite_in_station_data_and_the_simulated_rig():
     assert s.db_url == f"sqlite:///{(Path('station-data') / 'station.db').resolve()}"
     assert s.simulated and s.loopback and s.host == "127.0.0.1" and s.token is None
     assert s.stages == "station.stages:STAGES"
+    assert s.sim.preset == "default"          # the rig `station bench` measures, not the reduced ci one
     s.check()
 
 
