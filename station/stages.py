@@ -560,7 +560,8 @@ def _candidates(report: dict[str, Any], classified: list[dict[str, Any]], measur
                                f"as the next candidate")
     elif first is not None and first["archetype"] != chosen and fits:
         by = "measurement"
-        reason = (f"fits the silhouettes better than the classifier's first choice {first['archetype']} "
+        reason = (res.get("choice_reason") if res.get("chosen") == chosen and res.get("choice_reason") else
+                  f"kept by the measurement over the classifier's first choice {first['archetype']} "
                   f"({mm(row)} against {mm(first)})")
     elif first is not None and first["archetype"] == chosen:
         by = "classifier"

@@ -753,6 +753,27 @@ def candidate_order(fits: list[dict[str, Any]], cfg: MeasureConfig) -> list[int]
     return [k] + sorted((i for i in scores if i != k), key=lambda i: -scores[i])
 
 
+def choice_reason(fits: list[dict[str, Any]], k: int, cfg: MeasureConfig) -> str:
+    """Why candidate ``k`` was kept over the classifier's first choice ``fits[0]``, in words
+    that match the numbers: a better fit, the range rule, Occam's rule or the calibrated score."""
+    mine, theirs = fits[k], fits[0]
+    rms = f"{mine['rms_mm']:.3f} against " + (f"{theirs['rms_mm']:.3f} mm RMS" if "rms_mm" in theirs
+                                                else "unmeasurable")
+    if "rms_mm" not in theirs or theirs.get("error"):
+        return f"the classifier's {theirs['archetype']} could not be measured"
+    if cfg.range_rule and _shape_bad(theirs) > 0 and _shape_bad(mine) == 0:
+        return (f"the classifier's {theirs['archetype']} was measured with {_shape_bad(theirs)} shape "
+                f"parameter(s) outside their ranges ({rms})")
+    if (_nested(mine["archetype"] or "", theirs["archetype"] or "")
+            and mine.get("parameters", 0) < theirs.get("parameters", 0) and _profile_rms(mine) >= _profile_rms(theirs)):
+        return (f"it has fewer parameters than the classifier's {theirs['archetype']} and fits as well, "
+                f"within the fit's scatter ({rms})")
+    if mine["rms_mm"] < theirs["rms_mm"]:
+        return f"it fits the silhouettes better than the classifier's {theirs['archetype']} ({rms})"
+    return (f"the calibrated candidate choice scores it above the classifier's {theirs['archetype']} "
+            f"(classifier probability, fit per view and complexity; {rms})")
+
+
 def choice_probability(fits: list[dict[str, Any]], k: int, cfg: MeasureConfig) -> float | None:
     """The calibrated probability that candidate ``k`` is the product's archetype: the softmax of
     the choice's scores over the measured candidates (a candidate left unmeasured could not have
@@ -1023,9 +1044,9 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
                         f"the choice of {fits[k]['archetype']} among the candidates is unsure (calibrated probability "
                         f"{pk:.2f}, expected at least {cfg.review_choice_p:g})")
             if k != 0:
-                st.warn(f"archetype {fits[k]['archetype']} fits the silhouettes better than the classifier's "
-                        f"{code} ({fits[k]['rms_mm']:.3f} against "
-                        + (f"{fits[0]['rms_mm']:.3f} mm RMS)" if "rms_mm" in fits[0] else "unmeasurable)"))
+                why = choice_reason(fits, k, cfg)
+                st.results["choice_reason"] = why
+                st.warn(f"archetype {fits[k]['archetype']} was kept instead of the classifier's {code}: {why}")
             code = fits[k]["archetype"]
         doc.pop("_profiles", None)
         write_json(st.dir / "measurements.json", doc)

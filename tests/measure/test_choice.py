@@ -162,3 +162,22 @@ def test_choice_probability_is_the_softmax_over_the_measured_candidates(tmp_path
     fits.append(entry("050101", 0.4, 0.05, 0.1))
     assert np.isclose(choice_probability(fits, 0, cfg), 0.6 / 1.4)
     assert choice_probability(fits, 0, MeasureConfig(choice="weighted")) is None
+
+
+def test_the_choice_reason_matches_the_numbers():
+    """The words of the choice's warning agree with its residuals: a candidate with the larger
+    residual is never said to fit better."""
+    from pipeline.measure import MeasureConfig, choice_reason
+
+    cfg = MeasureConfig()
+    worse = [{"archetype": "050303", "rms_mm": 0.242, "parameters": 20, "shape_out_of_range": 0},
+             {"archetype": "040503", "rms_mm": 0.272, "parameters": 16, "shape_out_of_range": 0}]
+    why = choice_reason(worse, 1, cfg)
+    assert "better" not in why and "0.272 against 0.242" in why
+    better = [dict(worse[0], rms_mm=0.45), dict(worse[1], rms_mm=0.12)]
+    assert choice_reason(better, 1, cfg).startswith("it fits the silhouettes better than the classifier's 050303")
+    nested = [{"archetype": "040301", "rms_mm": 0.20, "parameters": 5, "shape_out_of_range": 0},
+              {"archetype": "040101", "rms_mm": 0.21, "parameters": 3, "shape_out_of_range": 0}]
+    assert choice_reason(nested, 1, cfg).startswith("it has fewer parameters")
+    ranged = [dict(worse[0], shape_out_of_range=3), worse[1]]
+    assert "3 shape parameter(s) outside their ranges" in choice_reason(ranged, 1, cfg)

@@ -70,8 +70,10 @@ def measure(job_dir: Path, settings) -> None:
             first = fits[0]
             if first["archetype"] != code:
                 mine = next(f for f in fits if f["archetype"] == code)
-                st.warn(f"archetype {code} fits the silhouettes better than the classifier's {first['archetype']} "
-                        f"({mine['rms_mm']:.3f} against {first['rms_mm']:.3f} mm RMS)")
+                why = (f"it fits the silhouettes better than the classifier's {first['archetype']} "
+                       f"({mine['rms_mm']:.3f} against {first['rms_mm']:.3f} mm RMS)")
+                st.results["choice_reason"] = why          # as pipeline.measure.choice_reason words it
+                st.warn(f"archetype {code} was kept instead of the classifier's {first['archetype']}: {why}")
         doc = {"archetype": code, "name": arch.name, "family": arch.family, "rotational": False, "units": "mm",
                "parameters": params, "measurements": records, "refinement": {"rms_mm": plan.get("rms_mm", 0.2)},
                "silhouette": {"centre_offset_mm": [0.0, 0.0]}, "needs_review": bool(reasons),

@@ -184,7 +184,7 @@ def test_the_page_says_why_the_job_needs_review_and_names_the_candidates(server,
     reasons = card.locator("#reasons").inner_text()
     assert "the classifier is not sure of the product's archetype: confidence family 0.90, archetype 0.55" in reasons
     assert "height = 400.000 mm is out of its range [60, 320] mm" in reasons
-    assert "archetype 040101 fits the silhouettes better than the classifier's 040103" in reasons
+    assert "archetype 040101 was kept instead of the classifier's 040103: it fits the silhouettes better" in reasons
     assert "unsure (calibrated probability 0.70" in reasons
     chosen = page.locator("#candidates tr.chosen")
     assert chosen.count() == 1 and chosen.get_attribute("data-code") == "040101"
@@ -193,7 +193,7 @@ def test_the_page_says_why_the_job_needs_review_and_names_the_candidates(server,
     other = page.locator("#candidates tr[data-code='040103'] td").all_inner_texts()
     assert other[:4] == ["040103", "linear bottle, 1 profile, domed top", "0.55", "0.450 mm"]
     assert page.locator("#candidates tr[data-code=''] td").nth(1).inner_text() == "not catalogable"
-    assert "fits the silhouettes better than the classifier's first choice 040103" in page.locator("#choice").inner_text()
+    assert "fits the silhouettes better than the classifier's 040103" in page.locator("#choice").inner_text()
     assert page.locator("#archetype").inner_text().startswith("040101 · linear bottle, 1 profile, flat top")
 
 
