@@ -15,7 +15,9 @@ templates = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
 
 def _ctx(request: Request, settings, **kw) -> dict:
     needs_login = not is_operator(request, settings)
-    return {"request": request, "simulated": settings.simulated, "needs_login": needs_login, **kw}
+    logged_in = not settings.loopback and not needs_login
+    return {"request": request, "simulated": settings.simulated, "needs_login": needs_login,
+            "logged_in": logged_in, **kw}
 
 
 @router.get("/", response_class=HTMLResponse)

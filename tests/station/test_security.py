@@ -343,7 +343,10 @@ def test_the_login_cookie_is_a_session_not_the_token(tmp_path, product_mesh):
         assert "samesite=strict" in cookie.lower() and "httponly" in cookie.lower()
         assert "secure" not in cookie.lower()                          # plain http
         assert c.post("/api/v1/captures", json={"sku": "S-1"}).status_code == 202
+        page = c.get("/").text                                         # logged in: a log-out button, no log-in link
+        assert 'action="/logout"' in page and 'href="/login"' not in page
         with TestClient(st.app, cookies={"station_session": "forged-" + sid[7:]}) as forged:
+            assert 'href="/login"' in forged.get("/").text and 'action="/logout"' not in forged.get("/").text
             assert forged.post("/api/v1/captures", json={"sku": "S-1"}).status_code == 401
         r = c.post("/logout", follow_redirects=False)                  # logout ends the session here
         assert r.status_code == 303 and 'station_session=""' in r.headers["set-cookie"]
