@@ -57,6 +57,36 @@ class StageConfig:
                     f"{type(self).__name__}.{f.name} = {v!r} is not one of {', '.join(map(repr, choices))}"
                 )
 
+    @classmethod
+    def from_options(cls, options: dict[str, Any] | None, where: str | None = None) -> "StageConfig":
+        """The config of ``options`` (a TOML table: name -> value, nested tables for nested
+        configs), checked: an unknown name, a value of the wrong type (an int is a float, a
+        bool is not a number) or out of range raises `ConfigError` naming ``where`` and the
+        field, with the options there are."""
+        where = where or cls.__name__
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        if options is None:
+            options = {}
+        if not isinstance(options, dict):
+            raise ConfigError(f"{where}: expected a table of options, got {type(options).__name__}")
+        values: dict[str, Any] = {}
+        for name, value in options.items():
+            f = fields.get(name)
+            if f is None:
+                raise ConfigError(f"{where}: unknown option {name!r}; the options are {', '.join(sorted(fields))}")
+            default = f.default if f.default is not dataclasses.MISSING else (
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+            if isinstance(default, StageConfig):
+                values[name] = type(default).from_options(value, f"{where}.{name}")
+                continue
+            values[name] = _checked(value, default, f"{where}.{name}")
+        cfg = cls(**values)
+        try:
+            cfg.validate()
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        return cfg
+
     def to_dict(self) -> dict[str, Any]:
         return _jsonable(dataclasses.asdict(self))
 
@@ -64,6 +94,35 @@ class StageConfig:
     def field_help(cls) -> dict[str, str]:
         """Field name -> its documentation (for command-line help and stage.json readers)."""
         return {f.name: f.metadata.get("help", "") for f in dataclasses.fields(cls)}
+
+
+def _checked(value: Any, default: Any, where: str) -> Any:
+    """``value`` for a field whose default is ``default``, or ConfigError when its type is not
+    the field's (None defaults take anything)."""
+    def bad(expected: str) -> ConfigError:
+        return ConfigError(f"{where} = {value!r}: expected {expected}")
+
+    if default is None:
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise bad("true or false")
+        return value
+    if isinstance(default, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad("a number")
+        if isinstance(default, int) and not isinstance(value, int):
+            raise bad("a whole number")
+        return type(default)(value) if isinstance(default, float) else value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise bad("text")
+        return value
+    if isinstance(default, (list, tuple)):
+        if not isinstance(value, (list, tuple)):
+            raise bad("a list")
+        return type(default)(value)
+    return value
 
 
 def _jsonable(obj: Any) -> Any:

@@ -142,6 +142,9 @@ class Settings(BaseSettings):
         if not self.loopback and self.token is None:
             raise SettingsError(f"host {self.host!r} is not a loopback address: set a token "
                                 "(STATION_TOKEN or `token = ...`) so that operator actions need a login")
+        from station.stages import check_pipeline, load_stages
+
+        check_pipeline(self.pipeline, load_stages(self.stages))
         if not self.simulated and self.calibration is None:
             raise SettingsError("a real rig ([rig] names devices) needs `calibration` = the rig.json of "
                                 "`station rig calibrate`")

@@ -48,12 +48,15 @@ def preload_cad_kernel() -> None:
     threading.Thread(target=load, name="preload-cadquery", daemon=True).start()
 
 
-def process_capture(capture_dir: Path, job_dir: Path, mode: str = "calibrated", archetype: str | None = None,
-                    on_stage: Callable[[str], None] | None = None) -> dict[str, Any]:
+def process_capture(capture_dir: Path, job_dir: Path, mode: str | None = "calibrated", archetype: str | None = None,
+                    on_stage: Callable[[str], None] | None = None,
+                    pipeline: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """Run reconstruct .. validate on ``capture_dir`` into ``job_dir``; return report.json.
 
     Finished stages are kept (a job folder resumes after its last finished stage). With
-    ``archetype`` the measurement uses that code instead of the classifier's. Raises
+    ``archetype`` the measurement uses that code instead of the classifier's. ``pipeline``
+    holds the stages' options (``[pipeline.<stage>]`` tables of a configuration); ``mode``,
+    when given, is the reconstruction's. Raises
     ProcessInputError for a bad capture folder or option. A stage that fails leaves report.json
     with its ``error`` (stage, type, message) beside what the stages before it found, and raises
     its error: the stages' own (`pipeline.errors.PipelineError`) as they come, any other as a
@@ -63,6 +66,9 @@ def process_capture(capture_dir: Path, job_dir: Path, mode: str = "calibrated", 
     from station.stages import STAGES, compose_report, finished
 
     capture_dir, job_dir = Path(capture_dir), Path(job_dir)
+    pipeline = {k: dict(v) for k, v in (pipeline or {}).items()}
+    if mode is None:
+        mode = pipeline.get("reconstruct", {}).get("mode", "calibrated")
     if mode not in MODES:
         raise ProcessInputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if not (capture_dir / "rig.json").is_file() or not (capture_dir / "images").is_dir():
@@ -77,7 +83,8 @@ def process_capture(capture_dir: Path, job_dir: Path, mode: str = "calibrated", 
     link_capture(capture_dir, job_dir)
     if archetype is not None:
         write_json(job_dir / "overrides.json", {"archetype": archetype})
-    settings = SimpleNamespace(pipeline={"reconstruct": {"mode": mode}})
+    pipeline.setdefault("reconstruct", {})["mode"] = mode
+    settings = SimpleNamespace(pipeline=pipeline)
     stages = [s for s in STAGES if s.name != "capture"]
     if not finished(job_dir, "model"):
         preload_cad_kernel()

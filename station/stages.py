@@ -23,6 +23,7 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Callable
 
 from pipeline.errors import PipelineError
@@ -41,6 +42,9 @@ class Stage:
     state: str
     run: StageFn
     remodel: bool = False    # re-run from here when the operator overrides archetype/parameters
+    config: str | None = None
+    """``module:Class`` of the options of its ``[pipeline.<name>]`` table (a `StageConfig`),
+    checked when the settings load (`check_pipeline`); None: the stage takes none we check."""
 
 
 class StageFailure(PipelineError):
@@ -109,13 +113,37 @@ def stage_options(settings: Any, name: str) -> dict[str, Any]:
 
 
 def _config(cls, settings: Any, name: str):
-    opts = stage_options(settings, name)
-    try:
-        return cls(**opts)
-    except TypeError as exc:
-        from station.errors import SettingsError
+    from pipeline.errors import ConfigError
+    from station.errors import SettingsError
 
-        raise SettingsError(f"[pipeline.{name}]: {exc}; the options are {sorted(cls.field_help())}") from None
+    try:
+        return cls.from_options(stage_options(settings, name), f"[pipeline.{name}]")
+    except ConfigError as exc:
+        raise SettingsError(str(exc)) from None
+
+
+def check_pipeline(pipeline: dict[str, Any] | None, stages: list[Stage] | None = None) -> dict[str, Any]:
+    """Every ``[pipeline.<stage>]`` table checked against its stage's config (`Stage.config`; the
+    stages default to `STAGES`): a table of no stage, an unknown option, a wrong type or a value
+    out of range is a `SettingsError` naming it, when the settings load, not in a worker.
+    Returns stage name -> its config."""
+    import importlib
+
+    from station.errors import SettingsError
+
+    pipeline = pipeline or {}
+    stages = STAGES if stages is None else stages
+    names = [st.name for st in stages]
+    unknown = sorted(set(pipeline) - set(names))
+    if unknown:
+        raise SettingsError(f"[pipeline.{unknown[0]}]: no such stage; the stages are {', '.join(names)}")
+    out = {}
+    for st in stages:
+        if st.name in pipeline and st.config:
+            mod, cls = st.config.split(":")
+            out[st.name] = _config(getattr(importlib.import_module(mod), cls), SimpleNamespace(pipeline=pipeline),
+                                   st.name)
+    return out
 
 
 # ---------------------------------------------------------------------- one run of a stage
@@ -395,12 +423,12 @@ def validate_stage(job_dir: Path, settings: Any) -> None:
 #: of them) or only the parameters (from the last).
 STAGES: list[Stage] = [
     Stage("capture", "capturing", capture_stage),
-    Stage("reconstruct", "reconstructing", reconstruct_stage),
-    Stage("views", "reconstructing", views_stage),
-    Stage("classify", "classifying", classify_stage),
-    Stage("measure", "measuring", measure_stage, remodel=True),
-    Stage("model", "modeling", model_stage, remodel=True),
-    Stage("validate", "modeling", validate_stage),
+    Stage("reconstruct", "reconstructing", reconstruct_stage, config="pipeline.reconstruct:ReconstructConfig"),
+    Stage("views", "reconstructing", views_stage, config="pipeline.views:ViewsConfig"),
+    Stage("classify", "classifying", classify_stage, config="pipeline.classify:ClassifyConfig"),
+    Stage("measure", "measuring", measure_stage, remodel=True, config="pipeline.measure:MeasureConfig"),
+    Stage("model", "modeling", model_stage, remodel=True, config="pipeline.model:ModelConfig"),
+    Stage("validate", "modeling", validate_stage, config="pipeline.validate:ValidateConfig"),
 ]
 
 

@@ -14,7 +14,11 @@ from station.cli.common import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_NOT_CATALOGABL
 def process(
     capture_dir: Path = typer.Argument(..., help="Capture folder (images/, rig.json, capture.json)."),
     out: Path = typer.Option(..., "--out", help="Job folder to write (stage folders and report.json)."),
-    mode: str = typer.Option("calibrated", "--mode", help="Reconstruction mode: calibrated or sfm."),
+    mode: Optional[str] = typer.Option(None, "--mode", help="Reconstruction mode: calibrated or sfm "
+                                       "(default: the configuration's, else calibrated)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="Station configuration (TOML): its "
+                                          "[pipeline.<stage>] tables set the stages' options, checked before "
+                                          "any stage runs; each stage records them in its stage.json."),
     archetype: Optional[str] = typer.Option(None, "--archetype", help="Use this archetype code instead of the classifier's."),
     json_out: bool = typer.Option(False, "--json", help="Print report.json."),
 ) -> None:
@@ -24,9 +28,14 @@ def process(
     from pipeline.errors import CaptureError, ConfigError, PipelineError, StageInputError
     from station.process import ProcessInputError, process_capture
 
+    from station.errors import SettingsError
+
     try:
+        pipeline = _pipeline_options(config)
         report = process_capture(capture_dir, out, mode, archetype,
-                                 on_stage=lambda name: typer.echo(f"{name} ...", err=True))
+                                 on_stage=lambda name: typer.echo(f"{name} ...", err=True), pipeline=pipeline)
+    except SettingsError as exc:
+        fail(str(exc), EXIT_BAD_INPUT)
     except ProcessInputError as exc:
         fail(str(exc), EXIT_BAD_INPUT)
     except (StageInputError, CaptureError, ConfigError) as exc:
@@ -40,6 +49,18 @@ def process(
         typer.echo(f"{report.get('archetype') or 'not catalogable'}: report {out / 'report.json'} ({t:.1f} s)")
     if report.get("catalogable") is False:
         raise typer.Exit(EXIT_NOT_CATALOGABLE)
+
+
+def _pipeline_options(config: Path | None) -> dict:
+    """The ``[pipeline.*]`` tables of the configuration file, checked (`station.stages.check_pipeline`)."""
+    from station.config import load_settings
+    from station.stages import check_pipeline
+
+    if config is None:
+        return {}
+    settings = load_settings(config)
+    check_pipeline(settings.pipeline)
+    return settings.pipeline
 
 
 def _failure_message(exc: Exception, out: Path) -> str:

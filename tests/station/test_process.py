@@ -144,3 +144,39 @@ def test_a_build_failure_falls_back_to_the_next_measured_candidate():
     assert np.isclose(model.mesh.extents[2], bottle["height"], atol=0.1)
     with pytest.raises(ModelError, match="020101: .*width.*; 040101: .*height"):
         model_with_fallbacks(chosen, [{**other, "parameters": {**bottle, "height": float("inf")}}], solid=False)
+
+
+@pytest.mark.parametrize("table, named", [
+    ("[pipeline.measure]\nfrobnicate = 1\n", "[pipeline.measure]: unknown option 'frobnicate'"),
+    ('[pipeline.reconstruct]\nvoxel_mm = "fine"\n', "[pipeline.reconstruct].voxel_mm = 'fine': expected a number"),
+    ("[pipeline.reconstruct]\nvoxel_mm = 50.0\n", "[pipeline.reconstruct]: ReconstructConfig.voxel_mm = 50.0 is out of range"),
+    ("[pipeline.reconstruct.segment]\nnosuch = true\n", "[pipeline.reconstruct].segment: unknown option 'nosuch'"),
+    ("[pipeline.nosuch]\nx = 1\n", "[pipeline.nosuch]: no such stage; the stages are capture, reconstruct"),
+])
+def test_process_config_is_checked_before_any_stage(capture, tmp_path, table, named):
+    cfg = tmp_path / "station.toml"
+    cfg.write_text(table)
+    job = tmp_path / "job"
+    r = station("process", str(capture), "--out", str(job), "--config", str(cfg))
+    assert r.returncode == 2 and named in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (job / "reconstruct").exists()
+
+
+def test_a_wrong_pipeline_option_stops_the_station_at_start(tmp_path):
+    from station.config import load_settings
+    from station.errors import SettingsError
+
+    with pytest.raises(SettingsError, match=r"\[pipeline.classify\].*expected true or false"):
+        load_settings(data_dir=tmp_path, pipeline={"classify": {"family_candidates": "yes"}}).check()
+
+
+def test_process_config_options_reach_the_stage_and_are_recorded(capture, tmp_path, monkeypatch):
+    """The options of --config are those the stage runs with, recorded in its stage.json (the
+    chain stopped after reconstruct to keep the test short)."""
+    import station.stages as stages
+    from station.process import process_capture
+
+    monkeypatch.setattr(stages, "STAGES", [s for s in stages.STAGES if s.name in ("capture", "reconstruct")])
+    process_capture(capture, tmp_path / "job", None, pipeline={"reconstruct": {"voxel_mm": 2.5}})
+    doc = json.loads((tmp_path / "job" / "reconstruct" / "stage.json").read_text())
+    assert doc["config"]["voxel_mm"] == 2.5 and doc["config"]["mode"] == "calibrated"
