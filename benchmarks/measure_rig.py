@@ -375,7 +375,7 @@ def main() -> None:
               f"true fit {t.get('entry', {}).get('profile_rms_mm', float('nan')):.3f} mm, "
               f"deviation {t.get('deviation_mm', {}).get('mean', float('nan')):.3f} mm ({r['seconds']:.0f} s, "
               f"{time.time() - t0:.0f} s in all)", flush=True)
-    lines = [f"# Every archetype on the rig's own views", "",
+    lines = ["# Every archetype on the rig's own views", "",
              f"Written by `benchmarks/measure_rig.py --per-archetype {a.per_archetype} --seed {a.seed} --rig {a.rig}`"
              f" ({len(rows)} products; data seed {a.seed}, never used for training or tuning). Each product is captured by "
              f"the simulated `{a.rig}` rig, processed as `station process` processes it, and measured with its true "

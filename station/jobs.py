@@ -19,7 +19,7 @@ from typing import Any
 from pipeline.stage import write_json
 from station.db import ACTIVE_STATES, Job, Store
 from station.errors import EstopEngaged, JobError
-from station.stages import Stage, first_unfinished
+from station.stages import Stage, first_unfinished, read_doc
 
 SKU_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._\-/]{0,127}$")
 
@@ -130,14 +130,6 @@ def rerun(store: Store, stages: list[Stage], job_id: int, stage: str) -> Job:
     return store.get(job_id)
 
 
-def _read_doc(path: Path) -> dict[str, Any]:
-    try:
-        doc = json.loads(path.read_text())
-        return doc if isinstance(doc, dict) else {}
-    except (OSError, ValueError):
-        return {}
-
-
 def write_overrides(path: Path, doc: dict[str, Any]) -> None:
     """Write ``overrides.json`` atomically, as standard JSON (no NaN or Infinity)."""
     text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
@@ -158,8 +150,8 @@ def _finite_number(v: Any) -> bool:
 def _context(job: Job, folder: Path, cur: dict[str, Any]) -> tuple[str | None, dict[str, Any] | None]:
     """The archetype the job's model is of (the operator's, else the one it was built or measured
     as) and the values its parameters have now (None when none were measured for it)."""
-    rep = _read_doc(folder / "report.json")
-    meas = _read_doc(folder / "measure" / "measurements.json")
+    rep = read_doc(folder / "report.json")
+    meas = read_doc(folder / "measure" / "measurements.json")
     code = cur.get("archetype") or rep.get("archetype") or job.archetype or meas.get("archetype")
     base = None
     if code and rep.get("archetype") == code and isinstance(rep.get("parameters"), dict) and rep["parameters"]:
@@ -250,7 +242,7 @@ def override(store: Store, stages: list[Stage], job_id: int, archetype: str | No
     if archetype is None and not parameters:
         raise JobError("give an archetype, parameters, or both", 422)
     folder = Path(job.folder)
-    cur = _read_doc(folder / "overrides.json")
+    cur = read_doc(folder / "overrides.json")
     job_code, current = _context(job, folder, cur)
     code = check_override(archetype, parameters, job_code, current if archetype in (None, job_code) else None)
     remodel = _remodel_stages(stages)
@@ -284,7 +276,7 @@ def clear_override(store: Store, stages: list[Stage], job_id: int) -> Job:
     path = Path(job.folder) / "overrides.json"
     if not path.is_file():
         raise JobError(f"job {job_id} has no overrides to clear", 409)
-    cur = _read_doc(path)
+    cur = read_doc(path)
     measure_again = not cur or bool(cur.get("archetype"))
     path.unlink()
     return rerun(store, stages, job_id, remodel[0] if measure_again else remodel[-1])
@@ -293,7 +285,7 @@ def clear_override(store: Store, stages: list[Stage], job_id: int) -> Job:
 def has_model(job: Job) -> bool:
     """Whether the job's report names a model file that exists."""
     folder = Path(job.folder)
-    outs = (_read_doc(folder / "report.json").get("outputs") or {})
+    outs = (read_doc(folder / "report.json").get("outputs") or {})
     return any(isinstance(outs.get(k), str) and (folder / outs[k]).is_file() for k in ("glb", "step", "stl", "obj"))
 
 

@@ -252,7 +252,7 @@ def clear_leftovers(job_dir: Path, names: list[str], generation: int, idle_s: fl
             continue
         if int(m["gen"]) >= generation:
             continue
-        o = _read(p / RUN_OWNER)
+        o = read_doc(p / RUN_OWNER)
         try:
             idle = time.time() - p.lstat().st_mtime
         except OSError:
@@ -296,7 +296,7 @@ def classify_stage(job_dir: Path, settings: Any) -> None:
 
 def overrides(job_dir: Path) -> dict[str, Any]:
     """The operator's overrides of the job (``overrides.json``: archetype, parameters)."""
-    return _read(Path(job_dir) / "overrides.json")
+    return read_doc(Path(job_dir) / "overrides.json")
 
 
 def skip_stage(job_dir: Path, name: str, reason: str, **results: Any) -> None:
@@ -309,7 +309,7 @@ def skip_stage(job_dir: Path, name: str, reason: str, **results: Any) -> None:
 
 
 def _results(job_dir: Path, name: str) -> dict[str, Any]:
-    return _read(Path(job_dir) / name / "stage.json").get("results") or {}
+    return read_doc(Path(job_dir) / name / "stage.json").get("results") or {}
 
 
 def measure_stage(job_dir: Path, settings: Any) -> None:
@@ -326,7 +326,7 @@ def measure_stage(job_dir: Path, settings: Any) -> None:
     if not given:
         # The classifier's candidates are measured too and the best fit is kept: on views
         # reconstructed through the rig its first choice is often a near miss.
-        candidates = [c for c in _read(Path(job_dir) / "classify" / "classification.json").get("candidates") or []
+        candidates = [c for c in read_doc(Path(job_dir) / "classify" / "classification.json").get("candidates") or []
                       if c.get("archetype")]
     measure_views(job_dir, code, _config(MeasureConfig, settings, "measure"), candidates=candidates)
 
@@ -356,7 +356,7 @@ def _amend_stage(stage_dir: Path, results: dict[str, Any], warnings: list[str]) 
     from pipeline.stage import write_json
 
     path = Path(stage_dir) / "stage.json"
-    doc = _read(path)
+    doc = read_doc(path)
     if not doc or not (results or warnings):
         return
     doc.setdefault("results", {}).update(results)
@@ -376,7 +376,7 @@ def model_stage(job_dir: Path, settings: Any) -> None:
         skip_stage(job_dir, "model", "nothing was measured")
         return
     cfg = _config(ModelConfig, settings, "model")
-    doc = _read(job_dir / "measure" / "measurements.json")
+    doc = read_doc(job_dir / "measure" / "measurements.json")
     params, dropped = applicable_overrides(job_dir, doc)
     if not params:
         build_model(job_dir, cfg)
@@ -450,7 +450,8 @@ def load_stages(spec: str) -> list[Stage]:
 
 
 # ---------------------------------------------------------------------- report
-def _read(path: Path) -> dict[str, Any]:
+def read_doc(path: Path) -> dict[str, Any]:
+    """The JSON object in ``path``; {} when it is missing, unreadable or not an object."""
     try:
         doc = json.loads(path.read_text())
         return doc if isinstance(doc, dict) else {}
@@ -471,8 +472,8 @@ def measured_overlays(job_dir: Path) -> dict[str, list[dict[str, Any]]]:
     import numpy as np
 
     job_dir = Path(job_dir)
-    meas = _read(job_dir / "measure" / "measurements.json")
-    views = (_read(job_dir / "views" / "views.json").get("views") or {})
+    meas = read_doc(job_dir / "measure" / "measurements.json")
+    views = (read_doc(job_dir / "views" / "views.json").get("views") or {})
     out: dict[str, list[dict[str, Any]]] = {}
     base: dict[str, float | None] = {}
     for m in meas.get("measurements") or []:
@@ -606,7 +607,7 @@ def _review_notes(job_dir: Path, stages: list[Stage], report: dict[str, Any]) ->
     flag it (their warnings), a product that is not catalogable and the error."""
     notes: list[dict[str, str]] = []
     for st in stages:
-        doc = _read(job_dir / st.name / "stage.json")
+        doc = read_doc(job_dir / st.name / "stage.json")
         res = doc.get("results") or {}
         if not res.get("needs_review"):
             continue
@@ -655,7 +656,7 @@ def compose_report(job_dir: Path, stages: list[Stage], job: dict[str, Any] | Non
     classified: list[dict[str, Any]] = []
     measure_doc: dict[str, Any] = {}
     for st in stages:
-        doc = _read(job_dir / st.name / "stage.json")
+        doc = read_doc(job_dir / st.name / "stage.json")
         if not doc:
             continue
         res = doc.get("results") or {}
@@ -682,7 +683,7 @@ def compose_report(job_dir: Path, stages: list[Stage], job: dict[str, Any] | Non
         total += t
         report["warnings"] += [f"{st.name}: {w}" for w in doc.get("warnings") or []]
         report["stages"][st.name] = {"results": res, "outputs": doc.get("outputs") or {}}
-    cls = _read(job_dir / "classify" / "classification.json")
+    cls = read_doc(job_dir / "classify" / "classification.json")
     if cls.get("candidates"):
         classified = cls["candidates"]
     # what the model was built from: the measured values (those of the candidate the model
@@ -698,7 +699,7 @@ def compose_report(job_dir: Path, stages: list[Stage], job: dict[str, Any] | Non
                    and isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
     params = {**measured, **applied}
     sources = {k: "operator" if k in applied else "measured" for k in params}
-    built = _read(job_dir / "model" / "model.json")
+    built = read_doc(job_dir / "model" / "model.json")
     built_params = built.get("parameters") if isinstance(built.get("parameters"), dict) else {}
     if built:
         report["model_from"] = "profile" if "profile_points" in built_params else "parameters"
@@ -716,14 +717,14 @@ def compose_report(job_dir: Path, stages: list[Stage], job: dict[str, Any] | Non
         report["overrides"]["parameters"] = {k: v if not isinstance(v, float) or math.isfinite(v) else str(v)
                                              for k, v in report["overrides"]["parameters"].items()}
     report["candidates"], report["choice"] = _candidates(report, classified, measure_doc, ov)
-    val = _read(job_dir / "validate" / "validation.json")
+    val = read_doc(job_dir / "validate" / "validation.json")
     if val:
         report["validation"] = {k: v for k, v in val.items() if isinstance(v, (int, float, str))}
     if (job_dir / "views" / "views.json").is_file():
         report["outputs"]["views"] = "views"
         report["overlays"] = measured_overlays(job_dir)
     report["timings_s"]["total"] = round(total, 4)
-    own = _read(job_dir / "report.json")
+    own = read_doc(job_dir / "report.json")
     if own and own.get("written_by") != "station":
         return own
     report["review_notes"] = _review_notes(job_dir, stages, report)

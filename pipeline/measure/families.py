@@ -182,7 +182,6 @@ def _envelope(arch, F, S, H, step, ini):
 def _box(arch, F, S, H, step, ini, cost=None):
     code = arch.code
     ch = slope_changes(F, step, 2.0, H - 2.0, thresh=0.1)
-    z_wall = ch[0][0] if ch else 0.8 * H
     if code in ("020103", "020104"):
         _lidded_box(arch, F, S, H, step, ini, cost, ch)
         return

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import logging
+import socket
+import time
 
 import numpy as np
 import pytest
@@ -90,3 +92,51 @@ class FakeScene:
         if hook:
             hook()
         return img
+
+
+# ------------------------------------------------- the emulators over a line: raw bytes, drivers
+class Wire:
+    """Raw bytes to an emulator over TCP: ``ask(b'ID?\\n')`` -> the bytes that come back."""
+
+    def __init__(self, server):
+        self.sock = socket.create_connection((server.host, server.port), timeout=1)
+        time.sleep(0.02)
+
+    def ask(self, data: bytes, lines: int = 1) -> bytes:
+        self.sock.sendall(data)
+        out = b""
+        while out.count(b"\n") < lines:
+            chunk = self.sock.recv(4096)
+            assert chunk, "connection closed"
+            out += chunk
+        return out
+
+    def close(self):
+        self.sock.close()
+
+
+@pytest.fixture
+def tb_wire():
+    srv = TcpLineServer(TriggerBoxModel())
+    w = Wire(srv)
+    yield w, srv
+    w.close()
+    srv.close()
+
+
+@pytest.fixture
+def tt_wire():
+    srv = TcpLineServer(TurntableModel(speed_deg_s=3600, accel_deg_s2=36000))
+    w = Wire(srv)
+    yield w, srv
+    w.close()
+    srv.close()
+
+
+@pytest.fixture
+def pty_tb(tmp_path):
+    srv = PtyLineServer(TriggerBoxModel(), link=tmp_path / "ttyTRIG")
+    tb = SerialTriggerBox(srv.url, timeout=0.6)
+    yield tb, srv
+    tb.close()
+    srv.close()

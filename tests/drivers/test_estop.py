@@ -12,41 +12,21 @@ import pytest
 
 from drivers.errors import CaptureAborted, DeviceAborted, DeviceRefused
 from drivers.rig import Abort, CapturePlan, Rig
-from drivers.triggerbox import SerialTriggerBox
 from drivers.turntable import SerialTurntable
 from sim.cameras import SimCamera
-from sim.devices.line import PtyLineServer, TcpLineServer
+from sim.devices.line import PtyLineServer
 from sim.devices.rig import EmulatedRig
-from sim.devices.triggerbox import TriggerBoxModel
 from sim.devices.turntable import TurntableModel
 
 from tests.drivers.conftest import FakeScene
-from tests.drivers.test_protocol import Wire
 
 BOUND_S = 0.5      # the e-stop's bound: abort to last frame, abort to turntable stopped
 
 
-@pytest.fixture
-def tb_wire():
-    srv = TcpLineServer(TriggerBoxModel())
-    w = Wire(srv)
-    yield w, srv.model
-    w.sock.close()
-    srv.close()
-
-
-@pytest.fixture
-def tt_wire():
-    srv = TcpLineServer(TurntableModel(speed_deg_s=3600, accel_deg_s2=36000))
-    w = Wire(srv)
-    yield w, srv.model
-    w.sock.close()
-    srv.close()
-
-
 # ------------------------------------------------------------------ recorded bytes
 def test_trigger_box_abort_recorded(tb_wire):
-    w, m = tb_wire
+    w, srv = tb_wire
+    m = srv.model
     pulses = []
     m.add_fire_listener(lambda ch, seq, t: pulses.append(ch))
     assert w.ask(b"ABORT\n") == b"OK\n"                       # idle: accepted, nothing to cut
@@ -63,7 +43,8 @@ def test_trigger_box_abort_recorded(tb_wire):
 
 
 def test_trigger_box_hardware_estop_input_recorded(tb_wire):
-    w, m = tb_wire
+    w, srv = tb_wire
+    m = srv.model
     assert w.ask(b"MASK 01\nDELAY 0 300000\n", lines=2) == b"OK\nOK\n"
     assert w.ask(b"FIRE\n") == b"OK 1\n"
     m.set_estop_input(True)                                  # the button, mid-sequence
@@ -76,7 +57,8 @@ def test_trigger_box_hardware_estop_input_recorded(tb_wire):
 
 
 def test_turntable_abort_recorded_needs_homing(tt_wire):
-    w, m = tt_wire
+    w, srv = tt_wire
+    m = srv.model
     assert w.ask(b"HOME\n") == b"OK\n"
     time.sleep(0.2)
     assert w.ask(b"SPEED 9000\nACCEL 90000\n", lines=2) == b"OK\nOK\n"   # 90 deg/s
@@ -99,15 +81,6 @@ def test_turntable_abort_recorded_needs_homing(tt_wire):
 
 
 # ------------------------------------------------------------------ drivers over a pty
-@pytest.fixture
-def pty_tb(tmp_path):
-    srv = PtyLineServer(TriggerBoxModel(), link=tmp_path / "ttyTRIG")
-    tb = SerialTriggerBox(srv.url, timeout=0.6)
-    yield tb, srv
-    tb.close()
-    srv.close()
-
-
 def test_driver_aborts_a_pending_fire_out_of_band(pty_tb):
     tb, srv = pty_tb
     tb.set_enabled([0, 1])

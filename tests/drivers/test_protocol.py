@@ -2,7 +2,6 @@
 code, garbage and partial lines, and the drivers' handling of misbehaving links."""
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
@@ -15,45 +14,8 @@ from drivers.turntable import SerialTurntable
 from drivers.urls import parse_modbus_url
 from sim.devices.line import PtyLineServer, TcpLineServer
 from sim.devices.triggerbox import TriggerBoxModel
-from sim.devices.turntable import TurntableModel
 
 
-class Wire:
-    """Raw bytes to an emulator over TCP: ``ask(b'ID?\\n')`` -> the bytes that come back."""
-
-    def __init__(self, server):
-        self.sock = socket.create_connection((server.host, server.port), timeout=1)
-        time.sleep(0.02)
-
-    def ask(self, data: bytes, lines: int = 1) -> bytes:
-        self.sock.sendall(data)
-        out = b""
-        while out.count(b"\n") < lines:
-            chunk = self.sock.recv(4096)
-            assert chunk, "connection closed"
-            out += chunk
-        return out
-
-    def close(self):
-        self.sock.close()
-
-
-@pytest.fixture
-def tb_wire():
-    srv = TcpLineServer(TriggerBoxModel())
-    w = Wire(srv)
-    yield w, srv
-    w.close()
-    srv.close()
-
-
-@pytest.fixture
-def tt_wire():
-    srv = TcpLineServer(TurntableModel(speed_deg_s=3600, accel_deg_s2=36000))
-    w = Wire(srv)
-    yield w, srv
-    w.close()
-    srv.close()
 
 
 TRIGGER_RECORDED = [
@@ -158,15 +120,6 @@ def test_parse_reply():
 
 
 # ------------------------------------------------------------- driver side, over a real pty
-@pytest.fixture
-def pty_tb(tmp_path):
-    srv = PtyLineServer(TriggerBoxModel(), link=tmp_path / "ttyTRIG")
-    tb = SerialTriggerBox(srv.url, timeout=0.6)
-    yield tb, srv
-    tb.close()
-    srv.close()
-
-
 def test_driver_sends_exact_bytes(pty_tb):
     tb, srv = pty_tb
     tb.set_enabled([0, 1, 2])

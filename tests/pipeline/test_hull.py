@@ -80,7 +80,6 @@ def test_a_view_the_product_runs_off_does_not_carve_beyond_its_edge(hulls, mask_
     from pipeline.reconstruct.hull import edges_cut_off
 
     cap, masks, rec, truth = hulls["box"]
-    root = mask_capture["box"][0]
     # crop the four views that see the product highest so its top runs off their images' top edge
     tops = [int(np.nonzero(m.any(axis=1))[0][0]) for m in masks]
     bottoms = [int(np.nonzero(m.any(axis=1))[0][-1]) for m in masks]
