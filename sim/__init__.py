@@ -10,11 +10,12 @@ Public API (import from the submodules; importing :mod:`sim` itself loads nothin
 ``sim.rig``
     ``rig_preset(name="default"|"ci", width=None, height=None, turntable_deg=None) -> Rig``;
     ``build_rig(...)``; ``Rig`` (``cameras``, ``turntable_deg``, ``plate``, ``lights``,
-    ``views(skip_cameras=()) -> list[View]``, ``to_json(views)``, ``camera(id)``,
-    ``camera_index(id)``); ``write_rig_json``, ``write_colmap``; ``project``.
-    ``rig.json`` carries a ``lights`` list: ``channel`` (index into ``light_levels``),
-    ``name``, ``type`` (``directional`` | ``backdrop``), ``pose`` (4x4 light-to-rig),
-    ``max_intensity``, ``color``.
+    ``views(skip_cameras=()) -> list[View]``, ``description(views)`` (the
+    ``rigformat.RigDescription``), ``to_json(views)``, ``camera(id)``, ``camera_index(id)``);
+    ``write_rig_json``, ``write_colmap``; ``project``. ``Camera``, ``Light`` and ``Marker`` are
+    ``rigformat``'s, which owns ``rig.json`` (its fields are documented there). ``rig.json``
+    carries a ``lights`` list: ``channel`` (index into ``light_levels``), ``name``, ``type``
+    (``directional`` | ``backdrop``), ``pose`` (4x4 light-to-rig), ``max_intensity``, ``color``.
 ``sim.products``
     ``from_archetype(code, params=None)``, ``random_product(rng)``, ``from_mesh_file(path)``,
     ``from_trimesh(mesh, name)`` -> ``Product`` (mesh in the product frame, mm);

@@ -1,12 +1,12 @@
 """Contact sheets: the images of a capture folder as one labelled grid."""
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from rigformat import RigFileError, read_rig
 from sim.errors import SimError
 
 
@@ -19,21 +19,21 @@ def contact_sheet(capture_dir: str | Path, out_path: str | Path, turntable_index
 
     cap = Path(capture_dir)
     try:
-        rig = json.loads((cap / "rig.json").read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise SimError(f"{cap} is not a capture folder (rig.json: {exc})") from exc
-    rings = {c["id"]: c["ring"] for c in rig["cameras"]}
-    views = [v for v in rig["views"] if turntable_index is None or v["turntable_index"] == turntable_index]
+        rig = read_rig(cap / "rig.json")
+    except RigFileError as exc:
+        raise SimError(f"{cap} is not a capture folder ({exc})") from exc
+    rings = {c.id: c.ring for c in rig.cameras}
+    views = [v for v in rig.views if turntable_index is None or v.turntable_index == turntable_index]
     if not views:
         raise SimError(f"{cap}: no views at turntable index {turntable_index}")
     thumbs = []
     for v in views:
-        img = cv2.imread(str(cap / v["image"]), cv2.IMREAD_COLOR)
+        img = cv2.imread(str(cap / v.image_path), cv2.IMREAD_COLOR)
         if img is None:
-            raise SimError(f"{cap}: cannot read {v['image']}")
+            raise SimError(f"{cap}: cannot read {v.image_path}")
         h = round(img.shape[0] * thumb_width / img.shape[1])
         t = cv2.resize(img, (thumb_width, h), interpolation=cv2.INTER_AREA)
-        cv2.putText(t, f"{v['name']} {rings.get(v['camera'], '')}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+        cv2.putText(t, f"{v.name} {rings.get(v.camera, '')}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                     (20, 20, 20), 1, cv2.LINE_AA)
         thumbs.append(t)
     cols = columns or math.ceil(math.sqrt(len(thumbs)))

@@ -12,11 +12,13 @@ Presets (:func:`rig_preset`):
   azimuths staggered between rings) plus one top-down camera, turntable at 0, 15 and 30 deg:
   25 cameras, 75 views.
 * ``ci``: the same geometry at 640x480 with one turntable position (25 views), for fast tests.
+
+The camera, light and marker records and the ``rig.json`` file are `rigformat`'s (`Camera`,
+`Light`, `Marker` are re-exported here); `Rig.description` gives the rig as that file describes it.
 """
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +26,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+import rigformat
+from rigformat import Camera, Light, Marker
 from sim.errors import RigError
 
 #: ArUco dictionary of the plate targets (a ``cv2.aruco`` predefined dictionary name).
@@ -31,6 +35,9 @@ ARUCO_DICTIONARY = "DICT_4X4_50"
 #: Cells across one printed marker including its one-cell black border (4x4 bits + 2).
 ARUCO_CELLS = 6
 
+
+#: Colour of the rig's lights (linear RGB).
+WHITE = (1.0, 1.0, 1.0)
 
 #: Random placement on the plate: offset radius up to this, mm.
 MAX_OFFSET_MM = 15.0
@@ -69,73 +76,6 @@ def look_at(centre: Sequence[float], target: Sequence[float]) -> tuple[np.ndarra
 
 
 @dataclass(frozen=True)
-class Camera:
-    """One physical camera.
-
-    K : (3, 3) float, pixels (OpenCV: pixel centres at integer coordinates)
-    dist : (5,) float, OpenCV ``k1, k2, p1, p2, k3``
-    R : (3, 3) float, rig-to-camera rotation at turntable angle 0
-    t : (3,) float, mm
-    """
-
-    id: str
-    ring: str
-    width: int
-    height: int
-    K: np.ndarray
-    dist: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-
-    @property
-    def centre(self) -> np.ndarray:
-        """(3,) camera centre in the rig frame at turntable angle 0, mm."""
-        return -self.R.T @ self.t
-
-    def to_json(self) -> dict:
-        return {
-            "id": self.id, "ring": self.ring, "width": self.width, "height": self.height,
-            "K": self.K.tolist(), "dist": self.dist.tolist(), "R": self.R.tolist(), "t": self.t.tolist(),
-        }
-
-
-@dataclass(frozen=True)
-class Light:
-    """One light channel of the lighting controller.
-
-    ``type`` is ``directional`` (a distant softbox: it shines along its pose's local -Z axis,
-    glTF/pyrender convention) or ``backdrop`` (the lamps that light the cyclorama evenly).
-    pose : (4, 4) float, light-to-rig transform at turntable angle 0 (the lights stand still
-    while the plate turns, like the cameras). ``max_intensity`` is the intensity at level 1.0
-    (pyrender units: lux for directional lights, emitted radiance for the backdrop).
-    """
-
-    channel: int
-    name: str
-    type: str
-    pose: np.ndarray
-    max_intensity: float
-    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
-
-    def to_json(self) -> dict:
-        return {"channel": self.channel, "name": self.name, "type": self.type,
-                "pose": self.pose.tolist(), "max_intensity": self.max_intensity, "color": list(self.color)}
-
-
-@dataclass(frozen=True)
-class Marker:
-    """A printed ArUco marker on the plate. corners : (4, 3) float, rig frame, mm, in
-    cv2.aruco order (top-left, top-right, bottom-right, bottom-left of the printed image, seen
-    from above)."""
-
-    id: int
-    corners: np.ndarray
-
-    def to_json(self) -> dict:
-        return {"id": self.id, "corners": self.corners.tolist()}
-
-
-@dataclass(frozen=True)
 class Plate:
     """The product plate: a disc on the turntable with ArUco markers printed around its rim
     (each on a white quiet zone one cell wide), inside a uniform cyclorama backdrop."""
@@ -147,15 +87,15 @@ class Plate:
     marker_size: float = 30.0
     markers: tuple[Marker, ...] = ()
 
-    def to_json(self) -> dict:
+    def description(self) -> rigformat.Plate:
+        """The plate as ``rig.json`` describes it."""
         rgb = [int(round(255 * c)) for c in self.backdrop_colour]
-        return {
-            "diameter": self.diameter,
-            "backdrop": f"uniform light-grey cyclorama, sRGB {rgb[0]},{rgb[1]},{rgb[2]} at full backdrop light",
-            "colour": list(self.colour),
-            "targets": {"type": "aruco", "dictionary": self.dictionary, "marker_size": self.marker_size,
-                        "markers": [m.to_json() for m in self.markers]},
-        }
+        return rigformat.Plate(
+            diameter=self.diameter,
+            backdrop=f"uniform light-grey cyclorama, sRGB {rgb[0]},{rgb[1]},{rgb[2]} at full backdrop light",
+            colour=self.colour,
+            targets=rigformat.Targets("aruco", self.dictionary, self.marker_size, self.markers),
+        )
 
 
 def ring_markers(n: int = 16, radius: float = 190.0, size: float = 30.0, first_id: int = 0) -> tuple[Marker, ...]:
@@ -189,10 +129,10 @@ class View:
     def image(self) -> str:
         return f"images/{self.name}.png"
 
-    def to_json(self) -> dict:
-        return {"name": self.name, "camera": self.camera, "turntable_index": self.turntable_index,
-                "turntable_deg": self.turntable_deg, "R": self.R.tolist(), "t": self.t.tolist(),
-                "image": self.image}
+    def description(self) -> rigformat.View:
+        """The view as ``rig.json`` lists it."""
+        return rigformat.View(self.name, self.camera, self.turntable_index, self.turntable_deg, self.R, self.t,
+                              self.image)
 
 
 def view_name(camera_index: int, turntable_index: int) -> str:
@@ -257,20 +197,22 @@ class Rig:
         """Every channel fully on."""
         return [1.0] * len(self.lights)
 
+    def description(self, views: Sequence[View] | None = None) -> rigformat.RigDescription:
+        """The rig as ``rig.json`` describes it (`rigformat`), with ``views`` (default: all)."""
+        views = self.views() if views is None else views
+        return rigformat.RigDescription(
+            cameras=self.cameras,
+            views=tuple(v.description() for v in views),
+            turntable=rigformat.Turntable(tuple(self.turntable_axis), tuple(self.turntable_origin),
+                                          tuple(float(a) for a in self.turntable_deg)),
+            plate=self.plate.description(),
+            lights=self.lights,
+            name=self.name,
+        )
+
     def to_json(self, views: Sequence[View] | None = None) -> dict:
         """The ``rig.json`` document (capture folder contract) for ``views`` (default: all)."""
-        views = self.views() if views is None else views
-        return {
-            "version": 1,
-            "units": "mm",
-            "name": self.name,
-            "cameras": [c.to_json() for c in self.cameras],
-            "turntable": {"axis": list(self.turntable_axis), "origin": list(self.turntable_origin),
-                          "angles_deg": [float(a) for a in self.turntable_deg]},
-            "plate": self.plate.to_json(),
-            "lights": [light.to_json() for light in self.lights],
-            "views": [v.to_json() for v in views],
-        }
+        return rigformat.dump_rig(self.description(views))
 
     def with_turntable(self, angles_deg: Sequence[float]) -> "Rig":
         return dataclasses.replace(self, turntable_deg=tuple(float(a) for a in angles_deg))
@@ -286,10 +228,8 @@ def _rotation_to_qvec(R: np.ndarray) -> np.ndarray:
 
 
 def write_rig_json(path: Path, rig: Rig, views: Sequence[View] | None = None) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(rig.to_json(views), indent=1))
-    return path
+    """Write the ``rig.json`` of ``rig`` with ``views`` (default: all) to ``path`` (`rigformat.write_rig`)."""
+    return rigformat.write_rig(path, rig.description(views))
 
 
 def write_colmap(folder: Path, rig: Rig, views: Sequence[View] | None = None) -> Path:
@@ -339,11 +279,11 @@ def default_lights() -> tuple[Light, ...]:
         return pose
 
     return (
-        Light(0, "key", "directional", directional(-60.0, 40.0), 2.0),
-        Light(1, "fill", "directional", directional(120.0, 25.0), 1.2),
-        Light(2, "top", "directional", directional(0.0, 90.0), 0.8),
-        Light(3, "rim", "directional", directional(30.0, 15.0), 0.8),
-        Light(4, "backdrop", "backdrop", np.eye(4), 1.0),
+        Light(0, "key", "directional", directional(-60.0, 40.0), 2.0, WHITE),
+        Light(1, "fill", "directional", directional(120.0, 25.0), 1.2, WHITE),
+        Light(2, "top", "directional", directional(0.0, 90.0), 0.8, WHITE),
+        Light(3, "rim", "directional", directional(30.0, 15.0), 0.8, WHITE),
+        Light(4, "backdrop", "backdrop", np.eye(4), 1.0, WHITE),
     )
 
 
@@ -420,19 +360,9 @@ def rig_preset(name: str = "default", width: int | None = None, height: int | No
     return build_rig(name, width or w, height or h, tuple(tt if turntable_deg is None else turntable_deg))
 
 
-def load_rig_json(path: Path) -> dict:
-    """The ``rig.json`` document at ``path`` as a dict (arrays stay lists)."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise RigError(f"cannot read rig calibration {path}: {exc}") from exc
-
-
 def project(points: np.ndarray, K: np.ndarray, dist: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(n, 2) pixel coordinates of (n, 3) rig-frame points through an OpenCV camera."""
-    import cv2
-
-    rvec, _ = cv2.Rodrigues(np.asarray(R, float))
-    px, _ = cv2.projectPoints(np.asarray(points, float).reshape(-1, 1, 3), rvec, np.asarray(t, float),
-                              np.asarray(K, float), np.asarray(dist, float))
-    return px.reshape(-1, 2)
+    """(n, 2) pixel coordinates of (n, 3) rig-frame points through an OpenCV camera
+    (`rigformat.project`, the pipeline's projection)."""
+    uv, _ = rigformat.project(points, np.asarray(K, float), np.asarray(dist, float), np.asarray(R, float),
+                              np.asarray(t, float))
+    return uv
