@@ -90,8 +90,8 @@ def real_views(cap_dir: Path) -> list:
 def camera_errors(recovered: list, real: list) -> dict:
     """Scale error (%) and centre distances (mm) of recovered views against the real ones."""
     by = {v.name: v for v in real}
-    C = np.array([v.center for v in recovered])
-    T = np.array([by[v.name].center for v in recovered])
+    C = np.array([v.centre for v in recovered])
+    T = np.array([by[v.name].centre for v in recovered])
     scale = np.linalg.norm(C - C.mean(0), axis=1).sum() / np.linalg.norm(T - T.mean(0), axis=1).sum()
     d = np.linalg.norm(C - T, axis=1)
     return {"scale_pct": (scale - 1) * 100, "centre_mean": d.mean(), "centre_max": d.max()}

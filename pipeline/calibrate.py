@@ -9,8 +9,7 @@ camera's views are averaged. Used by ``station rig calibrate``.
 """
 from __future__ import annotations
 
-import copy
-import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +19,7 @@ import numpy as np
 from pipeline.errors import CaptureError
 from pipeline.reconstruct.calibration import detect_targets
 from pipeline.reconstruct.capture import load_capture
-from pipeline.stage import write_json
+from rigformat import write_rig
 
 
 def _rz(deg: float) -> np.ndarray:
@@ -53,13 +52,13 @@ def calibrate_rig(capture_dir: Path, out: Path, min_markers: int = 4, keep_backg
     if not cap.markers or not cap.aruco_dictionary:
         raise CaptureError(f"{cap.root / 'rig.json'} lists no plate targets to calibrate against")
     known = {m["id"]: m["corners"].astype(np.float32) for m in cap.markers}
-    rig = copy.deepcopy(cap.rig)
     report: dict[str, Any] = {}
     by_cam: dict[str, list] = {}
     for v in cap.views:
         by_cam.setdefault(v.camera, []).append(v)
-    for cam in rig["cameras"]:
-        cid = cam["id"]
+    cameras = []
+    for cam in cap.rig.cameras:
+        cid = cam.id
         obj, img, used = [], [], []
         for v in by_cam.get(cid, []):
             found = detect_targets(v.read_image(), cap.aruco_dictionary)
@@ -71,12 +70,12 @@ def calibrate_rig(capture_dir: Path, out: Path, min_markers: int = 4, keep_backg
             used.append(v)
         if not used:
             raise CaptureError(f"camera {cid} sees fewer than {min_markers} plate targets in every view: cannot calibrate it")
-        K0 = np.asarray(cam["K"], np.float64)
-        d0 = np.asarray(cam.get("dist", [0, 0, 0, 0, 0]), np.float64)
+        K0 = cam.K.copy()
+        d0 = cam.dist.copy()
         flags = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3
         if len(used) < 3:  # one plane pose: keep the principal point and aspect, fit focal and k1, k2
             flags |= cv2.CALIB_FIX_PRINCIPAL_POINT | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST
-        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, (cam["width"], cam["height"]), K0.copy(), d0.copy(), flags=flags)
+        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, (cam.width, cam.height), K0.copy(), d0.copy(), flags=flags)
         Rs, ts = [], []
         for v, rv, tv in zip(used, rvecs, tvecs):
             Rv, _ = cv2.Rodrigues(rv)
@@ -84,16 +83,13 @@ def calibrate_rig(capture_dir: Path, out: Path, min_markers: int = 4, keep_backg
             ts.append(tv.ravel())
         R = _mean_rotation(Rs)
         t = np.mean(ts, axis=0)
-        cam.update({"K": K.tolist(), "dist": dist.ravel()[:5].tolist(), "R": R.tolist(), "t": t.tolist()})
+        cameras.append(replace(cam, K=K, dist=dist.ravel()[:5], R=R, t=t))
         report[cid] = {"rms_px": round(float(rms), 4), "views": len(used), "targets": int(sum(len(o) for o in obj) // 4)}
-    cams = {c["id"]: c for c in rig["cameras"]}
-    for v in rig.get("views", []):
-        c = cams[v["camera"]]
-        v["R"] = (np.asarray(c["R"]) @ _rz(float(v.get("turntable_deg", 0.0)))).tolist()
-        v["t"] = list(c["t"])
+    cams = {c.id: c for c in cameras}
+    views = tuple(replace(v, R=cams[v.camera].R @ _rz(v.turntable_deg), t=cams[v.camera].t.copy())
+                  for v in cap.rig.views)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(out, rig)
+    write_rig(out, replace(cap.rig, cameras=tuple(cameras), views=views))
     result: dict[str, Any] = {"out": str(out), "cameras": report}
     if keep_background:
         import shutil

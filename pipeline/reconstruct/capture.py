@@ -1,11 +1,11 @@
 """Reading a capture folder (images/, rig.json, optional background/) into calibrated views.
 
 Cameras follow OpenCV: x_cam = R X + t with X in the rig frame (mm), pixel centres at
-integer coordinates, distortion (k1, k2, p1, p2, k3).
+integer coordinates, distortion (k1, k2, p1, p2, k3). ``rig.json`` is read and checked by
+`rigformat.read_rig`; a view is its camera (`rigformat.Pinhole`) at the view's turntable angle.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from pipeline.errors import CaptureError, ImageError
+from rigformat import Pinhole, RigDescription, RigFileError, read_rig
 
 #: Sub-folder of a capture with the empty rig's images, one per view, named as the views
 #: (taken when the rig was calibrated: the plate without a product, same cameras, turntable
@@ -22,8 +23,9 @@ BACKGROUND_DIR = "background"
 
 
 @dataclass
-class View:
-    """One calibrated image of a capture."""
+class View(Pinhole):
+    """One calibrated image of a capture: its camera's intrinsics with the view's pose
+    (``centre``, ``to_camera`` and ``project`` are `rigformat.Pinhole`'s)."""
 
     name: str
     camera: str
@@ -44,11 +46,6 @@ class View:
     """The empty rig seen by this view (``background/<name>.png``), when the capture has one."""
 
     @property
-    def center(self) -> np.ndarray:
-        """(3,) camera centre in the rig frame, mm."""
-        return -self.R.T @ self.t
-
-    @property
     def focal(self) -> float:
         return float(0.5 * (self.K[0, 0] + self.K[1, 1]))
 
@@ -62,32 +59,6 @@ class View:
         K[0, 2] = (self.K[0, 2] + 0.5) * s - 0.5
         K[1, 2] = (self.K[1, 2] + 0.5) * s - 0.5
         return replace(self, width=int(round(self.width * s)), height=int(round(self.height * s)), K=K)
-
-    def to_camera(self, X: np.ndarray) -> np.ndarray:
-        """(n, 3) rig-frame points -> (n, 3) camera-frame points."""
-        return X @ self.R.T + self.t
-
-    def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(n, 3) rig-frame points -> ((n, 2) pixel coordinates, (n,) depth in mm).
-
-        Distortion applied; points behind the camera get NaN pixels.
-        """
-        Xc = self.to_camera(np.asarray(X, dtype=np.float64).reshape(-1, 3))
-        z = Xc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = Xc[:, 0] / z
-            y = Xc[:, 1] / z
-        k1, k2, p1, p2, k3 = (list(self.dist) + [0.0] * 5)[:5]
-        if k1 or k2 or p1 or p2 or k3:
-            r2 = x * x + y * y
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-            x, y = xd, yd
-        K = self.K
-        uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=1)
-        uv[z <= 1e-9] = np.nan
-        return uv, z
 
     def read_image(self) -> np.ndarray:
         """The view's image as (h, w, 3) uint8 RGB (read-only: see `FRAMES`); `ImageError` when
@@ -232,8 +203,8 @@ class Capture:
     """Plate targets: ``{"id": int, "corners": (4, 3) mm}`` in cv2.aruco corner order."""
     aruco_dictionary: str | None = None
     marker_size: float | None = None
-    rig: dict[str, Any] = field(default_factory=dict)
-    """rig.json as read."""
+    rig: RigDescription | None = None
+    """rig.json as read (`rigformat.read_rig`)."""
 
     def view(self, name: str) -> View:
         for v in self.views:
@@ -242,21 +213,16 @@ class Capture:
         raise CaptureError(f"view '{name}' is not in {self.root / 'rig.json'}")
 
 
-def _mat(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise CaptureError(f"rig.json: {what} is not numeric: {exc}") from exc
-    if arr.shape != shape or not np.all(np.isfinite(arr)):
-        raise CaptureError(f"rig.json: {what} has shape {arr.shape}, expected {shape} of finite numbers")
-    return arr
+#: Plate diameter of a rig.json that gives none, mm.
+DEFAULT_PLATE_DIAMETER = 400.0
 
 
 def load_capture(root: Path) -> Capture:
     """Read ``root/rig.json`` and check that every view's image exists.
 
     Raises `CaptureError` naming the file and field when the folder does not match the
-    capture contract. Images are read lazily (`View.read_image`).
+    capture contract (rig.json as `rigformat.read_rig` checks it). Images are read lazily
+    (`View.read_image`).
     """
     root = Path(root)
     if not root.is_dir():
@@ -265,60 +231,43 @@ def load_capture(root: Path) -> Capture:
     if not rig_path.is_file():
         raise CaptureError(f"{rig_path} is missing: a capture folder holds images/, rig.json and capture.json")
     try:
-        rig = json.loads(rig_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise CaptureError(f"{rig_path} is not readable JSON: {exc}") from exc
-    if rig.get("units", "mm") != "mm":
-        raise CaptureError(f"{rig_path}: units is {rig.get('units')!r}, expected 'mm'")
-    cams: dict[str, dict[str, Any]] = {}
-    for i, c in enumerate(rig.get("cameras") or []):
-        cid = c.get("id")
-        if not cid:
-            raise CaptureError(f"{rig_path}: cameras[{i}] has no id")
-        cams[cid] = c
-    if not cams:
-        raise CaptureError(f"{rig_path}: no cameras, expected a list under 'cameras'")
-    raw_views = rig.get("views") or []
-    if not raw_views:
+        rig = read_rig(rig_path)
+    except RigFileError as exc:
+        raise CaptureError(str(exc)) from exc
+    if not rig.views:
         raise CaptureError(f"{rig_path}: no views, expected a list under 'views'")
+    cams = {c.id: c for c in rig.cameras}
     views: list[View] = []
-    for i, v in enumerate(raw_views):
-        name = v.get("name", f"views[{i}]")
-        cam = cams.get(v.get("camera"))
-        if cam is None:
-            raise CaptureError(f"{rig_path}: view {name} names camera {v.get('camera')!r}, not in cameras ({', '.join(cams)})")
-        image = root / v.get("image", f"images/{name}.png")
+    for v in rig.views:
+        cam = cams[v.camera]
+        image = root / v.image_path
         if not image.is_file():
-            raise ImageError(f"image {image} of view {name} is missing: the images do not match rig.json")
-        dist = np.asarray(cam.get("dist", [0, 0, 0, 0, 0]), dtype=np.float64).ravel()
+            raise ImageError(f"image {image} of view {v.name} is missing: the images do not match rig.json")
+        background = root / BACKGROUND_DIR / f"{v.name}.png"
         views.append(
             View(
-                name=name,
-                camera=cam["id"],
-                ring=str(cam.get("ring", "")),
-                width=int(cam["width"]),
-                height=int(cam["height"]),
-                K=_mat(cam["K"], (3, 3), f"camera {cam['id']} K"),
-                dist=np.concatenate([dist, np.zeros(max(0, 5 - dist.size))])[:5],
-                R=_mat(v["R"], (3, 3), f"view {name} R"),
-                t=_mat(v["t"], (3,), f"view {name} t"),
-                turntable_deg=float(v.get("turntable_deg", 0.0)),
+                name=v.name,
+                camera=cam.id,
+                ring=cam.ring,
+                width=cam.width,
+                height=cam.height,
+                K=cam.K.copy(),
+                dist=cam.dist.copy(),
+                R=v.R.copy(),
+                t=v.t.copy(),
+                turntable_deg=v.turntable_deg,
                 image_path=image,
-                background_path=(root / BACKGROUND_DIR / f"{name}.png") if (root / BACKGROUND_DIR / f"{name}.png").is_file() else None,
+                background_path=background if background.is_file() else None,
             )
         )
-    plate = rig.get("plate") or {}
-    targets = plate.get("targets") or {}
-    markers = [
-        {"id": int(m["id"]), "corners": _mat(m["corners"], (4, 3), f"plate marker {m.get('id')} corners")}
-        for m in targets.get("markers") or []
-    ]
+    plate = rig.plate
+    targets = plate.targets if plate is not None else None
     return Capture(
         root=root,
         views=views,
-        plate_diameter=float(plate.get("diameter", 400.0)),
-        markers=markers,
-        aruco_dictionary=targets.get("dictionary"),
-        marker_size=targets.get("marker_size"),
+        plate_diameter=DEFAULT_PLATE_DIAMETER if plate is None or plate.diameter is None else plate.diameter,
+        markers=[{"id": m.id, "corners": m.corners.copy()} for m in (targets.markers if targets else ())],
+        aruco_dictionary=targets.dictionary if targets else None,
+        marker_size=targets.marker_size if targets else None,
         rig=rig,
     )

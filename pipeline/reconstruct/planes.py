@@ -77,7 +77,7 @@ def _section_points(grid: FieldGrid, H: float, margin: float) -> np.ndarray:
 
 def _elevation_deg(view: View, point: np.ndarray) -> float:
     """Elevation of ``view``'s camera seen from ``point``, degrees."""
-    d = view.center - point
+    d = view.centre - point
     return float(np.degrees(np.arctan2(d[2], np.hypot(d[0], d[1]))))
 
 

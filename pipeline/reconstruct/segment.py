@@ -115,10 +115,10 @@ def _distance(a: np.ndarray, b: np.ndarray, wl: float) -> np.ndarray:
 def _pick_references(view: View, group: list[View], n: int) -> list[View]:
     """Other cameras' views of the same turntable position, spread in azimuth around ``view``."""
     others = [v for v in group if v.camera != view.camera]
-    c0 = view.center
+    c0 = view.centre
 
     def az(v: View) -> float:
-        c = v.center
+        c = v.centre
         return float(np.arctan2(c[1], c[0]) - np.arctan2(c0[1], c0[0])) % (2 * np.pi)
 
     others.sort(key=az)

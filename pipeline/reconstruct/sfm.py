@@ -51,6 +51,7 @@ from pipeline.errors import ReconstructionError
 from pipeline.reconstruct.calibration import detect_targets
 from pipeline.reconstruct.capture import Capture, View
 from pipeline.stage import StageConfig, option
+from rigformat import Turntable
 
 log = logging.getLogger(__name__)
 
@@ -330,9 +331,9 @@ def _select_views(capture: Capture, positions: int) -> list[View]:
 
 
 def _turntable_axis(capture: Capture) -> tuple[np.ndarray, np.ndarray]:
-    tt = capture.rig.get("turntable") or {}
-    axis = np.asarray(tt.get("axis", (0.0, 0.0, 1.0)), float)
-    origin = np.asarray(tt.get("origin", (0.0, 0.0, 0.0)), float)
+    tt = capture.rig.turntable if capture.rig is not None else Turntable()
+    axis = np.asarray(tt.axis, float)
+    origin = np.asarray(tt.origin, float)
     if axis.shape != (3,) or origin.shape != (3,) or not np.linalg.norm(axis) > 0:
         raise ReconstructionError(f"{capture.root / 'rig.json'}: turntable axis {axis.tolist()} / origin {origin.tolist()} "
                                   "is not a 3-vector (expected e.g. [0, 0, 1] and [0, 0, 0])")

@@ -158,7 +158,7 @@ def best_capture_view(ov: OrthoView, pose: np.ndarray, capture_views: list, cent
     look_rig = pose[:3, :3] @ ov.look
     best, score = None, -np.inf
     for cv_ in capture_views:
-        d = centre_rig - cv_.center
+        d = centre_rig - cv_.centre
         d = d / np.linalg.norm(d)
         s = float(d @ look_rig)
         if s > score:

@@ -88,7 +88,7 @@ def test_recovered_cameras_match_the_real_ones(sfm_stage, moved_capture):
     views = views_from_report(cap, sfm_stage["results"]["sfm"])
     real = _real_poses(moved_capture)
     assert len(views) == 50
-    C = np.array([v.center for v in views])
+    C = np.array([v.centre for v in views])
     T = np.array([-R.T @ t for R, t in (real[v.name] for v in views)])
     # Scale: spread of the camera centres (about 700 mm from the plate) against the real one.
     scale = np.linalg.norm(C - C.mean(0), axis=1).sum() / np.linalg.norm(T - T.mean(0), axis=1).sum()
