@@ -30,6 +30,7 @@ import numpy as np
 
 from drivers.errors import CameraTimeout, CaptureAborted, CaptureError, ConfigError, DeviceAborted, DriverError
 from drivers.interfaces import Camera, LightController, Shot, TriggerBox, Turntable
+from rigformat import RigDescription, write_rig
 
 
 def view_name(camera_index: int, turntable_index: int) -> str:
@@ -225,13 +226,14 @@ class Rig:
 
     # ---------------------------------------------------------------- capture
     def capture(self, out_dir: str | Path, product: str | None = None, seed: int | None = None,
-                plan: CapturePlan | None = None, rig_json: dict | None = None, sku: str | None = None,
+                plan: CapturePlan | None = None, calibration: RigDescription | None = None, sku: str | None = None,
                 light_names: Sequence[str] | None = None,
                 on_frame: Callable[[Path, np.ndarray], None] | None = None,
                 abort: threading.Event | None = None) -> CaptureResult:
-        """Run one capture into ``out_dir`` (``images/``, ``capture.json``, and ``rig.json`` if given).
+        """Run one capture into ``out_dir`` (``images/``, ``capture.json``, and with a
+        ``calibration`` (the rig's `rigformat.RigDescription`) its ``rig.json``).
 
-        ``light_names`` name the light channels in capture.json (default: from ``rig_json``'s
+        ``light_names`` name the light channels in capture.json (default: from the calibration's
         ``lights``, else ``ch<n>``). ``on_frame(path, rgb)`` is called with every image once it
         is written (the station keeps the decoded frames for the stages after the capture); an
         error it raises is a warning in capture.json, never a failed capture. Raises
@@ -245,12 +247,11 @@ class Rig:
         plan.validate()
         out = Path(out_dir)
         (out / "images").mkdir(parents=True, exist_ok=True)
-        if rig_json is not None:
-            (out / "rig.json").write_text(json.dumps(rig_json, indent=2))
-        if light_names is None and rig_json is not None:
-            light_names = {int(li["channel"]): li.get("name", f"ch{li['channel']}")
-                           for li in rig_json.get("lights", [])}
-            light_names = [light_names.get(c, f"ch{c}") for c in range(self.lights.channels)]
+        if calibration is not None:
+            write_rig(out / "rig.json", calibration)
+        if light_names is None and calibration is not None:
+            named = {li.channel: li.name for li in calibration.lights or ()}
+            light_names = [named.get(c, f"ch{c}") for c in range(self.lights.channels)]
         with self._lock:
             self._cancel_idle()
             self._abort = ev = abort if abort is not None else Abort()

@@ -25,6 +25,7 @@ from typing import Any
 
 from drivers.errors import CaptureError, DriverError
 from drivers.rig import Abort, emergency_stop
+from rigformat import read_rig
 
 _backend_lock = threading.Lock()
 _backend: "RigBackend | None" = None
@@ -222,14 +223,14 @@ class RealRigBackend(RigBackend):
         from drivers.rig import CapturePlan
 
         self.settings = settings
-        self.calibration = json.loads(Path(settings.calibration).read_text())
-        angles = settings.capture_angles_deg or self.calibration.get("turntable", {}).get("angles_deg") or [0.0]
+        self.calibration = read_rig(settings.calibration)
+        angles = settings.capture_angles_deg or self.calibration.turntable.angles_deg or [0.0]
         self.plan = CapturePlan(angles_deg=[float(a) for a in angles])
         self.rig = rig_from_config(settings.rig, self.plan)
 
     def capture(self, out_dir: Path, sku: str, job_id: int):
-        result = self.rig.capture(out_dir, product=sku, sku=sku, rig_json=self.calibration, on_frame=self._on_frame(),
-                                  abort=self._take_abort())
+        result = self.rig.capture(out_dir, product=sku, sku=sku, calibration=self.calibration,
+                                  on_frame=self._on_frame(), abort=self._take_abort())
         from pipeline.reconstruct.capture import BACKGROUND_DIR
 
         copy_background(Path(self.settings.calibration).parent / BACKGROUND_DIR, Path(out_dir))

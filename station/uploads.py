@@ -7,7 +7,8 @@ file under ``images/`` that does not decode as an 8-bit RGB image (422); an imag
 than ``max_image_px`` pixels, or images larger than ``max_capture_px`` in all (413: the
 sizes are read from the image headers before any image is decoded, so a small file that
 would decode to gigabytes is refused without decoding it); a ``rig.json`` or ``capture.json``
-that is not JSON (422). A single top folder around the capture is removed.
+that is not JSON, or a ``rig.json`` that `rigformat.parse_rig` refuses (422, naming the field).
+A single top folder around the capture is removed.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import warnings
 import zipfile
 from pathlib import Path, PurePosixPath
 
+from rigformat import RigFileError, parse_rig
 from station.errors import UploadError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -126,12 +128,17 @@ def check_capture(root: Path, max_image_px: int = MAX_IMAGE_PX, max_capture_px: 
 
     if not (root / "rig.json").is_file():
         raise UploadError("the capture has no rig.json (the rig calibration); expected it at the top of the archive", 422)
+    docs = {}
     for name in ("rig.json", "capture.json"):
         if (root / name).is_file():
             try:
-                json.loads((root / name).read_text())
+                docs[name] = json.loads((root / name).read_text())
             except (ValueError, UnicodeDecodeError) as exc:
                 raise UploadError(f"{name} is not valid JSON: {exc}", 422) from None
+    try:
+        parse_rig(docs["rig.json"], "rig.json")   # named as the archive has it, not by the server's path
+    except RigFileError as exc:
+        raise UploadError(str(exc), 422) from None
     images = root / "images"
     files = sorted(p for p in images.rglob("*") if p.is_file()) if images.is_dir() else []
     if not files:
