@@ -59,7 +59,7 @@ def real_scans_direct(root: Path) -> dict:
     """The real-scan meshes rendered directly (a perfect reconstruction), no rig."""
     import trimesh
 
-    from pipeline.classify import dataset
+    from training import dataset
 
     man = json.loads((root / "manifest.json").read_text())
     rows = []

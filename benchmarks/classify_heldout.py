@@ -32,7 +32,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.classify import dataset, evaluate  # noqa: E402
+from training import dataset, evaluate  # noqa: E402
 from pipeline.classify.runtime import MODELS_DIR, Cascade, load_manifest  # noqa: E402
 
 FIGURES = (("first_level_04_05", "first level, families 04/05"), ("code", "six-digit code"),

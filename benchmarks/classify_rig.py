@@ -23,8 +23,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.classify import Cascade, dataset, read_silhouettes, views_scale  # noqa: E402
-from pipeline.classify.train import training_seeds  # noqa: E402
+from pipeline.classify import Cascade, read_silhouettes, views_scale  # noqa: E402
+from training import dataset  # noqa: E402
+from training.train import training_seeds  # noqa: E402
 
 
 def run_job(job: Path, spec: dataset.ProductSpec, rig: str, voxel_mm: float, clip_silhouettes: bool = False,

@@ -5,7 +5,7 @@ it), against the classifier's first choice alone.
     python benchmarks/classify_verify.py [--seed 20261214] [--per-class 50] [--limit N] [--workers 2]
                                          [--families 04,05] [--neighbour-candidates 2] [--save FILE]
 
-Products: the held-out plan of `station train` (`pipeline.classify.dataset.plan`, same seed and
+Products: the held-out plan of `station train` (`training.dataset.plan`, same seed and
 size as its held-out set, so the same products), catalogable ones of ``--families``, standing
 upright on their base (the held-out images lean by up to 3 degrees). For each: the views stage's
 metric views (0.2 mm/px, product frame by `product_pose`, `pipeline.measure.synthetic.write_views`),
@@ -36,11 +36,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def one(spec, neighbours: int = 2) -> dict:
     import catalog  # noqa: F401  (loads the archetypes in the worker)
-    from pipeline.classify import ClassifyConfig, cascade_for, dataset, read_silhouettes
+    from pipeline.classify import ClassifyConfig, cascade_for, read_silhouettes
     from pipeline.measure import MeasureConfig, choose_candidate, measure_candidate
     from pipeline.measure.silhouette import load_views
     from pipeline.measure.synthetic import write_views
     from pipeline.views.orient import product_pose
+    from training import dataset
 
     # upright: a product stands on its base on the plate (the held-out set's images lean by up
     # to 3 degrees; a leaning product's silhouettes are not the archetype's, and the measurement
@@ -81,7 +82,7 @@ def main() -> None:
     ap.add_argument("--neighbour-candidates", type=int, default=2,
                     help="profile-count neighbours of the first candidates to measure too (0: the baseline without)")
     a = ap.parse_args()
-    from pipeline.classify import dataset
+    from training import dataset
 
     fams = a.families.split(",")
     specs = [s for s in dataset.plan(a.seed, a.per_class, a.negatives) if s.code and s.code[:2] in fams]

@@ -165,7 +165,7 @@ def plan(per: int, seed: int, codes: list[str] | None) -> list[tuple[str, int, d
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    from pipeline.classify.evaluate import wilson_interval
+    from training.evaluate import wilson_interval
 
     return wilson_interval(k, n, z)
 
@@ -343,7 +343,7 @@ def main() -> None:
     ap.add_argument("--remeasure", action="store_true",
                     help="run the products already under --work again from the measure stage (their views kept)")
     a = ap.parse_args()
-    from pipeline.classify.train import training_seeds
+    from training.train import training_seeds
 
     seeds = [int(x) for x in str(a.seed).split(",") if x]
     if len(seeds) != 1 and not a.report_only:

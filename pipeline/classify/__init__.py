@@ -9,7 +9,8 @@ every stage and the symmetry measures) and ``stage.json``.
 
 The cascade runs with onnxruntime on the models shipped in ``pipeline/classify/models``
 (``MANIFEST.json`` records their training seed, sizes, accuracy and sha256; a model whose
-checksum does not match is refused). Training (``station train``) needs the ``train`` extra.
+checksum does not match is refused). Training (``station train``, the ``training`` package, which
+imports this one and is imported by nothing of the runtime) needs the ``train`` extra.
 """
 from __future__ import annotations
 

@@ -22,16 +22,17 @@ difference, so this fits it twice and compares:
   the product frame (a lean turns the footprint's principal axes, which set the yaw).
 
 `SectionCue` turns the features into probabilities of the three kinds of section (superellipse,
-rounded rectangle, sharp rectangle) with a multinomial logistic model fitted by `calibrate` on
-products of its own data seed (`station train`: the training seed + 2), their outlines roughened
-(`augment`); `runtime.Cascade.decide` multiplies them into the first-level
+rounded rectangle, sharp rectangle) with a multinomial logistic model (the manifest's ``section``
+record) fitted offline by `training.section_fit.calibrate` on products of its own data seed
+(`station train`: the training seed + 2), their outlines roughened (`training.section_fit.augment`);
+`runtime.Cascade.decide` multiplies them into the first-level
 probabilities of 0401 against 0201 and the second-level ones of 0201 (rounded 02 against the
 sharp 01, 03, 04), as a second expert beside the networks.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +48,6 @@ FEATURES = ("log_rms_superellipse", "log_rms_rounded", "corner_share")
 RMS_FLOOR = 0.05  # px added before the logarithm: a fit cannot be better than the pixel grid
 MAX_TURN = 0.3    # radians the fitted section may turn against the product frame
 SIZE_RANGE = (0.5, 1.05)  # fitted half sizes against the outline's half widths along the axes
-NOISE_PX = 1.0    # RMS (pixels, 0.2 mm) of the outline error `augment` imitates at most
 PROBE_STEPS = 10  # least-squares steps from each start before the best start is run to convergence
 MIN_MASS = 0.02   # joint first-level probability of 0401 and 0201 from which the cue is consulted
 
@@ -195,17 +195,6 @@ def features(h: np.ndarray) -> np.ndarray:
     return np.array([np.log(e_se + RMS_FLOOR), np.log(e_rr + RMS_FLOOR), x[2]], np.float32)
 
 
-def augment(h: np.ndarray, rng: np.random.Generator, noise_px: float = NOISE_PX, white_px: float = 0.15) -> np.ndarray:
-    """A support function as a rougher top outline would give it (a visual hull's, say): a smooth
-    periodic error of harmonics 2 to 12 (falling as 1/k) with an RMS of up to `noise_px` pixels,
-    plus white noise of `white_px`."""
-    k = np.arange(2, 13)
-    coef = rng.normal(0.0, 1.0, (2, len(k))) / k
-    err = coef[0] @ np.cos(np.outer(k, _TH)) + coef[1] @ np.sin(np.outer(k, _TH))
-    err *= rng.uniform(0.0, noise_px) / max(float(np.sqrt(np.mean(err ** 2))), 1e-12)
-    return (np.asarray(h, np.float64) + err + rng.normal(0.0, white_px, len(_TH))).astype(np.float32)
-
-
 @dataclass
 class SectionCue:
     """A multinomial logistic model over `KINDS` on the standardised features (manifest entry
@@ -231,37 +220,6 @@ class SectionCue:
         return e / e.sum()
 
 
-def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> dict[str, Any]:
-    """Multinomial logistic regression (L-BFGS on the mean cross-entropy plus `l2` on the weights)
-    of kinds `y` (indices into KINDS) on features `X` (n, 3); returns the manifest record."""
-    from scipy.optimize import minimize
-
-    X = np.asarray(X, np.float64)
-    y = np.asarray(y, int)
-    mean, scale = X.mean(axis=0), X.std(axis=0) + 1e-9
-    Z = np.hstack([(X - mean) / scale, np.ones((len(X), 1))])
-    k = len(KINDS)
-    Y = np.eye(k)[y]
-
-    def loss(flat: np.ndarray) -> tuple[float, np.ndarray]:
-        W = flat.reshape(k, -1)
-        lg = Z @ W.T
-        lg = lg - lg.max(axis=1, keepdims=True)
-        P = np.exp(lg)
-        P /= P.sum(axis=1, keepdims=True)
-        ce = -np.mean(np.log(np.clip((P * Y).sum(axis=1), 1e-300, None)))
-        g = (P - Y).T @ Z / len(Z)
-        g[:, :-1] += 2 * l2 * W[:, :-1]
-        return ce + l2 * float(np.sum(W[:, :-1] ** 2)), g.ravel()
-
-    res = minimize(loss, np.zeros(k * Z.shape[1]), jac=True, method="L-BFGS-B")
-    W = res.x.reshape(k, -1)
-    pred = np.argmax(Z @ W.T, axis=1)
-    return {"kinds": list(KINDS), "features": list(FEATURES), "weights": W.round(6).tolist(),
-            "mean": mean.round(6).tolist(), "scale": scale.round(6).tolist(),
-            "accuracy": round(float(np.mean(pred == y)), 4), "cross_entropy": round(float(res.fun), 4)}
-
-
 def fuse(p_fl: np.ndarray, fl_classes: list[str], cond_box: np.ndarray, sl_classes: list[str],
          q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The networks' first-level probabilities and the 0201 second-level conditionals with the cue's
@@ -280,28 +238,3 @@ def fuse(p_fl: np.ndarray, fl_classes: list[str], cond_box: np.ndarray, sl_class
         lb, lx = p[ib] * qe, p[ix] * max(like_box, 1e-12)
         p[ib], p[ix] = mass * lb / (lb + lx), mass * lx / (lb + lx)
     return p, cb
-
-
-def calibrate(seed: int, per_kind: int, workers: int = 2, log: Callable[[str], None] = print,
-              hull_share: float = 0.0) -> dict[str, Any]:
-    """Render `per_kind` random products of each kind (superellipse: 040101-040103, rounded:
-    020102, sharp: 020101/020103/020104), leaning as `dataset.generate` leans them, take their
-    cue features from the views-scale top silhouette and fit the logistic model."""
-    from pipeline.classify import dataset
-
-    codes = {"superellipse": ("040101", "040102", "040103"), "rounded": ("020102",),
-             "sharp": ("020101", "020103", "020104")}
-    rng = np.random.default_rng(seed)
-    items = []
-    for k, kind in enumerate(KINDS):
-        for i in range(per_kind):
-            code = codes[kind][i % len(codes[kind])]
-            items.append((dataset.ProductSpec(len(items), code, "catalog", int(rng.integers(2**31))), k))
-    feats = dataset.section_features_all([s for s, _ in items], workers=workers, log=log, hull_share=hull_share)
-    X = np.stack(feats)
-    y = np.array([k for _, k in items])
-    rec = fit_logistic(X, y)
-    rec.update({"data_seed": int(seed), "per_kind": int(per_kind), "codes": {k: list(v) for k, v in codes.items()}})
-    if hull_share:
-        rec["hull_share"] = float(hull_share)
-    return rec

@@ -55,7 +55,7 @@ def train(
     json_out: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
 ) -> None:
     """Build the training set from the simulated products and train the classifiers (ONNX)."""
-    from pipeline.classify.train import training_seeds
+    from training.train import training_seeds
 
     used = training_seeds(seed)
     if heldout_seed in used:
@@ -66,8 +66,8 @@ def train(
     except ImportError:
         fail("station train needs PyTorch: install the 'train' extra (pip install -e '.[train]')")
     from pipeline.classify.runtime import MODELS_DIR
-    from pipeline.classify.dataset import heldout_negatives
-    from pipeline.classify.train import run_training
+    from training.dataset import heldout_negatives
+    from training.train import run_training
 
     man = run_training(out, seed=seed, per_first_level=per_class, negatives=negatives,
                        variants=variants, hull_share=hull_share, box_wear=box_wear, heldout_seed=heldout_seed,

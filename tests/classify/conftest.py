@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.classify import dataset
+from training import dataset
 
 
 @pytest.fixture(scope="session")

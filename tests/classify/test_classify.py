@@ -11,8 +11,9 @@ import trimesh
 
 from pipeline.classify import (ClassifyConfig, Cascade, ModelChecksumError, ModelError, ViewsInputError, classify,
                                classify_silhouettes, load_manifest, MODELS_DIR)
-from pipeline.classify import dataset, labels, preprocess, shapes
+from pipeline.classify import labels, preprocess
 from pipeline.classify.runtime import softmax
+from training import dataset, shapes
 
 
 @pytest.fixture(scope="module")

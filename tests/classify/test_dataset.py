@@ -5,7 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.classify import dataset, labels, preprocess, shapes
+from pipeline.classify import labels, preprocess
+from training import dataset, shapes
 
 
 def test_split_is_by_product_and_70_20_10():

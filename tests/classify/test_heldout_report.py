@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from pipeline.classify import evaluate
+from training import evaluate
 
 
 def test_wilson_interval_matches_known_values():

@@ -1,4 +1,4 @@
-"""The visual hull's top view as the training set draws it (`pipeline.classify.hullview`)."""
+"""The visual hull's top view as the training set draws it (`training.hullview`)."""
 from __future__ import annotations
 
 import cv2
@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.classify import dataset, hullview, preprocess, section
+from pipeline.classify import preprocess, section
+from training import dataset, hullview
 
 
 def _area(poly: np.ndarray) -> float:

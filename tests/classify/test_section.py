@@ -7,8 +7,9 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.classify import Cascade, ModelError, MODELS_DIR, dataset, section
+from pipeline.classify import Cascade, ModelError, MODELS_DIR, section
 from pipeline.classify.runtime import load_manifest
+from training import dataset, section_fit
 
 TH = np.linspace(0.0, 2 * np.pi, section.DIRECTIONS, endpoint=False)
 U = np.stack([np.cos(TH), np.sin(TH)], 1)
@@ -106,7 +107,7 @@ def test_logistic_fit_on_separable_features():
     rng = np.random.default_rng(0)
     X = np.concatenate([rng.normal(m, 0.1, (40, 3)) for m in ((0, 1, 0.5), (1, 0, 0.5), (1, 0, 0))])
     y = np.repeat([0, 1, 2], 40)
-    rec = section.fit_logistic(X, y)
+    rec = section_fit.fit_logistic(X, y)
     assert rec["accuracy"] == 1.0 and rec["kinds"] == list(section.KINDS)
     cue = section.SectionCue.from_manifest(rec)
     assert np.argmax(cue.probabilities([1, 0, 0.5])) == 1 and cue.probabilities([0, 1, 0.5])[0] > 0.9
@@ -116,9 +117,9 @@ def test_augment_adds_a_bounded_smooth_error():
     rng = np.random.default_rng(3)
     h = _se(60.0, 35.0, 3.0)
     for _ in range(20):
-        e = section.augment(h, rng) - h
-        assert np.sqrt(np.mean(e ** 2)) <= section.NOISE_PX + 0.3
-    assert not np.allclose(section.augment(h, rng), h)
+        e = section_fit.augment(h, rng) - h
+        assert np.sqrt(np.mean(e ** 2)) <= section_fit.NOISE_PX + 0.3
+    assert not np.allclose(section_fit.augment(h, rng), h)
 
 
 def _box_logits(cas: Cascade, p_box: float) -> dict[str, np.ndarray]:

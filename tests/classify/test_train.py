@@ -10,8 +10,9 @@ torch = pytest.importorskip("torch")
 
 
 def test_small_training_run_exports_a_matching_onnx(tmp_path):
-    from pipeline.classify import dataset, preprocess, train
+    from pipeline.classify import preprocess
     from pipeline.classify.runtime import Cascade, ModelChecksumError
+    from training import dataset, train
 
     npz = dataset.generate(tmp_path / "data", seed=3, per_first_level=1, negatives=7, variants=1, log=None)
     man = train.train(npz, tmp_path / "models", epochs=1, size=32, width=0.25, batch=16, log=lambda m: None)
@@ -20,7 +21,7 @@ def test_small_training_run_exports_a_matching_onnx(tmp_path):
     # onnxruntime and torch agree
     import onnxruntime as ort
 
-    from pipeline.classify.net import MobileNetV3Small
+    from training.net import MobileNetV3Small
 
     shape = (preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES)
     net = MobileNetV3Small(4, (2, 11, 4), 17, width=0.25, profile=shape).eval()
@@ -52,7 +53,7 @@ def test_small_training_run_exports_a_matching_onnx(tmp_path):
 
 def test_training_is_reproducible(tmp_path):
     """The same data and seed train the same network: `station train` reruns are the shipped run."""
-    from pipeline.classify import dataset, train
+    from training import dataset, train
 
     npz = dataset.generate(tmp_path / "data", seed=3, per_first_level=1, negatives=7, variants=1, log=None)
     a = train.train(npz, tmp_path / "a", epochs=2, size=32, width=0.25, batch=8, log=lambda m: None)
@@ -70,9 +71,10 @@ def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
     checksum, and read into the first-level probabilities of the bottle classes only."""
     import onnxruntime as ort
 
-    from pipeline.classify import dataset, preprocess, train
-    from pipeline.classify.net import ProfileNet
+    from pipeline.classify import preprocess
     from pipeline.classify.runtime import Cascade, ModelChecksumError, softmax
+    from training import dataset, train
+    from training.net import ProfileNet
 
     prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
     d = np.load(prof)
@@ -134,7 +136,8 @@ def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
 def test_profile_ensemble_averages_its_members_and_does_not_depend_on_the_processes(tmp_path):
     import onnxruntime as ort
 
-    from pipeline.classify import dataset, preprocess, train
+    from pipeline.classify import preprocess
+    from training import dataset, train
 
     prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
     one = train.train_profile_net(prof, tmp_path / "one", epochs=1, batch=4, log=lambda m: None)
@@ -161,7 +164,7 @@ def test_profile_ensemble_averages_its_members_and_does_not_depend_on_the_proces
 
 
 def test_profile_members_are_kept_and_a_later_run_adds_to_them(tmp_path):
-    from pipeline.classify import dataset, train
+    from training import dataset, train
 
     prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
     quiet = lambda m: None  # noqa: E731
@@ -213,8 +216,8 @@ def test_station_train_runs_both_networks_and_resumes_a_trained_shared_network(t
     """`station train` end to end on a tiny run: the shared network, the profile network, the
     fusion weight, the held-out evaluation, classifier.md and the installed models; a second run
     in the same folder reuses the shared network and trains the same profile network."""
-    from pipeline.classify import train
     from pipeline.classify.runtime import Cascade, load_manifest
+    from training import train
 
     kw = dict(seed=3, per_first_level=3, negatives=7, heldout_seed=9, heldout_per_first_level=1, heldout_negatives=3,
               epochs=1, size=32, width=0.25, workers=1, profile_per_first_level=3, profile_epochs=1,

@@ -19,7 +19,7 @@ def test_station_train_refuses_a_heldout_seed_it_trains_on(tmp_path):
 def test_station_train_draws_the_hull_share_the_report_takes_for_its_default():
     import inspect
 
-    from pipeline.classify import dataset
+    from training import dataset
     from station.cli import train_cmd
 
     opt = inspect.signature(train_cmd.train).parameters["hull_share"].default
@@ -29,7 +29,7 @@ def test_station_train_draws_the_hull_share_the_report_takes_for_its_default():
 def test_station_train_gives_the_profile_network_the_hull_share_the_shipped_run_used():
     import inspect
 
-    from pipeline.classify import dataset, train
+    from training import dataset, train
     from station.cli import train_cmd
 
     opt = inspect.signature(train_cmd.train).parameters["profile_hull"].default
@@ -41,7 +41,7 @@ def test_station_train_defaults_to_exact_boxes_and_renders_a_set_of_other_settin
     import inspect
     import json
 
-    from pipeline.classify import dataset, train
+    from training import dataset, train
     from station.cli import train_cmd
 
     assert inspect.signature(train_cmd.train).parameters["box_wear"].default.default == dataset.BOX_WEAR_SHARE

@@ -1,4 +1,4 @@
-"""Worn boxes in the training set (`pipeline.classify.wear`, `dataset.build_mesh(box_wear=)`)."""
+"""Worn boxes in the training set (`training.wear`, `dataset.build_mesh(box_wear=)`)."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 import trimesh
 
 from catalog.params import visible_mm
-from pipeline.classify import dataset, wear
+from training import dataset, wear
 
 
 def _box(w: float, d: float, h: float) -> trimesh.Trimesh:

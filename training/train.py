@@ -16,8 +16,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from pipeline.classify import dataset, labels, preprocess
+from pipeline.classify import labels, preprocess
 from pipeline.classify.runtime import MANIFEST, sha256
+from training import dataset
 
 VIEWS = ("front", "right", "top", "bottom")
 HEADS = labels.STAGES
@@ -120,7 +121,7 @@ def train(data_path: Path, out_dir: Path, seed: int = 0, epochs: int = 12, size:
     torch = _torch()
     from torch import nn
 
-    from pipeline.classify.net import MobileNetV3Small
+    from training.net import MobileNetV3Small
 
     # one seed fixes the initial weights, the batch order and every augmentation; with one thread and
     # deterministic kernels the same command on the same data trains the same network, bit for bit
@@ -307,7 +308,7 @@ def _train_profile_member(data_path: Path, seed: int, epochs: int, batch: int, l
     torch = _torch()
     from torch import nn
 
-    from pipeline.classify.net import ProfileNet
+    from training.net import ProfileNet
 
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
@@ -410,7 +411,7 @@ def train_profile_net(data_path: Path, out_dir: Path, seed: int = 0, epochs: int
     temperature and accuracy are measured on: the station reads its hull's curves."""
     torch = _torch()
 
-    from pipeline.classify.net import ProfileEnsemble, ProfileNet
+    from training.net import ProfileEnsemble, ProfileNet
 
     if members < 1:
         raise ValueError(f"members must be at least 1, not {members}")
@@ -595,7 +596,7 @@ def run_training(out: Path, seed: int = 1, per_first_level: int = 160, negatives
     shows the top and bottom views as the visual hull does (`dataset.hull_outline`), a share
     `box_wear` of its boxes is deformed like handled cartons (`wear.worn_box`); the held-out set
     stays exact.
-    With `section_per_kind` > 0 the section cue (`section`) is calibrated on products of its own
+    With `section_per_kind` > 0 the section cue (`section_fit`) is calibrated on products of its own
     seed (``seed + 2``), `section_per_kind` of each kind of section.
     A run folder whose ``models`` already hold the shared network trained with the same settings
     (an interrupted or extended run) reuses it."""
@@ -695,12 +696,12 @@ def stale_training_set(npz: Path, wanted: dict[str, Any]) -> str | None:
 
 def calibrate_section(seed: int, per_kind: int, workers: int = 2, log: Callable[[str], None] = print,
                       hull_share: float = 0.0) -> dict[str, Any]:
-    """The manifest's ``section`` record: `section.calibrate` with its running time."""
-    from pipeline.classify import section
+    """The manifest's ``section`` record: `section_fit.calibrate` with its running time."""
+    from training import section_fit
 
     t0 = time.time()
     log(f"calibrating the section cue on {3 * per_kind} products (seed {seed})")
-    rec = section.calibrate(seed, per_kind, workers=workers, log=log, hull_share=hull_share)
+    rec = section_fit.calibrate(seed, per_kind, workers=workers, log=log, hull_share=hull_share)
     rec["run_seconds"] = round(time.time() - t0, 1)
     log(f"section cue: {rec['accuracy']:.2%} of its calibration products told apart by kind of section")
     return rec
@@ -737,7 +738,7 @@ def finish(out: Path, heldout_seed: int, docs_dir: Path | None = None, install_d
     write the confusion matrices and ``classifier.md``, optionally install the models."""
     import shutil
 
-    from pipeline.classify import evaluate as ev
+    from training import evaluate as ev
     from pipeline.classify.runtime import Cascade
 
     out = Path(out)

@@ -9,8 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.classify import dataset, labels, preprocess, section
+from pipeline.classify import labels, preprocess, section
 from pipeline.classify.runtime import Cascade
+from training import dataset, section_fit
 
 VIEWS = ("front", "right", "top", "bottom")
 NOT_CAT = "not cat."
@@ -40,7 +41,7 @@ def evaluate(cascade: Cascade, data_path: Path, variant: int = 1, seed: int = 12
         lo = cascade.logits_batch(img, feats[None], prof)
         t_net += time.perf_counter() - t0
         # the top view's support function as a rougher outline gives it (an older set has none)
-        sup = section.augment(data["support"][i], rng_section) if "support" in data else None
+        sup = section_fit.augment(data["support"][i], rng_section) if "support" in data else None
         res = cascade.decide({k: v[0] for k, v in lo.items()}, cans, feats, prof[0], sup)
         truth = str(data["code"][p]) or None
         rows.append({"product": p, "truth": truth, "kind": str(data["kind"][p]), "catalogable": res.catalogable,
@@ -334,7 +335,7 @@ def _section_lines(manifest: dict[str, Any]) -> list[str]:
         f"{3 * sc['per_kind']:,} products of its own (data seed",
         f"  {sc['data_seed']}, {sc['per_kind']:,} of each kind: {', '.join(sc['codes']['superellipse'])}; "
         f"{', '.join(sc['codes']['rounded'])}; {', '.join(sc['codes']['sharp'])}), each leaning once, its outline",
-        f"  roughened by a smooth error of up to {section.NOISE_PX:g} px RMS (`section.augment`; the held-out "
+        f"  roughened by a smooth error of up to {section_fit.NOISE_PX:g} px RMS (`section_fit.augment`; the held-out "
         "evaluation roughens it too): kind right for "
         f"{100 * sc['accuracy']:.1f}%"
         + (f", {sc['run_seconds']:.0f} s." if sc.get("run_seconds") is not None else "."),
@@ -507,7 +508,7 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
         "  domes, cones, shoulders, rounded edges, tapered and arched lids, oval caps and bulging faces as",
         "  much. Without it a fifth to a half of the random 04/05 products had a profile within 3 mm of the",
         "  body the others make, a product of another first-level class in all but its label.",
-        *([f"- {float(tr['box_wear']):.0%} of the boxes deformed like handled cartons (`pipeline/classify/wear.py`): each",
+        *([f"- {float(tr['box_wear']):.0%} of the boxes deformed like handled cartons (`training/wear.py`): each",
            "  vertical face moved with its edges by its own smooth function of height and bowed between its edges,",
            "  the top bowed or sagging, the rims rounded by up to 4 mm; the bulging cartons (0202) by up to a tenth",
            "  of their smaller side, the others (0201) within a third of the least visible feature, so that no",
@@ -668,7 +669,7 @@ def write_report(path: Path, manifest: dict[str, Any], heldout: dict[str, Any], 
                           ", not the visual hulls of simulated captures (`--hull-share` draws a share of the top and"
                           "\n  bottom views as the visual hull of a random placement") + " on the default or ci rig "
               "shows them,",
-              "  `pipeline/classify/hullview.py`: the ring cameras' wedges cut the outline from above, so flat sides",
+              "  `training/hullview.py`: the ring cameras' wedges cut the outline from above, so flat sides",
               "  carry tents; the front and side views stay exact). A hull's widths differ from the exact ones by a",
               "  few per cent along a taper, at the base and over a dome, and the networks read linear bottles as",
               "  curved and profile counts wrongly from such differences: the cascade through the rig",

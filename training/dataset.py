@@ -25,7 +25,8 @@ import numpy as np
 import trimesh
 from trimesh.transformations import rotation_matrix
 
-from pipeline.classify import hullview, labels, preprocess, shapes
+from pipeline.classify import labels, preprocess, section
+from training import hullview, shapes
 
 RENDER_PX = 256  # pixels along the product's largest extent when rendering
 # share of the training images whose top and bottom views are the visual hull's (`hullview`); 0.5 was
@@ -105,7 +106,7 @@ def build_mesh(spec: ProductSpec, box_wear: float = 0.0) -> trimesh.Trimesh:
     if box_wear > 0 and spec.code[:2] == "02":
         wrng = np.random.default_rng([spec.seed, 17])
         if wrng.random() < box_wear:
-            from pipeline.classify.wear import worn_box
+            from training.wear import worn_box
 
             mesh = worn_box(mesh, wrng, strong=spec.code[:4] == "0202")
     return mesh
@@ -224,8 +225,6 @@ def top_support(mesh_product: trimesh.Trimesh, hull: hullview.HullOutline | None
     """The section cue's support function (`section.support_function`, pixels) of a product-frame
     mesh's top silhouette at the views stage's scale, as that stage draws it (bool); with `hull`,
     of the visual hull's top view."""
-    from pipeline.classify import section
-
     return section.support_function(fill_silhouette(mesh_product, "top", section.MM_PER_PX, 2 * section.MM_PER_PX,
                                                     hull=hull))
 
@@ -263,24 +262,6 @@ def render_product(spec: ProductSpec, variants: int, max_tilt_deg: float = 3.0, 
             r["support"] = top_support(m, ho)
         out.append(r)
     return out
-
-
-def _section_features(args: tuple[ProductSpec, float]) -> np.ndarray:
-    from pipeline.classify import section
-
-    spec, hull_share = args
-    rng = np.random.default_rng(spec.seed + 1)
-    m = posed(tilt(build_mesh(spec), rng, 3.0))
-    return section.features(section.augment(top_support(m, hull_outline(spec, m, 0, hull_share)), rng))
-
-
-def section_features_all(specs: list[ProductSpec], workers: int = 1, log=print,
-                         hull_share: float = 0.0) -> list[np.ndarray]:
-    """The section cue's features (`section.features`) of each product, tilted once as
-    `render_product` tilts it, a share `hull_share` of them seen as the visual hull shows them
-    (`hull_outline`), its outline roughened once (`section.augment`)."""
-    return _render_all(_section_features, [(s, hull_share) for s in specs], workers, log, chunksize=4, every=200,
-                       what="section features of {} products")
 
 
 # ---- 2-D augmentation (online, per epoch) -------------------------------------------
