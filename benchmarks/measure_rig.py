@@ -323,6 +323,78 @@ def evaluate_choice(rows: list[dict], choice_file: str = "") -> list[str]:
     return out
 
 
+#: Mean deviation (mm) of the truth mesh to the chain's model over which --evaluate-review counts
+#: a model as poor (whatever its code).
+REVIEW_DEVIATION_MM = 1.0
+
+
+def review_rows(rows: list[dict]) -> list[tuple[np.ndarray, bool, bool, dict]]:
+    """(review features, poor model, code wrong, row) of every row the chain measured among
+    candidates: the features the measure stage weighs (`pipeline.measure.review.features`), read
+    from the row's job folder; poor is a wrong six-digit code or a mean deviation over
+    `REVIEW_DEVIATION_MM`."""
+    from pipeline.measure.review import features
+
+    out = []
+    for r in rows:
+        job = Path(r.get("_root", "")) / "job"
+        res = _read(job / "measure" / "stage.json").get("results") or {}
+        if not r.get("ok") or not r.get("catalogable") or not res.get("candidates"):
+            continue
+        fits = res["candidates"]
+        k = next((i for i, f in enumerate(fits) if f.get("archetype") == res.get("chosen") and "profile_rms_mm" in f), None)
+        if k is None:
+            continue
+        x = features(fits, k, res.get("choice_p"), _read(job / "classify" / "classification.json").get("confidence"),
+                     _read(job / "measure" / "measurements.json").get("measurements"))
+        code_wrong = r.get("archetype") != r["code"]
+        dev = (r.get("deviation_mm") or {}).get("mean")
+        out.append((x, code_wrong or (isinstance(dev, (int, float)) and dev > REVIEW_DEVIATION_MM), code_wrong, r))
+    return out
+
+
+def fit_review_file(rows: list[dict], path: Path, seeds: list[int], rig: str, command: str) -> dict:
+    """Fit the calibrated review on ``rows`` and write it to ``path`` (review.json)."""
+    from pipeline.measure.review import fit_review, to_json
+
+    rr = review_rows(rows)
+    model, fig = fit_review(np.stack([x for x, *_ in rr]), np.array([float(c) for *_, c, _ in rr]))
+    doc = to_json(model, {"data_seeds": seeds, "rig": rig, **fig}, wrong_model="a wrong six-digit code",
+                  command=command, written=time.strftime("%Y-%m-%d"))
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    return doc
+
+
+def evaluate_review(rows: list[dict], review_file: str = "") -> list[str]:
+    """The review decision on the rows: the calibrated model (its threshold and a few others)
+    and the rules as the rows' chain applied them; the share sent and the wrong codes caught."""
+    from pipeline.measure.review import load_review
+
+    model = load_review(review_file or None)
+    rr = review_rows(rows)
+    if not rr:
+        return ["- no product measured among candidates"]
+    wrong = [c for *_, c, _ in rr]
+    bad = [w for _, w, _, _ in rr]
+    out = [f"- {len(rr)} products measured among candidates: wrong codes {sum(wrong)}, poor models "
+           f"(a wrong code or a mean deviation over {REVIEW_DEVIATION_MM:g} mm) {sum(bad)}"]
+
+    def line(name: str, sent: list[bool]) -> str:
+        cw = sum(s and c for s, c in zip(sent, wrong))
+        cb = sum(s and b for s, b in zip(sent, bad))
+        return (f"- {name}: needs review {_share(sum(sent), len(sent))}; wrong codes sent "
+                f"{_share(cw, sum(wrong)) if any(wrong) else 'none'}; poor models sent {_share(cb, sum(bad)) if any(bad) else 'none'}")
+
+    out.append(line("the rules, as the chain that made the rows applied them", [bool(r.get("needs_review")) for *_, r in rr]))
+    if model is None:
+        return out + ["- no calibrated review model"]
+    p = [model.probability(x) for x, *_ in rr]
+    for t in sorted({model.threshold, 0.1, 0.2, 0.3}):
+        out.append(line(f"calibrated, review from a probability of {t:.3f}" + (" (the model's threshold)" if t == model.threshold else ""),
+                        [q >= t for q in p]))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--per-archetype", type=int, default=10)
@@ -338,6 +410,12 @@ def main() -> None:
     ap.add_argument("--choice-file", default="", help="the choice model --evaluate-choice weighs with (default: the shipped one)")
     ap.add_argument("--evaluate-choice", action="store_true",
                     help="the candidate choice on the rows' saved candidate entries, calibrated and hand-weighted")
+    ap.add_argument("--fit-review", type=Path, default=None,
+                    help="fit the calibrated review on the rows (one or more comma-separated --seed, with --report-only) "
+                         "and write it here (the shipped one: pipeline/measure/review.json)")
+    ap.add_argument("--review-file", default="", help="the review model --evaluate-review weighs with (default: the shipped one)")
+    ap.add_argument("--evaluate-review", action="store_true",
+                    help="the review decision on the rows: the calibrated model and the rules the rows' chain applied")
     ap.add_argument("--refit-codes", default="",
                     help="comma-separated archetypes whose candidate entries (and true fits) are measured again in the kept rows")
     ap.add_argument("--remeasure", action="store_true",
@@ -360,16 +438,16 @@ def main() -> None:
         root = a.work / f"seed{data_seed}-{a.rig}" / code / f"{i:02d}"
         done = (root / "row.json").is_file()
         if done and a.refit_codes:
-            rows.append(refit(root, set(a.refit_codes.split(","))))
+            rows.append({**refit(root, set(a.refit_codes.split(","))), "_root": str(root)})
             continue
         if a.report_only or (done and not a.remeasure):
             if done:
-                rows.append(_read(root / "row.json"))
+                rows.append({**_read(root / "row.json"), "_root": str(root)})
             continue
         if a.remeasure and not (root / "job" / "classify" / "stage.json").is_file():
             continue
         r = run_product(root, code, params, seed, a.rig, again=a.remeasure)
-        rows.append(r)
+        rows.append({**r, "_root": str(root)})
         t = r.get("true", {})
         print(f"[{k + 1}/{len(items)}] {code}/{i}: chain {r.get('archetype') or r.get('error', '')[:60]}, "
               f"true fit {t.get('entry', {}).get('profile_rms_mm', float('nan')):.3f} mm, "
@@ -383,6 +461,11 @@ def main() -> None:
     if a.fit_choice is not None:
         doc = fit_choice_file(rows, a.fit_choice, seeds[0], a.rig, "benchmarks/measure_rig.py " + " ".join(sys.argv[1:]))
         print(f"wrote {a.fit_choice}: {doc['calibration']}")
+    if a.fit_review is not None:
+        doc = fit_review_file(rows, a.fit_review, seeds, a.rig, "benchmarks/measure_rig.py " + " ".join(sys.argv[1:]))
+        print(f"wrote {a.fit_review}: {doc['calibration']}")
+    if a.evaluate_review or a.fit_review is not None:
+        lines += ["", "The review decision on these products:", ""] + evaluate_review(rows, str(a.fit_review or a.review_file or ""))
     if a.evaluate_choice or a.fit_choice is not None:
         lines += ["", "The candidate choice on these products' saved candidates:", ""] + evaluate_choice(
             rows, str(a.fit_choice or a.choice_file or ""))

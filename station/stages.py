@@ -322,13 +322,15 @@ def measure_stage(job_dir: Path, settings: Any) -> None:
     if not code:
         skip_stage(job_dir, "measure", "the product is not catalogable", catalogable=False)
         return
-    candidates = None
+    candidates, confidence = None, None
     if not given:
         # The classifier's candidates are measured too and the best fit is kept: on views
         # reconstructed through the rig its first choice is often a near miss.
-        candidates = [c for c in read_doc(Path(job_dir) / "classify" / "classification.json").get("candidates") or []
-                      if c.get("archetype")]
-    measure_views(job_dir, code, _config(MeasureConfig, settings, "measure"), candidates=candidates)
+        cls_doc = read_doc(Path(job_dir) / "classify" / "classification.json")
+        candidates = [c for c in cls_doc.get("candidates") or [] if c.get("archetype")]
+        confidence = cls_doc.get("confidence") if isinstance(cls_doc.get("confidence"), dict) else None
+    measure_views(job_dir, code, _config(MeasureConfig, settings, "measure"), candidates=candidates,
+                  confidence=confidence)
 
 
 def applicable_overrides(job_dir: Path, doc: dict[str, Any]) -> tuple[dict[str, float], list[str]]:
@@ -372,8 +374,12 @@ def model_stage(job_dir: Path, settings: Any) -> None:
     from pipeline.model import ModelConfig, build_model
     from pipeline.stage import write_json
 
-    if _results(job_dir, "measure").get("skipped"):
+    measured = _results(job_dir, "measure")
+    if measured.get("skipped"):
         skip_stage(job_dir, "model", "nothing was measured")
+        return
+    if measured.get("catalogable") is False:
+        skip_stage(job_dir, "model", "no archetype of the catalog fits the product (the measure stage's finding)")
         return
     cfg = _config(ModelConfig, settings, "model")
     doc = read_doc(job_dir / "measure" / "measurements.json")
@@ -622,7 +628,7 @@ def _review_notes(job_dir: Path, stages: list[Stage], report: dict[str, Any]) ->
         notes += [{"stage": st.name, "text": w} for w in warnings]
         if not warnings and st.name != "classify":
             notes.append({"stage": st.name, "text": f"the {st.name} stage asks for a review"})
-    if report.get("catalogable") is False:
+    if report.get("catalogable") is False and not report.get("closest_archetype"):
         notes.append({"stage": "classify", "text": "the product is not catalogable: no archetype of the catalog "
                                                    "fits it, so no model was built"})
     return notes
@@ -683,6 +689,12 @@ def compose_report(job_dir: Path, stages: list[Stage], job: dict[str, Any] | Non
         total += t
         report["warnings"] += [f"{st.name}: {w}" for w in doc.get("warnings") or []]
         report["stages"][st.name] = {"results": res, "outputs": doc.get("outputs") or {}}
+    if report["catalogable"] is False:
+        # the measure stage found that no archetype fits: none is the product's, the closest is named
+        closest = ((report["stages"].get("measure") or {}).get("results") or {}).get("closest_archetype")
+        report["archetype"] = None
+        if closest:
+            report["closest_archetype"] = closest
     cls = read_doc(job_dir / "classify" / "classification.json")
     if cls.get("candidates"):
         classified = cls["candidates"]

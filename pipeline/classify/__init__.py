@@ -40,6 +40,7 @@ class ClassifyConfig(StageConfig):
 
     threshold: float = option(0.8, "Calibrated confidence below which a stage sends the product to review.",
                               min=0.0, max=1.0)
+    review_levels: str = option("catalogable", "Which of the cascade's confidences send the product to review when under `threshold`: 'catalogable', the catalogable decision's alone (a catalogable product's first and second levels are weighed, with the fit of every candidate, by the measure stage's calibrated review: pipeline/measure/review.py), or 'all' (with the measure stage's review = 'rules').", choices=("catalogable", "all"))
     rotational_iou: float = option(0.95, "Overlap of the top and bottom silhouettes with a circle above which "
                                    "the product takes the rotational path.", min=0.5, max=1.0)
     rotational_spread: float = option(preprocess.ROTATIONAL_SPREAD, "Difference of the front and side silhouettes' widths "
@@ -127,10 +128,16 @@ def classify(job_dir: Path, config: ClassifyConfig | None = None) -> dict[str, A
         doc = res.to_json()
         doc["models"] = {"manifest": str(cascade.dir / "MANIFEST.json"),
                          "sha256": {k: v["sha256"] for k, v in cascade.manifest["files"].items()}}
+        doc["unsure"] = [k for k, v in res.confidence.items() if v < cfg.threshold]
+        if cfg.review_levels == "catalogable" and res.catalogable:
+            doc["needs_review"] = "catalogable" in doc["unsure"]
         write_json(st.dir / "classification.json", doc)
-        if res.needs_review:
-            st.warn(f"confidence below {cfg.threshold} ({res.confidence}): needs review; candidates "
-                    + ", ".join(f"{c['archetype'] or 'not catalogable'} ({c['p']:.2f})" for c in res.candidates))
+        listed = ", ".join(f"{c['archetype'] or 'not catalogable'} ({c['p']:.2f})" for c in res.candidates)
+        if doc["needs_review"]:
+            st.warn(f"confidence below {cfg.threshold} ({res.confidence}): needs review; candidates {listed}")
+        elif doc["unsure"]:
+            st.warn(f"confidence of the {' and '.join(doc['unsure'])} below {cfg.threshold} ({res.confidence}): "
+                    f"the measure stage's review weighs it with the candidates' fits; candidates {listed}")
         st.outputs["classification"] = "classification.json"
         st.results.update({k: doc[k] for k in ("catalogable", "archetype", "rotational", "confidence", "needs_review")})
     return {"dir": str(job_dir / STAGE), **doc, "warnings": st.warnings, "timings_s": st.timings}

@@ -49,6 +49,8 @@ from pipeline.measure.errors import CutOffError, EmptyViewError, MeasureError, U
 from pipeline.measure.families import Initial, measure_initial
 from pipeline.measure.fit import _rows, profile_residual, refine, refine_diagonal, refine_top
 from pipeline.measure.silhouette import Profile, View, load_views, product_blob, top_radial, vertical_profile
+from pipeline.measure.review import REVIEW_PATH, ReviewModel, load_review
+from pipeline.measure.review import features as review_features
 from pipeline.stage import StageConfig, open_stage, option, write_json
 
 __all__ = ["MeasureConfig", "measure_views", "measure", "measure_candidate", "measure_candidates", "choose_candidate",
@@ -77,7 +79,11 @@ class MeasureConfig(StageConfig):
     round_circle_tolerance: float = option(0.012, "Top outline radius spread (std / mean) under which a product is rotational.", min=0.0, max=0.5)
     choice: str = option("calibrated", "How the candidate archetypes are weighed (`candidate_order`): 'calibrated', the conditional logit fitted on rig captures (pipeline/measure/choice.json, `benchmarks/measure_rig.py --fit-choice`), or 'weighted', the hand-set weights below.", choices=("calibrated", "weighted"))
     range_rule: bool = option(True, "A candidate measured with shape parameters out of their ranges loses to any that fits (profile residual under max_rms_mm) within them (`candidate_order`).")
-    review_choice_p: float = option(0.8, "With the calibrated choice, a product whose chosen candidate's probability (`choice_probability`) is under this needs review.", min=0.0, max=1.0)
+    review: str = option("calibrated", "How a product measured among the classifier's candidates is sent to review: 'calibrated', where the logistic model fitted on rig captures (pipeline/measure/review.py, review.json, `benchmarks/measure_rig.py --fit-review`) gives a probability of a wrong model of at least its threshold (the rules below then only warn), or 'rules', where any rule sends it (a residual over max_rms_mm, an uncertainty over max_uncertainty_mm, a parameter out of range, a choice probability under review_choice_p). A product measured as one given archetype is always weighed by the rules.", choices=("calibrated", "rules"))
+    no_fit_mm: float = option(5.0, "Measured among the classifier's candidates, a product whose chosen archetype fits its front/side profiles or its top outline worse than this (mm RMS) is not catalogable: no archetype of the catalog describes it (a toy car, a star-shaped box). Its measurements stay for the operator, no model is built and the job goes to review. Set from the catalogable products of calibration seeds 611 and 612 (docs/noncatalogable.md). 0: off.", min=0.0)
+    review_file: str = option("", "The calibrated review's model (empty: the shipped pipeline/measure/review.json).")
+    review_p: float = option(0.0, "With the calibrated review, the probability of a wrong model from which the product needs review (0: the review model's own threshold, set to send at least 90% of its calibration products' wrong models).", min=0.0, max=1.0)
+    review_choice_p: float = option(0.8, "With the rules review and the calibrated choice, a product whose chosen candidate's probability (`choice_probability`) is under this needs review.", min=0.0, max=1.0)
     choice_file: str = option("", "The calibrated choice's weights (empty: the shipped pipeline/measure/choice.json).")
     prune_candidates: bool = option(True, "With the calibrated choice, measure a candidate only while a perfect fit could still make it the choice (`measure_candidates_pruned`): the same choice as measuring every candidate, in a fraction of the time.")
     verify_candidates: bool = option(True, "Measure each of the classifier's candidate archetypes and keep the one whose model fits the silhouettes best (`choose_candidate`).")
@@ -997,14 +1003,39 @@ def measure_candidates_pruned(views: dict[str, View], codes: list[str], probs: d
     return docs, fits
 
 
+def _calibrated_review(doc: dict[str, Any], fits: list[dict[str, Any]], k: int, choice_p: float | None,
+                       confidence: dict[str, Any] | None, reviewer: ReviewModel, cfg: MeasureConfig, st: Any) -> None:
+    """Decide ``doc``'s review (the measurement of ``fits[k]``, the chosen candidate) by the
+    calibrated model (`pipeline.measure.review`): the rules' reasons stay in the document as
+    ``rule_notes`` and, where the product is not sent, warnings."""
+    x = review_features(fits, k, choice_p, confidence, doc.get("measurements"))
+    p = reviewer.probability(x)
+    thr = cfg.review_p or reviewer.threshold
+    notes = list(doc["review_reasons"])
+    doc["rule_notes"] = notes
+    doc["review_p"] = round(p, 4)
+    st.results["review_p"] = round(p, 4)
+    if p >= thr:
+        doc["needs_review"] = True
+        doc["review_reasons"] = [f"the model is likely wrong (calibrated probability {p:.2f}, review from {thr:.2f}): "
+                                 + "; ".join(reviewer.reasons(x) or ["several small doubts together"])] + notes
+    else:
+        doc["needs_review"] = False
+        doc["review_reasons"] = []
+        doc["warnings"] += [f"{n} (not sent to review: calibrated probability of a wrong model {p:.2f}, under {thr:.2f})"
+                            for n in notes]
+
+
 def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
-                  rotational: bool | None = None, candidates: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+                  rotational: bool | None = None, candidates: list[dict[str, Any]] | None = None,
+                  confidence: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run the measurement stage on ``job_dir/views`` for archetype ``code``; writes
     ``job_dir/measure/measurements.json`` and ``stage.json``. ``rotational`` None decides from
     the top view. ``candidates`` (the classifier's ``{"archetype", "p"}`` list) are measured
     too when ``verify_candidates`` is on, and the best fitting one is kept
-    (`choose_candidate`); the comparison is in ``results["candidates"]``. Returns the
-    measurements document."""
+    (`choose_candidate`); the comparison is in ``results["candidates"]``, and with ``review``
+    'calibrated' the review is decided by the calibrated model over the choice, the fit and the
+    classifier's ``confidence`` (its per-stage confidences). Returns the measurements document."""
     cfg = config or MeasureConfig()
     job_dir = Path(job_dir)
     views_dir = job_dir / "views"
@@ -1038,16 +1069,28 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
             pk = choice_probability(fits, k, cfg)
             if pk is not None:
                 st.results["choice_p"] = round(pk, 4)
-                if pk < cfg.review_choice_p:
-                    doc["needs_review"] = True
-                    doc["review_reasons"].append(
-                        f"the choice of {fits[k]['archetype']} among the candidates is unsure (calibrated probability "
-                        f"{pk:.2f}, expected at least {cfg.review_choice_p:g})")
+            reviewer = load_review(cfg.review_file) if cfg.review == "calibrated" else None
+            if cfg.review == "calibrated" and reviewer is None:
+                raise MeasureError(f"the calibrated review's model {cfg.review_file or REVIEW_PATH} is missing "
+                                   "(set review = 'rules' to review by the rules alone)")
+            if reviewer is not None:
+                _calibrated_review(doc, fits, k, pk, confidence, reviewer, cfg, st)
+            elif pk is not None and pk < cfg.review_choice_p:
+                doc["needs_review"] = True
+                doc["review_reasons"].append(
+                    f"the choice of {fits[k]['archetype']} among the candidates is unsure (calibrated probability "
+                    f"{pk:.2f}, expected at least {cfg.review_choice_p:g})")
             if k != 0:
                 why = choice_reason(fits, k, cfg)
                 st.results["choice_reason"] = why
                 st.warn(f"archetype {fits[k]['archetype']} was kept instead of the classifier's {code}: {why}")
             code = fits[k]["archetype"]
+            worst = max(float(fits[k].get("profile_rms_mm") or 0.0), float(fits[k].get("top_rms_mm") or 0.0))
+            if cfg.no_fit_mm and worst > cfg.no_fit_mm:
+                why = (f"no archetype of the catalog fits the product: the best, {code}, misses its silhouettes by "
+                       f"{worst:.1f} mm RMS (at most {cfg.no_fit_mm:g} mm for a catalogable product)")
+                doc.update(catalogable=False, not_catalogable=why, needs_review=True)
+                doc["review_reasons"].insert(0, why)
         doc.pop("_profiles", None)
         write_json(st.dir / "measurements.json", doc)
         st.outputs["measurements"] = "measurements.json"
@@ -1061,6 +1104,9 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
             st.outputs["candidates"] = "candidates.json"
         st.results.update({"archetype": code, "rotational": doc["rotational"], "parameters": doc["parameters"],
                            "needs_review": doc["needs_review"], "rms_mm": doc["refinement"]["rms_mm"]})
+        if doc.get("catalogable") is False:
+            st.results.update(catalogable=False, archetype=None, closest_archetype=code,
+                              not_catalogable=doc["not_catalogable"])
         for r in doc["review_reasons"]:
             st.warn(r)
         for w in doc["warnings"]:

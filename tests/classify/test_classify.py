@@ -193,6 +193,26 @@ def test_stage_writes_classification(tmp_path):
     assert "cascade" in st["timings_s"]
 
 
+def test_the_stage_leaves_a_catalogable_products_levels_to_the_measure_stages_review(tmp_path):
+    """With review_levels 'catalogable' (the default) an unsure first or second level is noted,
+    not sent to review: the measure stage's calibrated review weighs it; 'all' sends it."""
+    import catalog
+
+    from pipeline.classify import ClassifyConfig
+
+    job = tmp_path / "job"
+    _write_views(job, catalog.get("050102").build(None).mesh)
+    classify(job, ClassifyConfig(threshold=1.0))
+    doc = json.loads((job / "classify" / "classification.json").read_text())
+    st = json.loads((job / "classify" / "stage.json").read_text())
+    assert doc["catalogable"] is True and "first_level" in doc["unsure"]
+    assert doc["needs_review"] is ("catalogable" in doc["unsure"]) and st["results"]["needs_review"] is doc["needs_review"]
+    assert any("the measure stage's review weighs it" in w for w in st["warnings"]) or doc["needs_review"]
+    classify(job, ClassifyConfig(threshold=1.0, review_levels="all"))
+    doc = json.loads((job / "classify" / "classification.json").read_text())
+    assert doc["needs_review"] is True and doc["unsure"]
+
+
 def test_missing_or_empty_views_are_named(tmp_path):
     from pipeline.classify import read_silhouettes
 
