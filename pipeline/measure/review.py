@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.measure.choice import LOG_FLOOR_MM, P_FLOOR
+from pipeline.measure.config import MeasureConfig
 
 REVIEW_PATH = Path(__file__).with_name("review.json")
 
@@ -163,6 +164,31 @@ def _load(path: str, stamp: int) -> ReviewModel | None:
     if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (bias, thr)) or not 0.0 < thr < 1.0:
         raise ValueError(f"{path}: expected a finite bias and a threshold in (0, 1), got {bias!r} and {thr!r}")
     return ReviewModel(float(bias), arrays["weights"], arrays["mean"], arrays["scale"], float(thr), doc)
+
+
+def calibrated_review(doc: dict[str, Any], fits: list[dict[str, Any]], k: int, choice_p: float | None,
+                       confidence: dict[str, Any] | None, reviewer: ReviewModel, cfg: MeasureConfig, st: Any) -> None:
+    """The measure stage's review of ``doc`` (the measurement of ``fits[k]``, the chosen
+    candidate) decided by the calibrated model ``reviewer``: the product is sent where the
+    probability of a wrong model is at least ``cfg.review_p`` (or the model's threshold); the
+    rules' reasons stay in the document as ``rule_notes`` and, where the product is not sent,
+    warnings. The probability goes into ``st.results["review_p"]``."""
+    x = features(fits, k, choice_p, confidence, doc.get("measurements"))
+    p = reviewer.probability(x)
+    thr = cfg.review_p or reviewer.threshold
+    notes = list(doc["review_reasons"])
+    doc["rule_notes"] = notes
+    doc["review_p"] = round(p, 4)
+    st.results["review_p"] = round(p, 4)
+    if p >= thr:
+        doc["needs_review"] = True
+        doc["review_reasons"] = [f"the model is likely wrong (calibrated probability {p:.2f}, review from {thr:.2f}): "
+                                 + "; ".join(reviewer.reasons(x) or ["several small doubts together"])] + notes
+    else:
+        doc["needs_review"] = False
+        doc["review_reasons"] = []
+        doc["warnings"] += [f"{n} (not sent to review: calibrated probability of a wrong model {p:.2f}, under {thr:.2f})"
+                            for n in notes]
 
 
 def _logistic(Z: np.ndarray, y: np.ndarray, l2: float) -> tuple[np.ndarray, Any]:

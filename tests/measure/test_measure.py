@@ -311,7 +311,7 @@ def test_candidates_measured_in_worker_processes_match_one_after_the_other(job_f
         def shutdown(self, **k):
             pass
 
-    monkeypatch.setattr(M, "_worker_pool", lambda n: Broken())
+    monkeypatch.setattr("pipeline.measure.pool._worker_pool", lambda n: Broken())
     said = []
     docs3, fits3 = M.measure_candidates(views, codes, probs, M.MeasureConfig(workers=2), warn=said.append)
     assert fits3 == fits1 and len(said) == 1 and "one after the other" in said[0] and "BrokenProcessPool" in said[0]
