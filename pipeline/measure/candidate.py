@@ -15,7 +15,7 @@ import numpy as np
 from pipeline.measure.config import MeasureConfig
 from pipeline.measure.errors import UnmeasurableError
 from pipeline.measure.families import Initial, measure_initial
-from pipeline.measure.fit import _rows, profile_residual, refine, refine_diagonal, refine_top
+from pipeline.measure.fit import LOSS_SCALE_MM, _rows, profile_residual, refine, refine_diagonal, refine_top
 from pipeline.measure.ranges import check_ranges
 from pipeline.measure.rims import recessed_lid, top_rim
 from pipeline.measure.roof import flat_topped, profile_below, roof_start
@@ -25,6 +25,44 @@ from pipeline.measure.silhouette import Profile, View, product_blob, top_radial,
 TOP_ANGLES = np.linspace(0, 2 * np.pi, 180, endpoint=False)
 #: XY direction across which the diagonal ``front_right`` view measures half-sizes.
 DIAGONAL = np.array([np.sqrt(0.5), np.sqrt(0.5)])
+
+#: A round top's front and side profiles differ by at most this much (median, mm)...
+ROUND_AGREE_MM = 0.3
+#: ...compared on their rows this far (mm) from the base and the top edge.
+ROUND_EDGE_MM = 1.0
+#: The front and the right view of one product are as tall to within this much, mm.
+VIEWS_HEIGHT_TOLERANCE_MM = 2.0
+#: A narrowing over a flat top lower than this (mm) is not cut as a hull's roof.
+ROOF_MIN_MM = 0.5
+#: Silhouettes whose centre lines are farther than this (mm) off the Z axis get a warning.
+OFF_AXIS_MM = 2.0
+#: A first fit worse than this (mm RMS) is refined again from other placements of its stations.
+RETRY_RMS_MM = 0.08
+#: The apical part's height and the stations are placed together for a bottle fitting up to this badly (mm RMS).
+APICAL_RETRY_MAX_RMS_MM = 4.0
+#: The stations' starts are kept this far (mm) above the base and under the body's top.
+STATION_MARGIN_MM = 6.0
+#: Least slope change of the profiles that places a station's start (`combined_changes`).
+STATION_SLOPE_CHANGE = 0.01
+#: Station heights of the coarse grid of starts, between the margins.
+STATION_GRID = 14
+#: Starts refined, the most promising first.
+REFINE_STARTS = 2
+#: The end profiles are read this far (mm) inside the base and the top edge.
+END_PROFILE_MM = 0.3
+#: First value of a section's squareness exponent in its fit (2: an ellipse; higher: squarer).
+SQUARENESS_START = 3.0
+#: A rotational product's squareness: its sections are circles.
+CIRCLE_SQUARENESS = 2.0
+#: Rays packed over each rounded corner of the top outline for its corner radius.
+CORNER_RAYS = 60
+#: Heights of a bottle's apical part tried with the stations: APICAL_GRID from APICAL_MIN_MM up to
+#: APICAL_MAX_SHARE of the product's height (and at least half a millimetre more)...
+APICAL_MIN_MM = 4.0
+APICAL_MAX_SHARE = 0.35
+APICAL_GRID = 12
+#: ...each with the stations searched on a grid of this many heights (`smooth_station_search`).
+APICAL_STATION_GRID = 12
 
 
 def get_archetype(code: str):
@@ -41,9 +79,9 @@ def is_round(top: View, F: Profile, S: Profile, cfg: MeasureConfig) -> tuple[boo
     """Whether the top outline is a circle and the front and side profiles agree."""
     r = top_radial(top, TOP_ANGLES)
     spread = float(np.std(r) / max(np.mean(r), 1e-9))
-    zq = F.z[(F.z > F.z_bottom + 1) & (F.z < F.z_top - 1)]
+    zq = F.z[(F.z > F.z_bottom + ROUND_EDGE_MM) & (F.z < F.z_top - ROUND_EDGE_MM)]
     agree = float(np.median(np.abs(F.at(zq) - S.at(zq)))) if zq.size else np.inf
-    return spread < cfg.round_circle_tolerance and agree < 0.3, spread
+    return spread < cfg.round_circle_tolerance and agree < ROUND_AGREE_MM, spread
 
 
 def corner_radius_initial(top: View, blob: np.ndarray, a: float, b: float) -> float:
@@ -139,7 +177,7 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
     blobs = {name: product_blob(v) for name, v in views.items()}
     F = vertical_profile(views["front"], cfg.median_px, blobs["front"])
     S = vertical_profile(views["right"], cfg.median_px, blobs["right"])
-    if abs(F.height - S.height) > 2.0:
+    if abs(F.height - S.height) > VIEWS_HEIGHT_TOLERANCE_MM:
         raise UnmeasurableError(f"the front view is {F.height:.1f} mm tall and the right view {S.height:.1f} mm: "
                                 "expected the same product in both (views disagree)")
     D = vertical_profile(views["front_right"], cfg.median_px, blobs["front_right"]) if "front_right" in views else None
@@ -153,7 +191,7 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
     roof_mm = 0.0
     if flat_topped(arch) and roof_cut:
         zr = max(roof_start(F), roof_start(S))
-        if zr < F.z_top - 0.5:
+        if zr < F.z_top - ROOF_MIN_MM:
             roof_mm = F.z_top - zr
             warnings.append(f"a {F.z_top - zr:.1f} mm roof stands over the flat top (the reconstruction's, where no "
                             f"camera looks along the top): the top is measured at its rim, {zr:.1f} mm")
@@ -168,7 +206,7 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
     elif rotational and not arch.can_rotate:
         raise UnmeasurableError(f"archetype {code} ({arch.name}) has no rotational development")
     off = float(np.median(F.centre)), float(np.median(S.centre))
-    if max(abs(off[0]), abs(off[1])) > 2.0:
+    if max(abs(off[0]), abs(off[1])) > OFF_AXIS_MM:
         warnings.append(f"the silhouettes are off the Z axis by ({off[0]:.2f}, {off[1]:.2f}) mm: the product is not symmetric about its axis")
 
     t1 = time.perf_counter()
@@ -180,7 +218,7 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
             r = profile_residual(arch, q, F, S, rotational, fr, sr)
         except Exception:
             return np.inf
-        return float(np.sum(np.sqrt(1 + (r / 0.15) ** 2) - 1))
+        return float(np.sum(np.sqrt(1 + (r / LOSS_SCALE_MM) ** 2) - 1))
 
     ini: Initial = measure_initial(arch, F, S, cost)
     start = arch.defaults()
@@ -191,7 +229,7 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
     free = [p.name for p in arch.params if p.name not in top_names
             and not (rotational and p.name.startswith("depth_"))]
     fit = refine(arch, start, free, F, S, rotational, cfg.max_nfev)
-    if fit.rms_mm > 0.08 and (arch.family == "05" or any(k.startswith("z_") for k in free)):
+    if fit.rms_mm > RETRY_RMS_MM and (arch.family == "05" or any(k.startswith("z_") for k in free)):
         # stations of a smooth loft are weak features: also start from stations spread evenly
         # and from the strongest slope changes of the profiles
         from pipeline.measure.families import combined_changes, smooth_station_search, step_px, top_half
@@ -200,14 +238,16 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
         if zn:
             bt = fit.params["height"] - sum(fit.params.get(k, 0.0) for k in ("dome_height", "shoulder_height", "neck_height", "cap_height", "cone_height"))
             starts = [("evenly spread stations", list(np.linspace(0, bt, len(zn) + 2)[1:-1]))]
-            ch = combined_changes(F, S, step_px(code), 6.0, bt - 6.0, thresh=0.01)
+            ch = combined_changes(F, S, step_px(code), STATION_MARGIN_MM, bt - STATION_MARGIN_MM,
+                                  thresh=STATION_SLOPE_CHANGE)
             ch = sorted(z for z, _ in sorted(ch, key=lambda t: -t[1])[: len(zn)])
             if len(ch) == len(zn):
                 starts.append(("strongest slope changes", ch))
             # and from the best of a coarse grid of station heights (sizes read there); a
             # smooth body's stations are searched on the profiles instead (below)
             best, best_c = None, np.inf
-            for combo in ([] if arch.family == "05" else itertools.combinations(np.linspace(6.0, bt - 6.0, 14), len(zn))):
+            for combo in ([] if arch.family == "05" else itertools.combinations(
+                    np.linspace(STATION_MARGIN_MM, bt - STATION_MARGIN_MM, STATION_GRID), len(zn))):
                 trial = dict(fit.params)
                 for k, z in zip(zn, combo):
                     trial[k] = float(z)
@@ -240,19 +280,19 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
                     # left them far off with the stations)
                     last = len(zn) + 1
                     alt = dict(alt)
-                    alt["width_0"], alt["depth_0"] = 2 * float(F.at(0.3)), 2 * float(S.at(0.3))
+                    alt["width_0"], alt["depth_0"] = 2 * float(F.at(END_PROFILE_MM)), 2 * float(S.at(END_PROFILE_MM))
                     alt[f"width_{last}"], alt[f"depth_{last}"] = 2 * top_half(F, bt), 2 * top_half(S, bt)
                     if rotational:
                         alt = arch.circular(alt)
                     alts.append((cost(alt), how + " (end profiles read there)", alt))
             alts.sort(key=lambda t: t[0])
-            for _, how, alt in alts[:2]:  # refine from the two most promising starts
+            for _, how, alt in alts[:REFINE_STARTS]:  # refine from the most promising starts
                 fit2 = refine(arch, alt, free, F, S, rotational, cfg.max_nfev)
                 if fit2.rms_mm < fit.rms_mm:
                     fit = fit2
                     for k in zn:
                         ini.trace[k]["feature"] = ini.trace[k]["feature"].split("; refined from")[0] + f"; refined from {how}"
-    if 0.08 < fit.rms_mm < 4.0 and arch.family in ("04", "05") and any(k.startswith("z_") for k in free):
+    if RETRY_RMS_MM < fit.rms_mm < APICAL_RETRY_MAX_RMS_MM and arch.family in ("04", "05") and any(k.startswith("z_") for k in free):
         # (up to a fit 4 mm RMS off: a real product's hull, the YCB mustard bottle's say, can leave
         # the first fit with its shoulder twice too tall and every station below it misplaced)
         fit = _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini)
@@ -262,11 +302,11 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
     top_fit = {}
     for name in top_names:
         if rotational:
-            params[name] = 2.0 if name == "squareness" else params[name]
+            params[name] = CIRCLE_SQUARENESS if name == "squareness" else params[name]
             continue
         if name == "squareness" and D is not None:
             # the diagonal view sees every section's shape; the top outline only the widest
-            x0 = 3.0
+            x0 = SQUARENESS_START
             v, rms, u = refine_diagonal(arch, params, name, D, DIAGONAL, x0)
             params[name] = v
             top_fit[name] = {"rms_mm": rms, "uncertainty": u, "view": "front_right"}
@@ -277,12 +317,12 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
             continue
         angles = TOP_ANGLES
         if name == "squareness":
-            x0 = 3.0
+            x0 = SQUARENESS_START
         else:  # a rounded corner: rays packed over the four corners, where the radius shows
             a, b = params["width"] / 2, params["depth"] / 2
             rmax = min(a, b)
             x0 = corner_radius_initial(top, blobs["top"], a, b)
-            q = np.linspace(np.arctan2(b - rmax, a), np.arctan2(b, a - rmax), 60)
+            q = np.linspace(np.arctan2(b - rmax, a), np.arctan2(b, a - rmax), CORNER_RAYS)
             angles = np.concatenate([q, np.pi - q, np.pi + q, -q])
         r = top_radial(top, angles, blobs["top"])
         v, rms, u = refine_top(arch, params, name, r, angles, x0)
@@ -389,18 +429,18 @@ def _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini):
     H = fit.params["height"]
     rest = top_total(top, fit.params) - fit.params[name]
     best, best_c = None, cost(fit.params)
-    for c in np.linspace(4.0, max(4.5, 0.35 * H), 12):
+    for c in np.linspace(APICAL_MIN_MM, max(APICAL_MIN_MM + 0.5, APICAL_MAX_SHARE * H), APICAL_GRID):
         p = dict(fit.params)
         p[name] = float(c)
         bt = H - rest - c
-        zs, _ = smooth_station_search(F, S, bt, len(zn), n_grid=12, linear=linear)
+        zs, _ = smooth_station_search(F, S, bt, len(zn), n_grid=APICAL_STATION_GRID, linear=linear)
         if len(zs) != len(zn):
             continue
         for k, z in zip(zn, zs):
             p[k] = float(z)
-        for j, z in [(int(k[2:]), z) for k, z in zip(zn, zs)] + [(0, 0.3)]:
-            p[f"width_{j}"] = 2 * float(F.at(min(z, H - 0.3)))
-            p[f"depth_{j}"] = 2 * float(S.at(min(z, H - 0.3)))
+        for j, z in [(int(k[2:]), z) for k, z in zip(zn, zs)] + [(0, END_PROFILE_MM)]:
+            p[f"width_{j}"] = 2 * float(F.at(min(z, H - END_PROFILE_MM)))
+            p[f"depth_{j}"] = 2 * float(S.at(min(z, H - END_PROFILE_MM)))
         p[f"width_{len(zn) + 1}"], p[f"depth_{len(zn) + 1}"] = 2 * top_half(F, bt), 2 * top_half(S, bt)
         if rotational:
             p = arch.circular(p)

@@ -8,6 +8,19 @@ import numpy as np
 from pipeline.measure.config import MeasureConfig
 from pipeline.measure.silhouette import Profile
 
+#: A rim band is at most this share of the product's height tall (and at most ``rim_max_mm``).
+RIM_BAND_SHARE = 0.15
+#: The wall's radius is read below the band, down to this many band heights under the top.
+RIM_WALL_BANDS = 2.5
+#: Fewest profile rows in the band and under it to look for a rim.
+RIM_MIN_ROWS = 5
+#: The crest falls again before the top edge by at least this share of ``rim_min_mm``.
+RIM_CREST_FALL = 0.25
+#: A rim band shallower than this (mm) is no rim.
+RIM_MIN_DEPTH_MM = 1.0
+#: The lid inside a rim is at least this share of the wall's radius.
+RIM_MIN_LID_SHARE = 0.2
+
 
 def top_rim(F: Profile, S: Profile | None, cfg: MeasureConfig) -> dict[str, float] | None:
     """A rolled rim round the top of a rotational product (a can's double seam): a band at the
@@ -20,10 +33,10 @@ def top_rim(F: Profile, S: Profile | None, cfg: MeasureConfig) -> dict[str, floa
         r = 0.5 * (r + S.at(F.z))
     z = F.z - F.z_bottom
     H = F.height
-    band_max = min(cfg.rim_max_mm, 0.15 * H)
-    below = (z > H - 2.5 * band_max) & (z < H - band_max)
+    band_max = min(cfg.rim_max_mm, RIM_BAND_SHARE * H)
+    below = (z > H - RIM_WALL_BANDS * band_max) & (z < H - band_max)
     top = z > H - band_max
-    if below.sum() < 5 or top.sum() < 5:
+    if below.sum() < RIM_MIN_ROWS or top.sum() < RIM_MIN_ROWS:
         return None
     wall = float(np.median(r[below]))
     rt, zt = r[top], z[top]
@@ -33,15 +46,15 @@ def top_rim(F: Profile, S: Profile | None, cfg: MeasureConfig) -> dict[str, floa
         return None
     # the crest must fall again before the top edge (a flared or widening top does not)
     end = rt[zt > zt[k]]
-    if end.size < 2 or crest - float(np.min(end[:-1])) < 0.25 * cfg.rim_min_mm:
+    if end.size < 2 or crest - float(np.min(end[:-1])) < RIM_CREST_FALL * cfg.rim_min_mm:
         return None
     out = np.flatnonzero(r[:np.flatnonzero(top)[0] + k] <= wall + 0.5 * (crest - wall))
     z0 = float(z[out[-1]]) if out.size else H - band_max
     depth = H - z0
-    if depth < 1.0 or depth >= band_max:
+    if depth < RIM_MIN_DEPTH_MM or depth >= band_max:
         return None
     inner = wall - (crest - wall)
-    if inner <= 0.2 * wall:
+    if inner <= RIM_MIN_LID_SHARE * wall:
         return None
     return {"wall_radius_mm": wall, "crest_radius_mm": crest, "inner_radius_mm": inner, "depth_mm": depth}
 
