@@ -37,13 +37,10 @@ OURS = frozenset(ALLOWED) | frozenset(NOT_IMPORTED)
 
 #: imports (importer, imported) that closed a cycle among a package's modules before this test,
 #: each to be taken out of here when its cycle is broken (the test fails once one closes none, so
-#: that the list never outlives its cycles)
+#: that the list never outlives its cycles); none is left: no package's modules import each other
+#: in a cycle
 KNOWN_CYCLE_EDGES: dict[str, frozenset[tuple[str, str]]] = {
-    "pipeline": frozenset({
-        # pipeline.measure's functions import choice (load_choice, out_of_range), and choice's
-        # out_of_range imports pipeline.measure._check_ranges back
-        ("pipeline.measure.choice", "pipeline.measure"),
-    }),
+    "pipeline": frozenset(),
     "training": frozenset(),
 }
 

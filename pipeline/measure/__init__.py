@@ -60,7 +60,6 @@ from pipeline.measure.choose import (NESTED_MARGIN_MM, NESTED_TOLERANCE, NESTED_
 from pipeline.measure.config import MeasureConfig
 from pipeline.measure.errors import CutOffError, EmptyViewError, MeasureError, UnmeasurableError
 from pipeline.measure.pool import measure_candidates, measure_candidates_pruned
-from pipeline.measure.ranges import check_ranges as _check_ranges  # noqa: F401 - choice.out_of_range's
 from pipeline.measure.rims import recessed_lid, top_rim
 from pipeline.measure.roof import roof_start
 from pipeline.measure.stage import STAGE, measure_views

@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.measure.ranges import check_ranges
+
 CHOICE_PATH = Path(__file__).with_name("choice.json")
 
 #: The features of one candidate, in the order of the weights.
@@ -54,11 +56,10 @@ def out_of_range(code: str, params: dict[str, float]) -> tuple[int, int]:
     parameter out of range (a seal 7 mm thick, a bottle's shoulder taller than its body) says
     the archetype does not describe the product."""
     import catalog
-    from pipeline.measure import _check_ranges
 
     arch = catalog.get(code)
     try:
-        bad = _check_ranges(arch, {p.name: float(params[p.name]) for p in arch.params})
+        bad = check_ranges(arch, {p.name: float(params[p.name]) for p in arch.params})
     except KeyError:  # parameters of another archetype: all out
         return len(arch.params), 0
     sizes = {p.name for p in arch.params if SIZE_NAME.match(p.name)}
