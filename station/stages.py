@@ -367,12 +367,10 @@ def _amend_stage(stage_dir: Path, results: dict[str, Any], warnings: list[str]) 
 
 
 def model_stage(job_dir: Path, settings: Any) -> None:
-    """Builds the model from the measurements, with the operator's parameters where given (the
-    model's ``stage.json`` records them as ``results.operator_parameters``)."""
-    import shutil
-
+    """Builds the model from the measurements, with the operator's parameters where given
+    (`applicable_overrides`; the model's ``stage.json`` records them as
+    ``results.operator_parameters``); an override left out is a warning and needs review."""
     from pipeline.model import ModelConfig, build_model
-    from pipeline.stage import write_json
 
     measured = _results(job_dir, "measure")
     if measured.get("skipped"):
@@ -384,30 +382,8 @@ def model_stage(job_dir: Path, settings: Any) -> None:
     cfg = _config(ModelConfig, settings, "model")
     doc = read_doc(job_dir / "measure" / "measurements.json")
     params, dropped = applicable_overrides(job_dir, doc)
-    if not params:
-        build_model(job_dir, cfg)
-        _amend_stage(job_dir / "model", {"needs_review": True} if dropped else {}, dropped)
-        return
-    # the builder reads job/measure/measurements.json: give it the overridden parameters in a
-    # shadow job folder, then move the model folder it writes into place
-    shadow = job_dir / ".override"
-    shutil.rmtree(shadow, ignore_errors=True)
-    (shadow / "measure").mkdir(parents=True)
-    try:
-        doc["parameters"] = {**doc.get("parameters", {}), **params}
-        doc.pop("profile", None)          # a revolved profile would ignore the parameters
-        doc["overridden"] = sorted(params)
-        write_json(shadow / "measure" / "measurements.json", doc)
-        shutil.copy(job_dir / "measure" / "stage.json", shadow / "measure" / "stage.json")
-        if (job_dir / "views").is_dir():
-            (shadow / "views").symlink_to((job_dir / "views").resolve(), target_is_directory=True)
-        build_model(shadow, cfg)
-        shutil.rmtree(job_dir / "model", ignore_errors=True)
-        (shadow / "model").rename(job_dir / "model")
-    finally:
-        shutil.rmtree(shadow, ignore_errors=True)
-    _amend_stage(job_dir / "model", {"operator_parameters": params, **({"needs_review": True} if dropped else {})},
-                 dropped)
+    build_model(job_dir, cfg, parameters=params or None)
+    _amend_stage(job_dir / "model", {"needs_review": True} if dropped else {}, dropped)
 
 
 def validate_stage(job_dir: Path, settings: Any) -> None:

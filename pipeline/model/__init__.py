@@ -3,6 +3,7 @@
 
     from pipeline.model import ModelConfig, build_model
     result = build_model(Path("job"))    # reads job/measure/ (and job/views/), writes job/model/
+    result = build_model(Path("job"), parameters={"height": 150.0})   # that value for the measured one
 
 Outputs under ``job/model/``: ``model.step`` (mm, Z up, product frame), ``model.glb`` (glTF:
 metres, Y up), ``model.stl`` (mm), ``model.obj`` (quad-dominant, mm), ``params.json``,
@@ -196,9 +197,17 @@ def write_glb(mesh: trimesh.Trimesh, path: Path, metadata: dict | None = None) -
     return len(data)
 
 
-def build_model(job_dir: Path, config: ModelConfig | None = None) -> dict[str, Any]:
+def build_model(job_dir: Path, config: ModelConfig | None = None,
+                parameters: dict[str, float] | None = None) -> dict[str, Any]:
     """Run the modeling stage on ``job_dir/measure`` (and the pose from ``job_dir/views``);
-    writes ``job_dir/model``. Returns the model.json document."""
+    writes ``job_dir/model``. Returns the model.json document.
+
+    ``parameters`` (name -> value; an operator's, checked by the caller against the measured
+    archetype's parameters) replace the measured values of those names: the model is then built
+    from the parameters, never from the revolved profile (which would ignore them), and the
+    measure stage's other candidates are not tried (the values are the measured archetype's).
+    They are recorded in the stage's ``inputs``, as ``results.operator_parameters`` and, their
+    names, as model.json's ``overridden``."""
     cfg = config or ModelConfig()
     job_dir = Path(job_dir)
     read_stage(job_dir, "measure")
@@ -206,6 +215,10 @@ def build_model(job_dir: Path, config: ModelConfig | None = None) -> dict[str, A
     if not mpath.is_file():
         raise StageInputError(f"{mpath} is missing: the measure stage did not write it")
     doc = json.loads(mpath.read_text())
+    given = {k: float(v) for k, v in (parameters or {}).items()}
+    if given:
+        doc["parameters"] = {**doc.get("parameters", {}), **given}
+        doc.pop("profile", None)          # a revolved profile would ignore the parameters
     pose = np.eye(4)
     vj = job_dir / "views" / "views.json"
     if vj.is_file():
@@ -216,9 +229,12 @@ def build_model(job_dir: Path, config: ModelConfig | None = None) -> dict[str, A
     shift = np.eye(4)
     shift[:2, 3] = off
     pose = pose @ shift
-    with open_stage(job_dir, STAGE, inputs={"measurements": str(mpath), "views": str(vj)}, config=cfg) as st:
+    inputs: dict[str, Any] = {"measurements": str(mpath), "views": str(vj)}
+    if given:
+        inputs["parameters"] = given
+    with open_stage(job_dir, STAGE, inputs=inputs, config=cfg) as st:
         with st.timed("build"):
-            others = _other_candidates(job_dir, doc.get("archetype"))
+            others = [] if given else _other_candidates(job_dir, doc.get("archetype"))
             model, notes, built = model_with_fallbacks(doc, others, cfg.step)
             mesh = model.mesh
         if built is not doc:
@@ -246,8 +262,12 @@ def build_model(job_dir: Path, config: ModelConfig | None = None) -> dict[str, A
                      "bytes": int((st.dir / "model.glb").stat().st_size), "watertight": bool(mesh.is_watertight)},
             "warnings": list(st.warnings),
         }
+        if given:
+            out["overridden"] = sorted(given)     # the parameters built from the given values
         write_json(st.dir / "model.json", out)
         st.outputs.update({k: p.name for k, p in paths.items()})
         st.outputs["model"] = "model.json"
         st.results.update({"pose_in_rig": pose.tolist(), "mesh": out["mesh"], "lods": lods})
+        if given:
+            st.results["operator_parameters"] = given
     return out

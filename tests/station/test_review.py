@@ -118,6 +118,44 @@ def test_the_report_says_what_the_model_was_built_from(station):
     assert built["operator_parameters"] == {"height": 150.0}
 
 
+def test_a_remodel_with_overrides_builds_from_the_given_values_in_the_job_folder(station, monkeypatch):
+    import pipeline.model as M
+    from pipeline.stage import write_json
+
+    job = make_job(station, measured={"height": 400.0, "squareness": 2.0, "width_0": 80.0, "depth_0": 80.0})
+    jid, c, folder = job["id"], station.client, _folder(station, job["id"])
+    # measured as a rotational product whose revolved profile is 400 mm tall: the override must
+    # not be lost to the profile
+    doc = json.loads((folder / "measure" / "measurements.json").read_text())
+    doc.update(rotational=True, profile=[[40.0, 0.0], [40.0, 400.0]])
+    (folder / "measure" / "measurements.json").write_text(json.dumps(doc))
+    calls = []
+    build = M.build_model
+
+    def spy(job_dir, config=None, parameters=None):
+        calls.append((Path(job_dir), sorted(p.name for p in Path(job_dir).iterdir()), parameters))
+        return build(job_dir, config, parameters=parameters)
+
+    monkeypatch.setattr(M, "build_model", spy)
+    assert c.post(f"/api/v1/jobs/{jid}/override", json={"parameters": {"height": 150}}).status_code == 200
+    job = run_queued(station, jid)
+    assert job["state"] in ("done", "needs_review"), job["error"]
+    # the builder ran on the stage's own folder, given the values: no shadow job folder
+    assert len(calls) == 1 and calls[0][2] == {"height": 150.0}, calls
+    run_dir, entries, _ = calls[0]
+    assert ".override" not in entries and run_dir.parent == folder and run_dir.name.startswith(".model.tmp-")
+    assert not list(folder.rglob(".override"))
+    model = json.loads((folder / "model" / "model.json").read_text())
+    assert model["parameters"]["height"] == pytest.approx(150.0, abs=0.01) and "profile_points" not in model["parameters"]
+    assert model["overridden"] == ["height"]
+    mesh = trimesh.load(folder / "model" / "model.stl", force="mesh")
+    assert mesh.extents[2] == pytest.approx(150.0, abs=0.01)
+    st = json.loads((folder / "model" / "stage.json").read_text())
+    assert st["results"]["operator_parameters"] == {"height": 150.0} and st["inputs"]["parameters"] == {"height": 150.0}
+    assert job["report"]["parameters"]["height"] == 150.0 and job["report"]["parameter_sources"]["height"] == "operator"
+    assert job["report"]["model_from"] == "parameters"
+
+
 def test_candidates_are_named_with_probability_and_fit_and_the_choice_says_why(station):
     job = make_job(station, measured=OUT_OF_RANGE, classified=CLASSIFIED, fits=FITS, choice_p=0.7,
                    confidence={"family": 0.9, "archetype": 0.55})
