@@ -91,17 +91,15 @@ def true_fit(job: Path, code: str, truth_mesh: Path) -> dict:
 def remeasure(job: Path) -> dict:
     """The chain again from the measure stage on a job whose views and classification are kept
     (the measurement, the candidate choice or the model changed): the job's new report."""
-    from types import SimpleNamespace
-
     from pipeline.stage import write_json
-    from station.stages import STAGES, compose_report
+    from station.stages import STAGES, PipelineOptions, compose_report
 
     names = [st.name for st in STAGES]
     later = STAGES[names.index("measure"):]
     for st in later:
         shutil.rmtree(job / st.name, ignore_errors=True)
     (job / "report.json").unlink(missing_ok=True)
-    settings = SimpleNamespace(pipeline={})
+    settings = PipelineOptions()
     for st in later:
         st.run(job, settings)
     report = compose_report(job, STAGES[1:])

@@ -19,7 +19,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -28,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def run(job: Path, prune: bool, scratch: Path) -> tuple[float, int, str]:
     """(stage seconds, candidates measured, archetype chosen) of the measure stage on a copy of ``job``."""
-    from station.stages import measure_stage
+    from station.stages import PipelineOptions, measure_stage
 
     j = scratch / ("pruned" if prune else "every")
     shutil.rmtree(j, ignore_errors=True)
@@ -36,7 +35,7 @@ def run(job: Path, prune: bool, scratch: Path) -> tuple[float, int, str]:
     for d in ("views", "classify"):
         (j / d).symlink_to((job / d).resolve(), target_is_directory=True)
     t0 = time.perf_counter()
-    measure_stage(j, SimpleNamespace(pipeline={"measure": {"prune_candidates": prune}}))
+    measure_stage(j, PipelineOptions({"measure": {"prune_candidates": prune}}))
     dt = time.perf_counter() - t0
     res = json.loads((j / "measure" / "stage.json").read_text()).get("results") or {}
     fits = res.get("candidates") or []

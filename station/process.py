@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any, Callable
 
 from pipeline.errors import PipelineError
 from station.errors import StationError
-from station.stages import stage_failure
+from station.stages import PipelineOptions, stage_failure
 
 MODES = ("calibrated", "sfm")
 
@@ -84,7 +83,7 @@ def process_capture(capture_dir: Path, job_dir: Path, mode: str | None = "calibr
     if archetype is not None:
         write_json(job_dir / "overrides.json", {"archetype": archetype})
     pipeline.setdefault("reconstruct", {})["mode"] = mode
-    settings = SimpleNamespace(pipeline=pipeline)
+    settings = PipelineOptions(pipeline)
     stages = [s for s in STAGES if s.name != "capture"]
     if not finished(job_dir, "model"):
         preload_cad_kernel()

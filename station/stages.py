@@ -4,16 +4,19 @@ Job folder (``<data_dir>/jobs/<id>``)::
 
     capture/           the capture folder (images/, rig.json, capture.json) + stage.json
     reconstruct/ ...   one folder per stage, each with its stage.json (pipeline.stage)
-    overrides.json     operator's archetype / parameter overrides (read by the model stage)
+    overrides.json     operator's archetype / parameter overrides (read by the measure and model stages)
     report.json        the job's report (DESIGN.md), written when the last stage finished
 
 A stage is a function ``stage(job_dir: Path, settings) -> None`` that writes
-``job_dir/<name>/`` and its ``stage.json`` (atomically: `pipeline.stage.open_stage`). A stage
-is finished when its folder holds a complete ``stage.json``; a job resumes at the first
-stage that is not. ``STAGES`` below is the one list to extend when a stage is added. The
-station's workers give a stage a private run folder as ``job_dir`` (`open_run`: the job's
-entries linked in) and move what it wrote into the job folder while they own the job
-(`commit_run`).
+``job_dir/<name>/`` and its ``stage.json`` (atomically: `pipeline.stage.open_stage`); its
+``settings`` are the service's (`station.config.Settings`) or, for the processing stages, the
+pipeline's options alone (`PipelineOptions`). Its inputs are the job folder's files and the
+arguments it is called with: nothing is rewritten for it (the operator's parameters reach the
+model builder as an argument, `model_stage`). A stage is finished when its folder holds a
+complete ``stage.json``; a job resumes at the first stage that is not. ``STAGES`` below is the
+one list to extend when a stage is added. The station's workers give a stage a private run
+folder as ``job_dir`` (`open_run`: the job's entries linked in) and move what it wrote into the
+job folder while they own the job (`commit_run`).
 """
 from __future__ import annotations
 
@@ -21,13 +24,29 @@ import json
 import math
 import re
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Union
 
 from pipeline.errors import PipelineError
 
+if TYPE_CHECKING:
+    from station.config import Settings
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """The settings a processing stage reads: the ``[pipeline.<stage>]`` tables (stage name ->
+    its options, checked by the stage's config class). `station.config.Settings` carries the
+    same ``pipeline`` attribute, so the service passes its settings; `station process`, the
+    benchmarks and `check_pipeline` pass these."""
+
+    pipeline: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+#: What a stage function takes as its settings: the service's, or the pipeline's options alone
+#: (the capture stage needs the service's: the rig and the data folder).
+StageSettings = Union["Settings", PipelineOptions]
 StageFn = Callable[[Path, Any], None]
 
 #: Packages whose errors are the station's own: their message is the reason, no traceback.
@@ -108,11 +127,12 @@ def first_unfinished(job_dir: Path, stages: list[Stage]) -> str | None:
     return None
 
 
-def stage_options(settings: Any, name: str) -> dict[str, Any]:
+def stage_options(settings: StageSettings, name: str) -> dict[str, Any]:
+    """The options of ``[pipeline.<name>]`` in ``settings`` ({} where none are given)."""
     return dict((getattr(settings, "pipeline", None) or {}).get(name, {}))
 
 
-def _config(cls, settings: Any, name: str):
+def _config(cls, settings: StageSettings, name: str):
     from pipeline.errors import ConfigError
     from station.errors import SettingsError
 
@@ -141,8 +161,7 @@ def check_pipeline(pipeline: dict[str, Any] | None, stages: list[Stage] | None =
     for st in stages:
         if st.name in pipeline and st.config:
             mod, cls = st.config.split(":")
-            out[st.name] = _config(getattr(importlib.import_module(mod), cls), SimpleNamespace(pipeline=pipeline),
-                                   st.name)
+            out[st.name] = _config(getattr(importlib.import_module(mod), cls), PipelineOptions(pipeline), st.name)
     return out
 
 
@@ -269,26 +288,26 @@ def clear_leftovers(job_dir: Path, names: list[str], generation: int, idle_s: fl
 
 
 # ---------------------------------------------------------------------- pipeline stages
-def capture_stage(job_dir: Path, settings: Any) -> None:
+def capture_stage(job_dir: Path, settings: "Settings") -> None:
     """Takes the capture on the rig (see `station.rig`); run by the capture worker."""
     from station.rig import capture_job
 
     capture_job(job_dir, settings)
 
 
-def reconstruct_stage(job_dir: Path, settings: Any) -> None:
+def reconstruct_stage(job_dir: Path, settings: StageSettings) -> None:
     from pipeline.reconstruct import ReconstructConfig, reconstruct
 
     reconstruct(job_dir / "capture", job_dir, _config(ReconstructConfig, settings, "reconstruct"))
 
 
-def views_stage(job_dir: Path, settings: Any) -> None:
+def views_stage(job_dir: Path, settings: StageSettings) -> None:
     from pipeline.views import ViewsConfig, make_views
 
     make_views(job_dir, _config(ViewsConfig, settings, "views"), capture_dir=job_dir / "capture")
 
 
-def classify_stage(job_dir: Path, settings: Any) -> None:
+def classify_stage(job_dir: Path, settings: StageSettings) -> None:
     from pipeline.classify import ClassifyConfig, classify
 
     classify(job_dir, _config(ClassifyConfig, settings, "classify"))
@@ -312,7 +331,7 @@ def _results(job_dir: Path, name: str) -> dict[str, Any]:
     return read_doc(Path(job_dir) / name / "stage.json").get("results") or {}
 
 
-def measure_stage(job_dir: Path, settings: Any) -> None:
+def measure_stage(job_dir: Path, settings: StageSettings) -> None:
     """Measures the classified archetype (or the operator's, from ``overrides.json``)."""
     from pipeline.measure import MeasureConfig, measure_views
 
@@ -366,7 +385,7 @@ def _amend_stage(stage_dir: Path, results: dict[str, Any], warnings: list[str]) 
     write_json(path, doc)
 
 
-def model_stage(job_dir: Path, settings: Any) -> None:
+def model_stage(job_dir: Path, settings: StageSettings) -> None:
     """Builds the model from the measurements, with the operator's parameters where given
     (`applicable_overrides`; the model's ``stage.json`` records them as
     ``results.operator_parameters``); an override left out is a warning and needs review."""
@@ -386,7 +405,7 @@ def model_stage(job_dir: Path, settings: Any) -> None:
     _amend_stage(job_dir / "model", {"needs_review": True} if dropped else {}, dropped)
 
 
-def validate_stage(job_dir: Path, settings: Any) -> None:
+def validate_stage(job_dir: Path, settings: StageSettings) -> None:
     """Compares the model with the ground truth where the capture has one (simulated rig)."""
     from pipeline.validate import ValidateConfig, validate
 

@@ -158,7 +158,7 @@ def test_a_product_no_candidate_fits_is_not_catalogable_and_gets_no_model(job_fa
     closest archetype and the job goes to review."""
     from pipeline.measure import MeasureConfig, measure_views
     from pipeline.stage import write_json
-    from station.stages import STAGES, compose_report, model_stage
+    from station.stages import STAGES, PipelineOptions, compose_report, model_stage
 
     job, _, _ = job_factory("040301", seed=3)
     cands = [{"archetype": "040301", "p": 0.9}, {"archetype": "040401", "p": 0.1}]
@@ -172,7 +172,7 @@ def test_a_product_no_candidate_fits_is_not_catalogable_and_gets_no_model(job_fa
     assert (job / "measure" / "measurements.json").is_file()
     (job / "classify").mkdir(exist_ok=True)
     write_json(job / "classify" / "stage.json", {"stage": "classify", "results": {"catalogable": True, "archetype": "040301"}})
-    model_stage(job, type("S", (), {"pipeline": {}})())
+    model_stage(job, PipelineOptions())
     assert json.loads((job / "model" / "stage.json").read_text())["results"]["skipped"].startswith("no archetype")
     assert not (job / "model" / "model.stl").exists()
     rep = compose_report(job, STAGES[1:])
