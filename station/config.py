@@ -86,8 +86,9 @@ class Settings(BaseSettings):
                              "that reason instead of being run again.")
     poll_s: float = Field(0.5, gt=0, description="How often idle workers and the live feed look for changes, s.")
     health_s: float = Field(10.0, gt=0, description="How often the capture worker checks the devices when idle, s.")
-    review_confidence: float = Field(0.6, ge=0, le=1, description="Jobs classified with less confidence go "
-                                     "to needs_review.")
+    review_confidence: float = Field(0.6, ge=0, le=1, description="Jobs whose catalogable decision the classifier "
+                                     "made with less confidence go to needs_review (whatever the stages say; the "
+                                     "first and second levels are weighed by the measure stage's review).")
     stages: str = Field("station.stages:STAGES", description="module:attribute of the ordered stage list.")
     calibration: Path | None = Field(None, description="rig.json of the real rig (from `station rig calibrate`).")
     capture_angles_deg: list[float] | None = Field(None, description="Turntable positions of a real-rig "

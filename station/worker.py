@@ -442,8 +442,12 @@ class Worker:
         if report.get("written_by") == "station":
             write_json(job_dir / "report.json", report)
         conf = _min_confidence(report)
+        # the stages decide the review (a catalogable product's first and second levels are
+        # weighed by the measure stage's calibrated review); the station's floor is on the
+        # catalogable decision alone
+        cat = (report.get("confidence") or {}).get("catalogable") if isinstance(report.get("confidence"), dict) else None
         review = (report.get("catalogable") is False or bool(report.get("needs_review"))
-                  or (conf is not None and conf < self.settings.review_confidence))
+                  or (isinstance(cat, (int, float)) and cat < self.settings.review_confidence))
         if not self.store.release(job_id, gen, state="needs_review" if review else "done", next_stage=None, stage=None,
                                   archetype=report.get("archetype"), confidence=conf, timings=timings, crashes=0,
                                   finished_at=time.time()):

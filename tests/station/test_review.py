@@ -228,3 +228,20 @@ def test_reasons_name_paths_relative_to_the_job_folder(station):
     assert stage_failure("reconstruct", exc).record["message"] == "FileNotFoundError: [Errno 2] No such file: 'capture/rig.json'"
     assert relative_paths(f"in {folder}.") == "in the job folder."
     assert relative_paths("/usr/lib/python3/x.py") == "/usr/lib/python3/x.py"
+
+
+def test_the_service_floor_on_confidence_reads_the_catalogable_decision_alone(tmp_path, product_mesh, monkeypatch):
+    """A catalogable product's first and second levels are the measure stage's to weigh: the
+    worker's review_confidence floor sends a job to review on the catalogable decision alone."""
+    from tests.station.conftest import Station
+
+    for var in ("STATION_TOKEN", "STATION_HOST", "STATION_DATA_DIR", "STATION_DATABASE_URL"):
+        monkeypatch.delenv(var, raising=False)
+    st = Station(review_settings(tmp_path, product_mesh, review_confidence=0.9))
+    try:
+        sure = make_job(st, sku="SURE", confidence={"catalogable": 0.99, "first_level": 0.85, "second_level": 0.85})
+        unsure = make_job(st, sku="UNSURE", confidence={"catalogable": 0.85, "first_level": 0.99, "second_level": 0.99})
+        assert sure["state"] == "done", sure
+        assert unsure["state"] == "needs_review", unsure
+    finally:
+        st.close()
