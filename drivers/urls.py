@@ -1,4 +1,4 @@
-"""Device addresses as URLs (DESIGN.md, configuration).
+"""Device addresses as URLs (deploy/README.md, Configuration).
 
 - Modbus: ``modbus+tcp://host:port/unit`` (port defaults to 502, unit to 1) and
   ``modbus+rtu:///dev/ttyUSB0?baud=19200&unit=1`` (also ``parity``, ``stopbits``).

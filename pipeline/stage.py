@@ -2,7 +2,7 @@
 
 A stage is a function of typed inputs (paths and a config dataclass) to outputs written
 under the job folder, with a ``stage.json`` beside them holding the inputs, the config,
-the timings and the warnings (DESIGN.md). A stage never leaves a half-written folder:
+the timings and the warnings (docs/architecture.md, The stage contract). A stage never leaves a half-written folder:
 it writes into a temporary sibling folder and renames it into place when it finishes.
 
     with open_stage(job_dir, "reconstruct", inputs={"capture": str(capture)}, config=cfg) as st:

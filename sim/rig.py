@@ -1,6 +1,6 @@
 """Rig geometry as data: cameras, turntable, product plate with coded targets, lights.
 
-Frames and units follow DESIGN.md: millimetres; the rig frame is fixed to the product plate
+Frames and units follow docs/architecture.md (Units and frames): millimetres; the rig frame is fixed to the product plate
 (origin at the plate centre, Z up, plate top at z = 0) and turns with the turntable; cameras use
 the OpenCV convention (x right, y down, z forward) and ``x_cam = R @ X + t`` maps rig-frame points
 at turntable angle 0 to camera coordinates. At turntable angle ``a`` (counter-clockwise seen from

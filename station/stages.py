@@ -5,7 +5,7 @@ Job folder (``<data_dir>/jobs/<id>``)::
     capture/           the capture folder (images/, rig.json, capture.json) + stage.json
     reconstruct/ ...   one folder per stage, each with its stage.json (pipeline.stage)
     overrides.json     operator's archetype / parameter overrides (read by the measure and model stages)
-    report.json        the job's report (DESIGN.md), written when the last stage finished
+    report.json        the job's report (docs/architecture.md), written when the last stage finished
 
 A stage is a function ``stage(job_dir: Path, settings) -> None`` that writes
 ``job_dir/<name>/`` and its ``stage.json`` (atomically: `pipeline.stage.open_stage`); its

@@ -37,7 +37,7 @@ STAGE = "views"
 _H = float(np.sqrt(0.5))
 
 #: name -> (look direction, image right, image down), product frame. Front looks along +Y
-#: (front face toward -Y), the right view along -X (DESIGN.md's side view).
+#: (front face toward -Y), the right view along -X (docs/architecture.md, Units and frames).
 VIEW_AXES: dict[str, tuple[tuple[float, float, float], ...]] = {
     "front": ((0, 1, 0), (1, 0, 0), (0, 0, -1)),
     "rear": ((0, -1, 0), (-1, 0, 0), (0, 0, -1)),

@@ -1,4 +1,4 @@
-"""The `station` command line (DESIGN.md, command line).
+"""The `station` command line (README.md, Command line).
 
 Exit codes: 0 success, 2 bad input (the message names what was wrong), 3 product not
 catalogable (outputs still written), 1 any other failure.

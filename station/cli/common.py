@@ -1,4 +1,4 @@
-"""Exit codes and error reporting shared by every command (DESIGN.md, command line)."""
+"""Exit codes and error reporting shared by every command (README.md, Command line)."""
 from __future__ import annotations
 
 import json
