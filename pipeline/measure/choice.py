@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.measure.errors import ModelFileError
+
 from pipeline.measure.ranges import check_ranges
 
 CHOICE_PATH = Path(__file__).with_name("choice.json")
@@ -135,7 +137,7 @@ class ChoiceModel:
 
 def load_choice(path: Path | str | None = None) -> ChoiceModel | None:
     """The shipped (``path`` None or empty) or given choice model; None where the file is
-    missing. A file that is not a choice model raises ValueError naming it."""
+    missing. A file that is not a choice model raises ModelFileError naming it."""
     path = Path(path) if path else CHOICE_PATH
     try:
         stamp = path.stat().st_mtime_ns
@@ -151,12 +153,12 @@ def _load(path: str, stamp: int) -> ChoiceModel | None:
     except FileNotFoundError:
         return None
     except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a candidate-choice model ({exc})") from None
+        raise ModelFileError(f"{path}: not a candidate-choice model ({exc})") from None
     if not isinstance(doc, dict) or list(doc.get("features") or []) != list(FEATURES):
-        raise ValueError(f"{path}: expected the features {list(FEATURES)}, got {doc.get('features') if isinstance(doc, dict) else doc!r}")
+        raise ModelFileError(f"{path}: expected the features {list(FEATURES)}, got {doc.get('features') if isinstance(doc, dict) else doc!r}")
     w = np.asarray(doc.get("weights"), float)
     if w.shape != (len(FEATURES),) or not np.all(np.isfinite(w)):
-        raise ValueError(f"{path}: expected {len(FEATURES)} finite weights")
+        raise ModelFileError(f"{path}: expected {len(FEATURES)} finite weights")
     return ChoiceModel(w, doc)
 
 

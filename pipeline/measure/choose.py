@@ -53,13 +53,23 @@ def candidate_scores(fits: list[dict[str, Any]], cfg: MeasureConfig) -> dict[int
     """Candidate index -> score under ``cfg.choice``, for the candidates the choice considers."""
     ok = [i for i, f in enumerate(fits) if "rms_mm" in f and not f.get("error")]
     if cfg.choice == "calibrated":
-        from pipeline.measure.choice import load_choice
-
-        model = load_choice(cfg.choice_file)
-        if model is not None:
-            sc = model.scores(fits)
-            return {i: sc[i] for i in ok if sc[i] is not None}
+        model = _choice_model(cfg)
+        sc = model.scores(fits)
+        return {i: sc[i] for i in ok if sc[i] is not None}
     return _legacy_scores(fits, ok, cfg)
+
+
+def _choice_model(cfg: MeasureConfig):
+    """The calibrated choice's model; a missing file is an error that names it, never a silent
+    fall back to the hand-set weights."""
+    from pipeline.measure.choice import CHOICE_PATH, load_choice
+    from pipeline.measure.errors import ModelFileError
+
+    model = load_choice(cfg.choice_file)
+    if model is None:
+        raise ModelFileError(f"the calibrated choice's model {cfg.choice_file or CHOICE_PATH} is missing "
+                             "(set choice = 'weighted' for the hand-set weights)")
+    return model
 
 
 def _profile_rms(fit: dict[str, Any]) -> float:
@@ -159,11 +169,9 @@ def choice_probability(fits: list[dict[str, Any]], k: int, cfg: MeasureConfig) -
     without the calibrated choice."""
     import math
 
-    from pipeline.measure.choice import load_choice
-
-    model = load_choice(cfg.choice_file) if cfg.choice == "calibrated" else None
-    if model is None:
+    if cfg.choice != "calibrated":
         return None
+    model = _choice_model(cfg)
     sc = model.scores(fits)
     if sc[k] is None:
         return None

@@ -4,6 +4,7 @@ MeasureError
  +-- EmptyViewError      a view holds no product (empty plate)
  +-- CutOffError         the product touches the border of a view: part of it is not seen
  +-- UnmeasurableError   the archetype's parameters cannot be read from these views
+ +-- ModelFileError      the candidate choice's or the review's fitted model is missing or malformed
 """
 from __future__ import annotations
 
@@ -24,3 +25,7 @@ class CutOffError(MeasureError):
 
 class UnmeasurableError(MeasureError):
     """The archetype's parameters cannot be measured from these views."""
+
+
+class ModelFileError(MeasureError, ValueError):
+    """A fitted model the stage needs (choice.json, review.json) is missing or not such a model."""

@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.measure.errors import ModelFileError
+
 from pipeline.measure.choice import LOG_FLOOR_MM, P_FLOOR
 from pipeline.measure.config import MeasureConfig
 
@@ -135,7 +137,7 @@ class ReviewModel:
 
 def load_review(path: Path | str | None = None) -> ReviewModel | None:
     """The shipped (``path`` None or empty) or given review model; None where the file is
-    missing. A file that is not a review model raises ValueError naming it."""
+    missing. A file that is not a review model raises ModelFileError naming it."""
     path = Path(path) if path else REVIEW_PATH
     try:
         stamp = path.stat().st_mtime_ns
@@ -151,18 +153,18 @@ def _load(path: str, stamp: int) -> ReviewModel | None:
     except FileNotFoundError:
         return None
     except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a review model ({exc})") from None
+        raise ModelFileError(f"{path}: not a review model ({exc})") from None
     if not isinstance(doc, dict) or list(doc.get("features") or []) != list(FEATURES):
-        raise ValueError(f"{path}: expected the features {list(FEATURES)}, got {doc.get('features') if isinstance(doc, dict) else doc!r}")
+        raise ModelFileError(f"{path}: expected the features {list(FEATURES)}, got {doc.get('features') if isinstance(doc, dict) else doc!r}")
     arrays = {}
     for key in ("weights", "mean", "scale"):
         a = np.asarray(doc.get(key), float)
         if a.shape != (len(FEATURES),) or not np.all(np.isfinite(a)) or (key == "scale" and np.any(a <= 0)):
-            raise ValueError(f"{path}: expected {len(FEATURES)} finite {key}" + (" above 0" if key == "scale" else ""))
+            raise ModelFileError(f"{path}: expected {len(FEATURES)} finite {key}" + (" above 0" if key == "scale" else ""))
         arrays[key] = a
     bias, thr = doc.get("bias"), doc.get("threshold")
     if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (bias, thr)) or not 0.0 < thr < 1.0:
-        raise ValueError(f"{path}: expected a finite bias and a threshold in (0, 1), got {bias!r} and {thr!r}")
+        raise ModelFileError(f"{path}: expected a finite bias and a threshold in (0, 1), got {bias!r} and {thr!r}")
     return ReviewModel(float(bias), arrays["weights"], arrays["mean"], arrays["scale"], float(thr), doc)
 
 

@@ -12,7 +12,7 @@ from typing import Any
 from pipeline.measure.candidate import measure_candidate
 from pipeline.measure.choose import candidate_order, choice_probability, choice_reason
 from pipeline.measure.config import MeasureConfig
-from pipeline.measure.errors import MeasureError
+from pipeline.measure.errors import MeasureError, ModelFileError
 from pipeline.measure.pool import measure_candidates_pruned
 from pipeline.measure.review import REVIEW_PATH, calibrated_review, load_review
 from pipeline.measure.silhouette import load_views
@@ -67,7 +67,7 @@ def measure_views(job_dir: Path, code: str, config: MeasureConfig | None = None,
                 st.results["choice_p"] = round(pk, 4)
             reviewer = load_review(cfg.review_file) if cfg.review == "calibrated" else None
             if cfg.review == "calibrated" and reviewer is None:
-                raise MeasureError(f"the calibrated review's model {cfg.review_file or REVIEW_PATH} is missing "
+                raise ModelFileError(f"the calibrated review's model {cfg.review_file or REVIEW_PATH} is missing "
                                    "(set review = 'rules' to review by the rules alone)")
             if reviewer is not None:
                 calibrated_review(doc, fits, k, pk, confidence, reviewer, cfg, st)

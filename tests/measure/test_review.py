@@ -181,3 +181,22 @@ def test_a_product_no_candidate_fits_is_not_catalogable_and_gets_no_model(job_fa
     # one given archetype (an operator's) is always modelled
     doc = measure_views(job, "040301", MeasureConfig(workers=1, no_fit_mm=0.01))
     assert doc.get("catalogable") is not False
+
+
+def test_a_missing_or_malformed_fitted_model_is_a_measure_error_naming_it(job_factory, tmp_path):
+    from pipeline.measure import MeasureConfig, measure_views
+    from pipeline.measure.errors import MeasureError, ModelFileError
+
+    job, _, _ = job_factory("040301", seed=3)
+    cands = [{"archetype": "040301", "p": 0.9}, {"archetype": "040401", "p": 0.1}]
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2")
+    for cfg, name in ((MeasureConfig(workers=1, choice_file=str(tmp_path / "gone.json")), "gone.json is missing"),
+                      (MeasureConfig(workers=1, choice_file=str(bad)), "bad.json: not a candidate-choice model"),
+                      (MeasureConfig(workers=1, review_file=str(bad)), "bad.json: not a review model")):
+        with pytest.raises(ModelFileError, match=name) as err:
+            measure_views(job, "040301", cfg, candidates=cands)
+        assert isinstance(err.value, MeasureError)
+    # the hand-set weights need no file
+    measure_views(job, "040301", MeasureConfig(workers=1, choice="weighted", choice_file=str(tmp_path / "gone.json")),
+                  candidates=cands)
