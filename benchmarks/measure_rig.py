@@ -88,14 +88,15 @@ def true_fit(job: Path, code: str, truth_mesh: Path) -> dict:
     return out
 
 
-def remeasure(job: Path) -> dict:
-    """The chain again from the measure stage on a job whose views and classification are kept
-    (the measurement, the candidate choice or the model changed): the job's new report."""
+def remeasure(job: Path, from_stage: str = "measure") -> dict:
+    """The chain again from ``from_stage`` (``measure``, or ``classify``) on a job whose views
+    (and classification) are kept (the measurement, the candidate choice, the review or the
+    model changed): the job's new report."""
     from pipeline.stage import write_json
     from station.stages import STAGES, PipelineOptions, compose_report
 
     names = [st.name for st in STAGES]
-    later = STAGES[names.index("measure"):]
+    later = STAGES[names.index(from_stage):]
     for st in later:
         shutil.rmtree(job / st.name, ignore_errors=True)
     (job / "report.json").unlink(missing_ok=True)
@@ -107,7 +108,8 @@ def remeasure(job: Path) -> dict:
     return report
 
 
-def run_product(root: Path, code: str, params: dict, seed: int, rig: str, again: bool = False) -> dict:
+def run_product(root: Path, code: str, params: dict, seed: int, rig: str, again: bool = False,
+                from_stage: str = "measure") -> dict:
     """Capture and process one product into ``root`` (with ``again``, from the measure stage on
     a product already run); its row (also written to row.json)."""
     from sim.capture import simulate_capture
@@ -119,7 +121,7 @@ def run_product(root: Path, code: str, params: dict, seed: int, rig: str, again:
     t0 = time.perf_counter()
     try:
         if again:
-            report = remeasure(job)
+            report = remeasure(job, from_stage)
         else:
             if not (cap / "capture.json").is_file():
                 shutil.rmtree(root, ignore_errors=True)
@@ -140,6 +142,8 @@ def run_product(root: Path, code: str, params: dict, seed: int, rig: str, again:
         except Exception as exc:  # noqa: BLE001
             row["true"] = {"error": f"{type(exc).__name__}: {exc}"}
     row["seconds"] = round(time.perf_counter() - t0, 3)
+    if again:
+        row["rerun"] = from_stage
     _drop_images(root)
     (root / "row.json").write_text(json.dumps(row, indent=1, default=float))
     return row
@@ -416,8 +420,11 @@ def main() -> None:
                     help="the review decision on the rows: the calibrated model and the rules the rows' chain applied")
     ap.add_argument("--refit-codes", default="",
                     help="comma-separated archetypes whose candidate entries (and true fits) are measured again in the kept rows")
+    ap.add_argument("--from-stage", default="measure", choices=("measure", "classify"),
+                    help="with --remeasure, the stage the chain runs again from")
     ap.add_argument("--remeasure", action="store_true",
-                    help="run the products already under --work again from the measure stage (their views kept)")
+                    help="run the products already under --work again from --from-stage (their views kept); a "
+                         "product already run again from there is skipped")
     a = ap.parse_args()
     from training.train import training_seeds
 
@@ -442,9 +449,9 @@ def main() -> None:
             if done:
                 rows.append({**_read(root / "row.json"), "_root": str(root)})
             continue
-        if a.remeasure and not (root / "job" / "classify" / "stage.json").is_file():
-            continue
-        r = run_product(root, code, params, seed, a.rig, again=a.remeasure)
+        if a.remeasure and (not done or _read(root / "row.json").get("rerun") == a.from_stage):
+            continue            # not run yet (or still running), or already run again from there
+        r = run_product(root, code, params, seed, a.rig, again=a.remeasure, from_stage=a.from_stage)
         rows.append({**r, "_root": str(root)})
         t = r.get("true", {})
         print(f"[{k + 1}/{len(items)}] {code}/{i}: chain {r.get('archetype') or r.get('error', '')[:60]}, "
