@@ -51,7 +51,7 @@ def product_mesh(kind: str, rng: np.random.Generator):
 
 def run_product(root: Path, kind: str, seed: int, rig: str, again: bool = False) -> dict:
     """Capture and process one product of ``kind`` into ``root`` (with ``again``, from the
-    measure stage on a product already run); its row (also row.json)."""
+    classify stage on a product already run); its row (also row.json)."""
     from sim.capture import simulate_capture
     from station.process import process_capture
     from station.rig import keep_frame
@@ -61,7 +61,7 @@ def run_product(root: Path, kind: str, seed: int, rig: str, again: bool = False)
     t0 = time.perf_counter()
     try:
         if again:
-            report = remeasure(job)
+            report = remeasure(job, "classify")
         elif not (cap / "capture.json").is_file():
             shutil.rmtree(root, ignore_errors=True)
             root.mkdir(parents=True)
@@ -138,7 +138,7 @@ def main() -> None:
     ap.add_argument("--docs", type=Path, default=None)
     ap.add_argument("--report-only", action="store_true", help="tabulate the rows already under --work")
     ap.add_argument("--remeasure", action="store_true",
-                    help="run the products already under --work again from the measure stage (their views kept)")
+                    help="run the products already under --work again from the classify stage (their views kept)")
     a = ap.parse_args()
     if a.seed in {s for t in (1, 2, 3) for s in training_seeds(t)}:
         sys.exit(f"--seed {a.seed}: a training seed; choose another")
