@@ -2,7 +2,8 @@
 
 A stage is a function of typed inputs (paths and a config dataclass) to outputs written
 under the job folder, with a ``stage.json`` beside them holding the inputs, the config,
-the timings and the warnings (docs/architecture.md, The stage contract). A stage never leaves a half-written folder:
+the timings, the warnings and the tuning constants of the stage's package that were in use
+(docs/architecture.md, The stage contract). A stage never leaves a half-written folder:
 it writes into a temporary sibling folder and renames it into place when it finishes.
 
     with open_stage(job_dir, "reconstruct", inputs={"capture": str(capture)}, config=cfg) as st:
@@ -14,9 +15,12 @@ it writes into a temporary sibling folder and renames it into place when it fini
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
+import re
 import shutil
+import sys
 import tempfile
 import time
 from contextlib import contextmanager
@@ -179,6 +183,70 @@ class StageRun:
             self.timings[key] = round(self.timings.get(key, 0.0) + time.perf_counter() - t0, 4)
 
 
+_CONSTANT = re.compile(r"^[A-Z][A-Z0-9_]*$")
+#: A tuning constant recorded in stage.json holds at most this many numbers.
+MAX_CONSTANT_SIZE = 32
+
+
+def _constant_value(v: Any) -> Any:
+    """``v`` as JSON when it is a tuning value (a number, or a short tuple, list or array of
+    numbers), else None."""
+    if isinstance(v, bool) or v is None:
+        return None
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return v.item() if isinstance(v, np.generic) else v
+    if isinstance(v, np.ndarray) and v.dtype.kind in "if" and 0 < v.size <= MAX_CONSTANT_SIZE:
+        return v.tolist()
+    if isinstance(v, (tuple, list)) and 0 < len(v) <= MAX_CONSTANT_SIZE and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        return list(v)
+    return None
+
+
+def tuning_constants(package: str) -> dict[str, Any]:
+    """The module-level tuning constants (UPPER_CASE numbers and short number sequences) of
+    the modules of ``package`` loaded now, as ``{"module.NAME": value}``: what a stage's result
+    depends on beyond its config, recorded so that two stage.json files tell whether they were
+    made alike."""
+    out: dict[str, Any] = {}
+    for mod_name in sorted(m for m in list(sys.modules) if m == package or m.startswith(package + ".")):
+        mod = sys.modules.get(mod_name)
+        names = _assigned_names(getattr(mod, "__file__", None))
+        for k, v in sorted(vars(mod).items()) if mod is not None else ():
+            if k in names and _CONSTANT.match(k):
+                val = _constant_value(v)
+                if val is not None:
+                    out[f"{mod_name}.{k}"] = val
+    return out
+
+
+@functools.lru_cache(maxsize=256)
+def _assigned_names_at(path: str, stamp: int) -> frozenset[str]:
+    try:
+        text = Path(path).read_text()
+    except OSError:
+        return frozenset()
+    return frozenset(re.findall(r"^([A-Z][A-Z0-9_]*)\s*(?::[^=\n]*)?=", text, flags=re.M))
+
+
+def _assigned_names(path: str | None) -> frozenset[str]:
+    """The names a module's own source assigns at its top level (not those it imports)."""
+    if not path:
+        return frozenset()
+    try:
+        return _assigned_names_at(path, Path(path).stat().st_mtime_ns)
+    except OSError:
+        return frozenset()
+
+
+def _stage_package(config: StageConfig | None) -> str | None:
+    """The package (``pipeline.<stage>``) whose modules a stage's config belongs to."""
+    if config is None:
+        return None
+    parts = type(config).__module__.split(".")
+    return ".".join(parts[:2]) if len(parts) >= 2 and parts[0] == "pipeline" else None
+
+
 @contextmanager
 def open_stage(job_dir: Path, name: str, inputs: dict[str, Any], config: StageConfig | None) -> Iterator[StageRun]:
     """Run a stage that writes ``job_dir/name``: atomically, with ``stage.json`` beside its outputs.
@@ -197,6 +265,7 @@ def open_stage(job_dir: Path, name: str, inputs: dict[str, Any], config: StageCo
     try:
         yield run
         run.timings["total"] = round(time.perf_counter() - t0, 4)
+        package = _stage_package(config)
         write_json(
             tmp / STAGE_FILE,
             {
@@ -205,6 +274,7 @@ def open_stage(job_dir: Path, name: str, inputs: dict[str, Any], config: StageCo
                 "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
                 "inputs": run.inputs,
                 "config": run.config,
+                **({"constants": tuning_constants(package)} if package else {}),
                 "outputs": run.outputs,
                 "results": run.results,
                 "timings_s": run.timings,

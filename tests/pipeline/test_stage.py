@@ -58,3 +58,31 @@ def test_missing_stage_is_a_pipeline_error(tmp_path):
     with pytest.raises(StageInputError, match="stage 'reconstruct' has not finished") as exc:
         read_stage(tmp_path, "reconstruct")
     assert isinstance(exc.value, PipelineError)
+
+
+def test_stage_json_records_the_tuning_constants_of_the_stages_package(tmp_path, monkeypatch):
+    """What changes a result beyond the config is recorded: the module constants of the stage's
+    package, each under the module that defines it (not where it is only imported), with its
+    current value."""
+    import json
+
+    import pipeline.measure.candidate as cand
+    import pipeline.measure.fit as fit
+    from pipeline.measure import MeasureConfig
+    from pipeline.stage import open_stage, tuning_constants
+
+    with open_stage(tmp_path, "measure", {}, MeasureConfig()) as st:
+        st.results["x"] = 1
+    doc = json.loads((tmp_path / "measure" / "stage.json").read_text())
+    const = doc["constants"]
+    assert const["pipeline.measure.candidate.RETRY_RMS_MM"] == cand.RETRY_RMS_MM
+    assert const["pipeline.measure.fit.LOSS_SCALE_MM"] == fit.LOSS_SCALE_MM
+    assert "pipeline.measure.candidate.LOSS_SCALE_MM" not in const      # imported there from fit
+    assert const["pipeline.measure.candidate.DIAGONAL"] == pytest.approx([0.5 ** 0.5, 0.5 ** 0.5])
+    assert all(isinstance(v, (int, float, list)) for v in const.values())
+    monkeypatch.setattr(cand, "RETRY_RMS_MM", 0.5)
+    assert tuning_constants("pipeline.measure")["pipeline.measure.candidate.RETRY_RMS_MM"] == 0.5
+    # a stage without a config of pipeline's records none
+    with open_stage(tmp_path, "other", {}, None):
+        pass
+    assert "constants" not in json.loads((tmp_path / "other" / "stage.json").read_text())
