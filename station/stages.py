@@ -157,6 +157,10 @@ def check_pipeline(pipeline: dict[str, Any] | None, stages: list[Stage] | None =
     unknown = sorted(set(pipeline) - set(names))
     if unknown:
         raise SettingsError(f"[pipeline.{unknown[0]}]: no such stage; the stages are {', '.join(names)}")
+    bare = [st.name for st in stages if st.name in pipeline and not st.config]
+    if bare:
+        raise SettingsError(f"[pipeline.{bare[0]}]: the {bare[0]} stage takes no options; the stages with "
+                            f"options are {', '.join(st.name for st in stages if st.config)}")
     out = {}
     for st in stages:
         if st.name in pipeline and st.config:

@@ -4,7 +4,8 @@
     classify(Path("job"))        # reads job/views/, writes job/classify/
 
 Outputs under ``job/classify/``: ``classification.json`` (catalogable, archetype, rotational,
-per-stage confidence, needs_review, the three most likely candidates, the probabilities of
+per-stage confidence, needs_review, the candidates (the `candidates` most likely, the likeliest of
+every other macro family and the profile-count neighbours), the probabilities of
 every stage and the symmetry measures) and ``stage.json``.
 
 The cascade runs with onnxruntime on the models shipped in ``pipeline/classify/models``

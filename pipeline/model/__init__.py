@@ -31,7 +31,7 @@ import numpy as np
 import trimesh
 
 from catalog.model import GLTF_FROM_PRODUCT  # glTF: metres, Y up
-from pipeline.errors import PipelineError, StageInputError
+from pipeline.errors import ConfigError, PipelineError, StageInputError
 from pipeline.stage import StageConfig, open_stage, option, read_stage, write_json
 
 __all__ = ["ModelConfig", "ModelError", "build_model", "model_from_measurements", "model_with_fallbacks", "lod_meshes",
@@ -48,8 +48,15 @@ class ModelError(PipelineError):
 class ModelConfig(StageConfig):
     """Settings of the modeling stage."""
 
-    lods: tuple = option((5000, 2000, 500), "Triangle budgets of the level-of-detail GLBs.")
+    lods: tuple = option((5000, 2000, 500), "Triangle budgets of the level-of-detail GLBs (whole numbers of at least 12, at most 8 of them).")
     step: bool = option(True, "Also write model.step (needs the CAD kernel: a few seconds).")
+
+    def validate(self) -> None:
+        super().validate()
+        lods = self.lods
+        if (not isinstance(lods, (tuple, list)) or len(lods) > 8
+                or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 12 for n in lods)):
+            raise ConfigError(f"ModelConfig.lods = {lods!r}: expected at most 8 whole triangle budgets of at least 12")
 
 
 def _nearest_valid(arch, params: dict[str, float], free_sizes: bool = False) -> tuple[dict[str, float], list[str]]:

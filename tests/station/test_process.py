@@ -152,6 +152,8 @@ def test_a_build_failure_falls_back_to_the_next_measured_candidate():
     ("[pipeline.reconstruct]\nvoxel_mm = 50.0\n", "[pipeline.reconstruct]: ReconstructConfig.voxel_mm = 50.0 is out of range"),
     ("[pipeline.reconstruct.segment]\nnosuch = true\n", "[pipeline.reconstruct].segment: unknown option 'nosuch'"),
     ("[pipeline.nosuch]\nx = 1\n", "[pipeline.nosuch]: no such stage; the stages are capture, reconstruct"),
+    ("[pipeline.capture]\nx = 1\n", "[pipeline.capture]: the capture stage takes no options"),
+    ("[pipeline.model]\nlods = [5000, 0]\n", "ModelConfig.lods = (5000, 0): expected at most 8 whole triangle budgets"),
 ])
 def test_process_config_is_checked_before_any_stage(capture, tmp_path, table, named):
     cfg = tmp_path / "station.toml"
