@@ -64,6 +64,8 @@ class Stage:
     config: str | None = None
     """``module:Class`` of the options of its ``[pipeline.<name>]`` table (a `StageConfig`),
     checked when the settings load (`check_pipeline`); None: the stage takes none we check."""
+    options: bool = True
+    """False: the stage takes no options at all, so a ``[pipeline.<name>]`` table is refused."""
 
 
 class StageFailure(PipelineError):
@@ -157,10 +159,10 @@ def check_pipeline(pipeline: dict[str, Any] | None, stages: list[Stage] | None =
     unknown = sorted(set(pipeline) - set(names))
     if unknown:
         raise SettingsError(f"[pipeline.{unknown[0]}]: no such stage; the stages are {', '.join(names)}")
-    bare = [st.name for st in stages if st.name in pipeline and not st.config]
+    bare = [st.name for st in stages if st.name in pipeline and not st.options]
     if bare:
         raise SettingsError(f"[pipeline.{bare[0]}]: the {bare[0]} stage takes no options; the stages with "
-                            f"options are {', '.join(st.name for st in stages if st.config)}")
+                            f"options are {', '.join(st.name for st in stages if st.options)}")
     out = {}
     for st in stages:
         if st.name in pipeline and st.config:
@@ -427,7 +429,7 @@ def validate_stage(job_dir: Path, settings: StageSettings) -> None:
 #: ``remodel``: the stages re-run when the operator overrides the archetype (from the first
 #: of them) or only the parameters (from the last).
 STAGES: list[Stage] = [
-    Stage("capture", "capturing", capture_stage),
+    Stage("capture", "capturing", capture_stage, options=False),
     Stage("reconstruct", "reconstructing", reconstruct_stage, config="pipeline.reconstruct:ReconstructConfig"),
     Stage("views", "reconstructing", views_stage, config="pipeline.views:ViewsConfig"),
     Stage("classify", "classifying", classify_stage, config="pipeline.classify:ClassifyConfig"),
