@@ -135,27 +135,39 @@ class ChoiceModel:
         return [None if x is None else float(next(it)) for x in s]
 
 
-def load_choice(path: Path | str | None = None) -> ChoiceModel | None:
-    """The shipped (``path`` None or empty) or given choice model; None where the file is
-    missing. A file that is not a choice model raises ModelFileError naming it."""
-    path = Path(path) if path else CHOICE_PATH
+def load_model_file(path: Path | str | None, default: Path, what: str, features: tuple[str, ...], build) -> Any:
+    """A fitted model read from ``path`` (None or empty: ``default``) and made by
+    ``build(doc, path)``, cached while the file is unchanged; None where the file is missing.
+    A file that is not JSON, or whose ``features`` are not ``features``, raises ModelFileError
+    naming it as not a ``what``."""
+    path = Path(path) if path else default
     try:
         stamp = path.stat().st_mtime_ns
     except OSError:
         return None
-    return _load(str(path), stamp)
+    return _load_model_file(str(path), stamp, what, features, build)
 
 
-@functools.lru_cache(maxsize=8)
-def _load(path: str, stamp: int) -> ChoiceModel | None:
+@functools.lru_cache(maxsize=16)
+def _load_model_file(path: str, stamp: int, what: str, features: tuple[str, ...], build) -> Any:
     try:
         doc = json.loads(Path(path).read_text())
     except FileNotFoundError:
         return None
     except (OSError, ValueError) as exc:
-        raise ModelFileError(f"{path}: not a candidate-choice model ({exc})") from None
-    if not isinstance(doc, dict) or list(doc.get("features") or []) != list(FEATURES):
-        raise ModelFileError(f"{path}: expected the features {list(FEATURES)}, got {doc.get('features') if isinstance(doc, dict) else doc!r}")
+        raise ModelFileError(f"{path}: not a {what} ({exc})") from None
+    if not isinstance(doc, dict) or list(doc.get("features") or []) != list(features):
+        raise ModelFileError(f"{path}: expected the features {list(features)}, got {doc.get('features') if isinstance(doc, dict) else doc!r}")
+    return build(doc, path)
+
+
+def load_choice(path: Path | str | None = None) -> ChoiceModel | None:
+    """The shipped (``path`` None or empty) or given choice model; None where the file is
+    missing. A file that is not a choice model raises ModelFileError naming it."""
+    return load_model_file(path, CHOICE_PATH, "candidate-choice model", FEATURES, _choice_model)
+
+
+def _choice_model(doc: dict[str, Any], path: str) -> ChoiceModel:
     w = np.asarray(doc.get("weights"), float)
     if w.shape != (len(FEATURES),) or not np.all(np.isfinite(w)):
         raise ModelFileError(f"{path}: expected {len(FEATURES)} finite weights")

@@ -18,8 +18,6 @@ to review, out of fold, and the share of them it then sends) and the command.
 """
 from __future__ import annotations
 
-import functools
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +27,7 @@ import numpy as np
 
 from pipeline.measure.errors import ModelFileError
 
-from pipeline.measure.choice import LOG_FLOOR_MM, P_FLOOR
+from pipeline.measure.choice import LOG_FLOOR_MM, P_FLOOR, load_model_file
 from pipeline.measure.config import MeasureConfig
 
 REVIEW_PATH = Path(__file__).with_name("review.json")
@@ -138,24 +136,10 @@ class ReviewModel:
 def load_review(path: Path | str | None = None) -> ReviewModel | None:
     """The shipped (``path`` None or empty) or given review model; None where the file is
     missing. A file that is not a review model raises ModelFileError naming it."""
-    path = Path(path) if path else REVIEW_PATH
-    try:
-        stamp = path.stat().st_mtime_ns
-    except OSError:
-        return None
-    return _load(str(path), stamp)
+    return load_model_file(path, REVIEW_PATH, "review model", FEATURES, _review_model)
 
 
-@functools.lru_cache(maxsize=8)
-def _load(path: str, stamp: int) -> ReviewModel | None:
-    try:
-        doc = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        return None
-    except (OSError, ValueError) as exc:
-        raise ModelFileError(f"{path}: not a review model ({exc})") from None
-    if not isinstance(doc, dict) or list(doc.get("features") or []) != list(FEATURES):
-        raise ModelFileError(f"{path}: expected the features {list(FEATURES)}, got {doc.get('features') if isinstance(doc, dict) else doc!r}")
+def _review_model(doc: dict[str, Any], path: str) -> ReviewModel:
     arrays = {}
     for key in ("weights", "mean", "scale"):
         a = np.asarray(doc.get(key), float)
