@@ -214,9 +214,10 @@ def table(rows: list[dict]) -> list[str]:
     ok = [r for r in rows if r.get("ok")]
     if ok:
         cat = sum(bool(r.get("catalogable")) for r in ok)
-        rev = [r for r in ok if r.get("needs_review")]
+        # in review as the station puts a job there: flagged by a stage, or not catalogable
+        rev = [r for r in ok if r.get("needs_review") or r.get("catalogable") is False]
         wrong = [r for r in ok if (r.get("archetype") or "") != r["code"]]
-        caught = sum(1 for r in wrong if r.get("needs_review"))
+        caught = sum(1 for r in wrong if r in rev)
         devs = [r["deviation_mm"]["mean"] for r in ok if (r.get("deviation_mm") or {}).get("mean") is not None]
         lines.append(f"- the chain: catalogable {_share(cat, len(ok))}; needs review {_share(len(rev), len(ok))}; "
                      f"wrong codes sent to review {_share(caught, len(wrong)) if wrong else 'no wrong code'}; "
