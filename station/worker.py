@@ -445,7 +445,8 @@ class Worker:
         # the stages decide the review (a catalogable product's first and second levels are
         # weighed by the measure stage's calibrated review); the station's floor is on the
         # catalogable decision alone
-        cat = (report.get("confidence") or {}).get("catalogable") if isinstance(report.get("confidence"), dict) else None
+        conf_by_stage = report.get("confidence")
+        cat = conf_by_stage.get("catalogable") if isinstance(conf_by_stage, dict) else None
         review = (report.get("catalogable") is False or bool(report.get("needs_review"))
                   or (isinstance(cat, (int, float)) and cat < self.settings.review_confidence))
         if not self.store.release(job_id, gen, state="needs_review" if review else "done", next_stage=None, stage=None,

@@ -21,6 +21,21 @@ from training.shapes import _box, _capsule, _cyl, _on_plate
 HELD_OUT_KINDS = ("mug", "toy_car", "dumbbell", "duck", "star", "ring_stacker", "banana")
 
 
+def _turned(parts: list[trimesh.Trimesh], rng: np.random.Generator) -> trimesh.Trimesh:
+    """The parts joined, turned about Z by a random angle and set on the plate."""
+    m = trimesh.util.concatenate(parts)
+    m.apply_transform(rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1]))
+    return _on_plate(m)
+
+
+def _disc(r: float, width: float, axis: str, at, sections: int) -> trimesh.Trimesh:
+    """A cylinder of radius ``r`` and ``width`` lying with its axis along X or Y, centred on ``at``."""
+    d = _cyl(r, width, at=(0, 0, -width / 2), sections=sections)
+    d.apply_transform(rotation_matrix(np.pi / 2, [1, 0, 0] if axis == "y" else [0, 1, 0]))
+    d.apply_translation(at)
+    return d
+
+
 def mug(rng: np.random.Generator) -> trimesh.Trimesh:
     """A cup with a ring handle: short and wide, the handle as tall as half the cup."""
     r, h = rng.uniform(32, 50), rng.uniform(70, 120)
@@ -32,9 +47,7 @@ def mug(rng: np.random.Generator) -> trimesh.Trimesh:
     handle = trimesh.creation.torus(major_radius=R, minor_radius=t, major_sections=32, minor_sections=10)
     handle.apply_transform(rotation_matrix(np.pi / 2, [1, 0, 0]))
     handle.apply_translation([(r + top) / 2 + R * rng.uniform(0.45, 0.7), 0, h * rng.uniform(0.45, 0.6)])
-    m = trimesh.util.concatenate([body, handle])
-    m.apply_transform(rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1]))
-    return _on_plate(m)
+    return _turned([body, handle], rng)
 
 
 def toy_car(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -47,14 +60,8 @@ def toy_car(rng: np.random.Generator) -> trimesh.Trimesh:
                       at=(rng.uniform(-0.15, 0.1) * L, 0, wr * 0.8 + bh)))
     for x in (-L * 0.32, L * 0.32):
         for y in (-W / 2, W / 2):
-            w = _cyl(wr, rng.uniform(8, 14), sections=24)
-            w.apply_translation([0, 0, -w.bounds[1][2] / 2])
-            w.apply_transform(rotation_matrix(np.pi / 2, [1, 0, 0]))
-            w.apply_translation([x, y, wr])
-            parts.append(w)
-    m = trimesh.util.concatenate(parts)
-    m.apply_transform(rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1]))
-    return _on_plate(m)
+            parts.append(_disc(wr, rng.uniform(8, 14), "y", (x, y, wr), sections=24))
+    return _turned(parts, rng)
 
 
 def dumbbell(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -64,13 +71,8 @@ def dumbbell(rng: np.random.Generator) -> trimesh.Trimesh:
     disc_w = rng.uniform(15, 40)
     parts = [_capsule(rng.uniform(8, 15), L, [-L / 2, 0, R], [L / 2, 0, R])]
     for x in (-L / 2, L / 2 - disc_w):
-        d = _cyl(R, disc_w, sections=32)
-        d.apply_transform(rotation_matrix(np.pi / 2, [0, 1, 0]))
-        d.apply_translation([x, 0, R])
-        parts.append(d)
-    m = trimesh.util.concatenate(parts)
-    m.apply_transform(rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1]))
-    return _on_plate(m)
+        parts.append(_disc(R, disc_w, "x", (x + disc_w / 2, 0, R), sections=32))
+    return _turned(parts, rng)
 
 
 def duck(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -85,9 +87,7 @@ def duck(rng: np.random.Generator) -> trimesh.Trimesh:
     beak.apply_scale([16 * s, 10 * s, 4 * s])
     beak.apply_translation([52 * s, 0, 68 * s])
     tail = _capsule(8 * s, 20 * s, [-40 * s, 0, 40 * s], [-55 * s, 0, 55 * s])
-    m = trimesh.util.concatenate([body, head, beak, tail])
-    m.apply_transform(rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1]))
-    return _on_plate(m)
+    return _turned([body, head, beak, tail], rng)
 
 
 def star(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -149,9 +149,7 @@ def banana(rng: np.random.Generator) -> trimesh.Trimesh:
         u = (i + 0.5) / n
         r = r0 * (0.55 + 0.45 * np.sin(np.pi * u))
         parts.append(_capsule(r, 1.0, pts[i] + [0, 0, r0], pts[i + 1] + [0, 0, r0]))
-    m = trimesh.util.concatenate(parts)
-    m.apply_transform(rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1]))
-    return _on_plate(m)
+    return _turned(parts, rng)
 
 
 BUILDERS = {"mug": mug, "toy_car": toy_car, "dumbbell": dumbbell, "duck": duck, "star": star,
