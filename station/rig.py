@@ -263,10 +263,6 @@ def backend(settings) -> RigBackend:
         return _backend
 
 
-def current_backend() -> RigBackend | None:
-    return _backend
-
-
 def close_backend() -> None:
     global _backend
     with _backend_lock:
