@@ -10,36 +10,33 @@ pixel).
 
 The product is rendered by pyrender into the image region that can hold it; the plate (a
 flat matte plane under everything) is warped into the view through its homography and the
-product composited over it (see :class:`_PlateImage`).
+product composited over it (see :class:`PlateImage`).
 
 One OpenGL context and renderer is kept for the whole process (creating one is slow), with
-framebuffers for the few region sizes rendered; :func:`release_renderers` frees it.
+framebuffers for the few region sizes rendered (:mod:`sim.gl_context`);
+:func:`release_renderers` frees it. The plate's texture and its warp into a view are in
+:mod:`sim.plate_image`.
 """
 from __future__ import annotations
 
 import math
-import os
-import threading
-from collections import OrderedDict
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-if not hasattr(np, "infty"):  # pyrender 0.1.45 uses the alias that numpy 2 removed
-    np.infty = np.inf
+# sim.gl_context first: it selects the EGL platform (and patches numpy) before pyrender loads
+from sim.gl_context import ContextLost, render_lock, render_scene, release_renderers, shared_context  # noqa: F401
 
-import pyrender  # noqa: E402
+import pyrender
 
-from sim.degrade import Degradations, apply_sensor, pose_offset, validate_cameras  # noqa: E402
-from sim.errors import RenderError, RigError  # noqa: E402
-from sim.products import Appearance, Product, make_appearance, texture_layout  # noqa: E402
-from sim.rig import ARUCO_CELLS, MAX_OFFSET_MM, Camera, Plate, Rig, random_placement, rotz  # noqa: E402,F401
+from sim.degrade import Degradations, apply_sensor, pose_offset, validate_cameras
+from sim.errors import RenderError, RigError
+from sim.plate_image import PLATE_TEXTURE_PX, PlateImage, plate_key, plate_texture  # noqa: F401
+from sim.products import Appearance, Product, make_appearance, texture_layout
+from sim.rig import ARUCO_CELLS, MAX_OFFSET_MM, Camera, Plate, Rig, random_placement, rotz  # noqa: F401
 
 ZNEAR_MM = 20.0
 ZFAR_MM = 8000.0
-PLATE_TEXTURE_PX = 2048
 #: Mask holes smaller than this fraction of the mask are filled (scan slits); larger ones are
 #: real openings (a handle) and stay.
 HOLE_FILL_FRACTION = 0.02
@@ -62,241 +59,11 @@ def background_noise_seed(camera_index: int, turntable_index: int) -> int:
     return int(ss.generate_state(1, np.uint32)[0])
 
 
-# ---------------------------------------------------------------- renderers
+# ---------------------------------------------------------------- scene parts
 
 
-class _Renderer(pyrender.Renderer):
-    """pyrender's renderer with a switch between its 4x multisampled framebuffer and a
-    single-sample one (``samples = 0``) that samples depth at pixel centres."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.samples = 4
-        self._fb_sets: "OrderedDict[tuple[int, int, int], tuple]" = OrderedDict()
-
-    _FB_ATTRS = ("_main_fb", "_main_cb", "_main_db", "_main_fb_ms", "_main_cb_ms", "_main_db_ms", "_main_fb_dims")
-    #: Memory kept in framebuffer sets, one per (samples, width, height) rendered, bytes.
-    FB_BUDGET = 96 << 20
-
-    def _configure_main_framebuffer(self):
-        from OpenGL.GL import (GL_DEPTH_COMPONENT24, GL_RENDERBUFFER, GL_RGBA, glBindRenderbuffer,
-                               glRenderbufferStorageMultisample)
-
-        key = (self.samples, self.viewport_width, self.viewport_height)
-        fbs = self._fb_sets.get(key)
-        if fbs is not None:
-            self._fb_sets.move_to_end(key)
-            for name, value in zip(self._FB_ATTRS, fbs):
-                setattr(self, name, value)
-            return
-        def size(k):  # colour + depth, 4 bytes each, multisampled and resolved
-            return k[1] * k[2] * 8 * (max(k[0], 1) + 1)
-
-        while self._fb_sets and sum(map(size, self._fb_sets)) + size(key) > self.FB_BUDGET:
-            _, old = self._fb_sets.popitem(last=False)
-            for name, value in zip(self._FB_ATTRS, old):
-                setattr(self, name, value)
-            self._delete_main_framebuffer()
-        for name in self._FB_ATTRS[:-1]:
-            setattr(self, name, None)
-        self._main_fb_dims = (None, None)
-        super()._configure_main_framebuffer()
-        if self.samples != 4:
-            w, h = self.viewport_width, self.viewport_height
-            glBindRenderbuffer(GL_RENDERBUFFER, self._main_cb_ms)
-            glRenderbufferStorageMultisample(GL_RENDERBUFFER, self.samples, GL_RGBA, w, h)
-            glBindRenderbuffer(GL_RENDERBUFFER, self._main_db_ms)
-            glRenderbufferStorageMultisample(GL_RENDERBUFFER, self.samples, GL_DEPTH_COMPONENT24, w, h)
-        self._fb_sets[key] = tuple(getattr(self, n) for n in self._FB_ATTRS)
-
-    def _read_main_framebuffer(self, scene, flags):
-        """As pyrender's, but a colour pass reads back colour only (pyrender also reads and
-        linearises the depth buffer, which costs as much as the colour)."""
-        from OpenGL.GL import (GL_COLOR_BUFFER_BIT, GL_DRAW_FRAMEBUFFER, GL_LINEAR, GL_READ_FRAMEBUFFER, GL_RGBA,
-                               GL_UNSIGNED_BYTE, glBindFramebuffer, glBlitFramebuffer, glReadPixels)
-        from pyrender.constants import RenderFlags
-
-        if flags & RenderFlags.DEPTH_ONLY or not flags & RenderFlags.RGBA:
-            return super()._read_main_framebuffer(scene, flags)
-        width, height = self._main_fb_dims
-        glBindFramebuffer(GL_READ_FRAMEBUFFER, self._main_fb_ms)
-        glBindFramebuffer(GL_DRAW_FRAMEBUFFER, self._main_fb)
-        glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL_COLOR_BUFFER_BIT, GL_LINEAR)
-        glBindFramebuffer(GL_READ_FRAMEBUFFER, self._main_fb)
-        buf = glReadPixels(0, 0, width, height, GL_RGBA, GL_UNSIGNED_BYTE)
-        color = np.frombuffer(buf, dtype=np.uint8).reshape((height, width, 4))
-        return np.flip(color, axis=0), None
-
-    def delete(self):
-        for fbs in self._fb_sets.values():
-            for name, value in zip(self._FB_ATTRS, fbs):
-                setattr(self, name, value)
-            self._delete_main_framebuffer()
-        self._fb_sets.clear()
-        super().delete()
-
-
-@dataclass
-class _Context:
-    offscreen: pyrender.OffscreenRenderer
-    renderer: _Renderer
-
-
-# One OpenGL context for every resolution: framebuffers are kept per size, and meshes uploaded
-# to one context cannot be drawn in another. (pyrender's EGL platform terminates the shared
-# EGL display when any of its renderers is deleted, which would end every other context.)
-_ctx: _Context | None = None
-_lock = threading.RLock()
-
-
-def _context() -> _Context:
-    global _ctx
-    with _lock:
-        if _ctx is None:
-            try:
-                off = pyrender.OffscreenRenderer(64, 64)
-            except Exception as exc:
-                raise RenderError(f"cannot create a headless renderer "
-                                  f"(PYOPENGL_PLATFORM={os.environ.get('PYOPENGL_PLATFORM')}): {exc}") from exc
-            off._renderer = _Renderer(64, 64)
-            _ctx = _Context(off, off._renderer)
-            _release_current(_ctx)
-        return _ctx
-
-
-def _release_current(ctx: _Context) -> None:
-    """Detach the context from this thread (pyrender's EGL platform leaves it current, and a
-    context current in one thread cannot be made current in another)."""
-    platform = ctx.offscreen._platform
-    if os.environ.get("PYOPENGL_PLATFORM") == "egl" and getattr(platform, "_egl_display", None) is not None:
-        from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglMakeCurrent
-
-        eglMakeCurrent(platform._egl_display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
-
-
-class _ContextLost(Exception):
-    """The shared EGL display was terminated by another renderer in this process."""
-
-
-def _render(ctx: _Context, scene: pyrender.Scene, flags: int, samples: int):
-    """Render ``scene`` in the shared context ``ctx`` with that many samples per pixel."""
-    global _ctx
-    from OpenGL.error import GLError
-
-    ctx.renderer.samples = samples
-    try:
-        return ctx.offscreen.render(scene, flags=flags)
-    except GLError as exc:
-        if "eglMakeCurrent" in str(exc):
-            _ctx = None
-            raise _ContextLost() from exc
-        raise RenderError(f"rendering failed: {exc}") from exc
-    finally:
-        ctx.renderer.samples = 4
-        if _ctx is ctx:
-            _release_current(ctx)
-
-
-def release_renderers() -> None:
-    """Free the renderer and its OpenGL context (a later render creates a new one)."""
-    global _ctx
-    with _lock:
-        if _ctx is not None:
-            ctx, _ctx = _ctx, None
-            ctx.offscreen.delete()
-
-
-# ---------------------------------------------------------------- static scene parts
-
-
-def plate_texture(plate: Plate, size: int = PLATE_TEXTURE_PX) -> np.ndarray:
-    """(size, size, 3) uint8 RGB image of the plate top seen from above (X right, Y up), the
-    markers printed on white quiet zones; covers the plate's bounding square."""
-    import cv2
-
-    D = plate.diameter
-    img = np.empty((size, size, 3), np.uint8)
-    img[:] = np.array([int(round(255 * c)) for c in plate.colour], np.uint8)
-    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, plate.dictionary))
-    cell_px = 40
-    m_px = ARUCO_CELLS * cell_px
-
-    def to_px(xy: np.ndarray) -> np.ndarray:  # rig mm -> texture pixel-centre coordinates
-        return np.stack([(xy[:, 0] + D / 2) / D * size - 0.5, (D / 2 - xy[:, 1]) / D * size - 0.5], axis=1)
-
-    for m in plate.markers:
-        corners = m.corners[:, :2]
-        centre = corners.mean(axis=0)
-        zone = centre + (corners - centre) * (ARUCO_CELLS + 2) / ARUCO_CELLS
-        cv2.fillConvexPoly(img, np.round(to_px(zone) * 16).astype(np.int32), (255, 255, 255), cv2.LINE_AA, 4)
-        marker = cv2.aruco.generateImageMarker(dictionary, m.id, m_px, borderBits=1)
-        src = np.array([[-0.5, -0.5], [m_px - 0.5, -0.5], [m_px - 0.5, m_px - 0.5], [-0.5, m_px - 0.5]], np.float32)
-        H = cv2.getPerspectiveTransform(src, to_px(corners).astype(np.float32))
-        warped = cv2.warpPerspective(marker, H, (size, size), flags=cv2.INTER_AREA, borderValue=255)
-        inside = cv2.warpPerspective(np.full_like(marker, 255), H, (size, size), flags=cv2.INTER_LINEAR)
-        a = inside.astype(np.float32)[..., None] / 255.0
-        img[:] = (img * (1 - a) + warped[..., None].astype(np.float32) * a).round().astype(np.uint8)
-    return img
-
-
-class _PlateImage:
-    """The plate top as a pyramid of linear-light, premultiplied RGBA albedo images (the disc's
-    alpha 1 inside, 0 outside), warped into each view through the plane-to-image homography.
-
-    The plate is a flat matte plane below everything else in the scene, so every ray that hits
-    it meets the product first if at all: compositing the product pass over the warped plate is
-    exact, and it is far cheaper on a software rasteriser than shading the plate there."""
-
-    def __init__(self, plate: Plate, size: int):
-        import cv2
-
-        self.diameter = plate.diameter
-        srgb = plate_texture(plate, size).astype(np.float32) / 255.0
-        lin = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
-        # pyrender encodes with a pure power 1/2.2, so shading by a scalar irradiance E is a
-        # scale by E^(1/2.2) of the encoded albedo: keep the encoded albedo, premultiplied
-        enc = lin ** (1 / 2.2)
-        c = (np.arange(size) + 0.5) / size * 2.0 - 1.0
-        r = np.hypot(c[None, :], c[:, None]) * (size / 2.0)
-        alpha = np.clip(size / 2.0 - r + 0.5, 0.0, 1.0).astype(np.float32)
-        self.rgb = [np.clip(np.rint(enc * alpha[..., None] * 255.0), 0, 255).astype(np.uint8)]
-        self.cover = [np.clip(np.rint(alpha * 255.0), 0, 255).astype(np.uint8)]
-        while self.rgb[-1].shape[0] > 128:  # box-filter halving keeps texel centres aligned
-            half = self.rgb[-1].shape[0] // 2
-            self.rgb.append(cv2.resize(self.rgb[-1], (half, half), interpolation=cv2.INTER_AREA))
-            self.cover.append(cv2.resize(self.cover[-1], (half, half), interpolation=cv2.INTER_AREA))
-
-    def warp(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int) -> np.ndarray:
-        """The plate in that view: (height, width, 3) uint8 albedo as pyrender encodes colour
-        (a power 1/2.2 of linear) premultiplied by coverage, and (height, width) uint8 coverage."""
-        import cv2
-
-        D = self.diameter
-        G = K @ np.column_stack([R[:, 0], R[:, 1], t])  # plate (x, y, 1) -> image
-        hom = []
-        for lvl in self.rgb:
-            n = lvl.shape[0]
-            S = np.array([[D / n, 0.0, D / (2 * n) - D / 2], [0.0, -D / n, D / 2 - D / (2 * n)], [0.0, 0.0, 1.0]])
-            hom.append(G @ S)
-        # pick the level whose texels are about one pixel at the plate centre (geometric mean
-        # of the two directions): finer ones alias, coarser ones blur
-        H0 = hom[0]
-        c = self.rgb[0].shape[0] / 2.0
-        p = np.array([[c, c, 1.0], [c + 1, c, 1.0], [c, c + 1, 1.0]]) @ H0.T
-        p = p[:, :2] / p[:, 2:]
-        px_per_texel = math.sqrt(np.linalg.norm(p[1] - p[0]) * np.linalg.norm(p[2] - p[0]))
-        k = int(np.clip(math.floor(math.log2(max(1.0 / max(px_per_texel, 1e-9), 1.0))), 0, len(self.rgb) - 1))
-        kw = dict(flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return (cv2.warpPerspective(self.rgb[k], hom[k], (width, height), **kw),
-                cv2.warpPerspective(self.cover[k], hom[k], (width, height), **kw))
-
-
-def _plate_key(plate: Plate) -> tuple:
-    return (plate.diameter, plate.colour, plate.dictionary, plate.marker_size,
-            tuple((m.id, m.corners.round(6).tobytes()) for m in plate.markers))
-
-
-_plates: dict[tuple, _PlateImage] = {}
+#: The plate images of the last rigs rendered, by plate and texture size.
+_plates: dict[tuple, PlateImage] = {}
 
 
 def _product_mesh(product: Product, appearance: Appearance, pose: np.ndarray) -> tuple[pyrender.Mesh, bool]:
@@ -320,11 +87,6 @@ def _product_mesh(product: Product, appearance: Appearance, pose: np.ndarray) ->
                                         texcoord_0=geo["uv"] if image is not None else None,
                                         material=pyrender.MetallicRoughnessMaterial(**kwargs)))
     return pyrender.Mesh(primitives=prims, name="product"), cull
-
-
-def _srgb_to_linear(c: float) -> float:
-    return c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4
-
 
 # ---------------------------------------------------------------- the scene
 
@@ -395,7 +157,7 @@ class SimScene:
     def _scene(self):
         """The pyrender scene of this product (built on first use, and again if the shared
         context was replaced)."""
-        ctx = _context()
+        ctx = shared_context()
         entry = self._entry
         if entry is not None and entry[0] is ctx:
             return entry
@@ -472,16 +234,16 @@ class SimScene:
         """``light_levels`` checked against the rig's channels (``None``: all fully on)."""
         return check_light_levels(self.rig, light_levels)
 
-    def _plate_image(self) -> _PlateImage:
+    def _plate_image(self) -> PlateImage:
         # texels of about a pixel where the plate is nearest to the cameras
         size = PLATE_TEXTURE_PX if max(c.width for c in self.rig.cameras) > 1600 else PLATE_TEXTURE_PX // 2
-        key = (_plate_key(self.rig.plate), size)
-        with _lock:
+        key = (plate_key(self.rig.plate), size)
+        with render_lock:
             img = _plates.get(key)
             if img is None:
                 while len(_plates) >= 2:
                     _plates.pop(next(iter(_plates)))
-                img = _plates[key] = _PlateImage(self.rig.plate, size)
+                img = _plates[key] = PlateImage(self.rig.plate, size)
         return img
 
     def _light_sums(self, levels: Sequence[float]) -> tuple[float, float]:
@@ -531,7 +293,7 @@ class SimScene:
 
         cam = self.rig.camera(camera_id)
         levels = self.light_levels(light_levels)
-        with _lock:
+        with render_lock:
             for attempt in (0, 1):
                 entry = self._scene()
                 ctx, scene, lights, cam_node, cull = entry
@@ -541,9 +303,9 @@ class SimScene:
                         node.light.intensity = levels[light.channel] * light.max_intensity
                 flags = RenderFlags.RGBA | (0 if cull else RenderFlags.SKIP_CULL_FACES)
                 try:
-                    rgba, _ = _render(ctx, scene, flags, 4)
+                    rgba, _ = render_scene(ctx, scene, flags, 4)
                     break
-                except _ContextLost:
+                except ContextLost:
                     if attempt:
                         raise RenderError("the OpenGL context was lost twice while rendering") from None
         under = self._empty(camera_id, turntable_deg, levels)
@@ -569,14 +331,14 @@ class SimScene:
         from pyrender.constants import RenderFlags
 
         cam = self.rig.camera(camera_id)
-        with _lock:
+        with render_lock:
             for attempt in (0, 1):
                 entry = self._scene()
                 x0, y0, w, h = self._set_view(entry, cam, turntable_deg)
                 try:
-                    part = _render(entry[0], entry[1], RenderFlags.DEPTH_ONLY | RenderFlags.SKIP_CULL_FACES, 0)
+                    part = render_scene(entry[0], entry[1], RenderFlags.DEPTH_ONLY | RenderFlags.SKIP_CULL_FACES, 0)
                     break
-                except _ContextLost:
+                except ContextLost:
                     if attempt:
                         raise RenderError("the OpenGL context was lost twice while rendering") from None
         depth = np.zeros((cam.height, cam.width), np.float32)
