@@ -14,7 +14,8 @@ from any thread) sets it and at once sends ``ABORT`` to the trigger box (the seq
 progress is cut, no FIRE leaves after it) and to the turntable (it stops in place and needs
 homing), switches the lights off and cancels the cameras' shots. The capture then stops at
 its next check, without collecting a further image, and raises `CaptureAborted`; its
-``capture.json`` says ``status: "aborted"`` and keeps the views taken so far.
+``capture.json`` says ``status: "aborted"`` and keeps the views taken so far. `Abort` and
+`emergency_stop` live in `drivers.estop` (re-exported here).
 """
 from __future__ import annotations
 
@@ -24,66 +25,20 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, NoReturn, Sequence
 
 import numpy as np
 
 from drivers.errors import CameraTimeout, CaptureAborted, CaptureError, ConfigError, DeviceAborted, DriverError
-from drivers.interfaces import Camera, LightController, Shot, TriggerBox, Turntable
+from drivers.estop import Abort, abort_reason, emergency_stop
+from drivers.interfaces import (Camera, FireReport, Frame, LightController, Shot, TriggerBox, Turntable,
+                                TurntablePosition)
 from rigformat import RigDescription, write_rig
 
 
 def view_name(camera_index: int, turntable_index: int) -> str:
     """``c<CC>_t<PP>`` (capture folder contract)."""
     return f"c{camera_index:02d}_t{turntable_index:02d}"
-
-
-class Abort(threading.Event):
-    """An abort request: `trip` (from any thread) sets it with a reason; a capture checks it."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.reason = ""
-        self.tripped_at: float | None = None    # time.monotonic() of the first trip
-
-    def trip(self, reason: str = "abort requested") -> None:
-        if not self.is_set():
-            self.reason, self.tripped_at = reason, time.monotonic()
-        self.set()
-
-
-def abort_reason(ev: threading.Event) -> str:
-    return getattr(ev, "reason", "") or "abort requested"
-
-
-def emergency_stop(trigger: TriggerBox | None, turntable: Turntable | None, lights: LightController | None,
-                   cameras: Sequence[Camera] = (), timeout: float = 3.0) -> list[str]:
-    """Stop the devices now, each in its own thread: ``ABORT`` to the trigger box and to the
-    turntable, all lights off, the cameras' shots cancelled. Callable from any thread while a
-    capture runs. Returns the errors (a device that could not be stopped), never raises."""
-    errors: list[str] = []
-    for cam in cameras:
-        cam.cancel()
-    steps = [(f, d) for f, d in ((lambda d: d.abort(), trigger), (lambda d: d.abort(), turntable),
-                                 (lambda d: d.idle(), lights)) if d is not None]
-
-    def run(fn, dev) -> None:
-        try:
-            fn(dev)
-        except DriverError as exc:
-            errors.append(str(exc))
-        except Exception as exc:  # noqa: BLE001 - one device's failure must not stop the others
-            errors.append(f"{getattr(dev, 'name', dev)}: {type(exc).__name__}: {exc}")
-
-    threads = [threading.Thread(target=run, args=step, daemon=True, name="emergency stop") for step in steps]
-    for t in threads:
-        t.start()
-    end = time.monotonic() + timeout
-    for t, (_, dev) in zip(threads, steps):
-        t.join(max(0.0, end - time.monotonic()))
-        if t.is_alive():
-            errors.append(f"{dev.name}: no answer to the stop within {timeout:.3g} s")
-    return errors
 
 
 def _now_iso() -> str:
@@ -147,6 +102,30 @@ class CaptureResult:
     light_levels: list[float]
     warnings: list[str]
     duration_s: float
+
+
+@dataclass
+class _Run:
+    """One capture in progress: what its steps share, and what its record says when it ends."""
+
+    out: Path
+    plan: CapturePlan
+    ev: threading.Event
+    meta: dict                       # capture.json as it stands
+    light_names: list[str]
+    on_frame: Callable[[Path, np.ndarray], None] | None
+    where: str = "start"             # the step in progress, for the error and the record
+    pending: list[str] = field(default_factory=list)   # views armed and not collected (yet)
+
+    def check(self) -> None:
+        """`DeviceAborted` once an abort was requested."""
+        if self.ev.is_set():
+            raise DeviceAborted("rig", abort_reason(self.ev))
+
+    def enter(self, where: str) -> None:
+        """Start step ``where``, unless an abort was requested."""
+        self.where = where
+        self.check()
 
 
 class Rig:
@@ -274,9 +253,36 @@ class Rig:
     def _capture(self, out: Path, product, sku, seed, plan: CapturePlan, light_names: list[str],
                  on_frame: Callable[[Path, np.ndarray], None] | None = None,
                  ev: threading.Event | None = None) -> CaptureResult:
+        """The capture's steps in order, then its record in every case (`_wind_down`)."""
         t0 = time.monotonic()
         ev = ev if ev is not None else Abort()
-        meta: dict = {
+        run = _Run(out, plan, ev, self._new_record(product, sku, seed, plan), light_names, on_frame)
+        failure: DriverError | None = None
+        devices = (self.trigger, self.lights, self.turntable, *self.cameras)
+        seen = [len(getattr(d, "warnings", []) or []) for d in devices]
+        try:
+            self._identify(run)
+            self._configure_trigger(run)
+            if plan.home:
+                run.enter("homing the turntable")
+                self.turntable.home(timeout=plan.home_timeout_s, cancel=ev)
+            self._lights_to_preset(run)
+            for p, angle in enumerate(plan.angles_deg):
+                self._take_position(run, p, angle)
+            run.enter("finishing the capture")
+        except DriverError as exc:
+            failure = exc
+        finally:
+            aborted, reason = self._wind_down(run, failure, devices, seen)
+        if failure is not None:
+            self._raise_failure(run, failure, aborted, reason)
+        meta = run.meta
+        return CaptureResult(out, meta["views"], [li["level"] for li in meta["light_levels"]], meta["warnings"],
+                             time.monotonic() - t0)
+
+    def _new_record(self, product, sku, seed, plan: CapturePlan) -> dict:
+        """capture.json as it stands when the capture starts (``status: "running"``)."""
+        return {
             "version": 1, "simulated": self.simulated, "product": {"id": product, "sku": sku}, "seed": seed,
             "started_at": _now_iso(), "finished_at": None,
             "status": "running", "error": None, "failed_device": None,
@@ -288,143 +294,159 @@ class Rig:
                          "exposure_us": None} for i, c in enumerate(self.cameras)],
             "devices": {}, "views": [], "warnings": [],
         }
-        failure: DriverError | None = None
-        where = "start"
-        devices = (self.trigger, self.lights, self.turntable, *self.cameras)
-        seen = [len(getattr(d, "warnings", []) or []) for d in devices]
-        pending: list[str] = []          # views armed and not collected (yet)
 
-        def check() -> None:
-            if ev.is_set():
-                raise DeviceAborted("rig", abort_reason(ev))
+    def _identify(self, run: _Run) -> None:
+        """Record every device's identity and the cameras' exposures; clear a light fault
+        latched before the capture (not an open channel, not over-temperature)."""
+        run.enter("identifying the devices")
+        meta = run.meta
+        for dev in (self.trigger, self.lights, self.turntable):
+            meta["devices"][dev.kind] = asdict(dev.identity())
+        for i, cam in enumerate(self.cameras):
+            meta["cameras"][i]["exposure_us"] = cam.exposure_us
+        st = self.lights.status()
+        if st.faults and not st.open_channels and not any(f.startswith("over-temperature") for f in st.faults):
+            meta["warnings"].append(f"{self.lights.name}: cleared a latched fault left from before")
+            self.lights.clear_faults()
 
-        try:
-            where = "identifying the devices"
-            check()
-            for dev in (self.trigger, self.lights, self.turntable):
-                meta["devices"][dev.kind] = asdict(dev.identity())
-            for i, cam in enumerate(self.cameras):
-                meta["cameras"][i]["exposure_us"] = cam.exposure_us
-            st = self.lights.status()
-            if st.faults and not st.open_channels and not any(f.startswith("over-temperature") for f in st.faults):
-                meta["warnings"].append(f"{self.lights.name}: cleared a latched fault left from before")
-                self.lights.clear_faults()
-            where = "configuring the trigger box"
-            check()
-            self.trigger.set_enabled(self._channels)
-            self.trigger.set_pulse(plan.pulse_us)
-            for ch in self._channels:
-                d = int(plan.channel_delays_us.get(ch, 0)) if plan.trigger_mode == "sequence" else 0
-                self.trigger.set_delay(ch, d)
-                meta["trigger"]["delays_us"][str(ch)] = d
-            if plan.home:
-                where = "homing the turntable"
-                check()
-                self.turntable.home(timeout=plan.home_timeout_s, cancel=ev)
-            where = "switching the lights to the capture preset"
-            check()
-            levels = list(self.lights.set_levels(self._preset(plan)))
-            meta["light_levels"] = [{"channel": c, "name": light_names[c] if c < len(light_names) else f"ch{c}",
+    def _configure_trigger(self, run: _Run) -> None:
+        """Enable the cameras' channels, set the pulse width and each channel's delay (0
+        unless the plan fires in sequence)."""
+        run.enter("configuring the trigger box")
+        plan = run.plan
+        self.trigger.set_enabled(self._channels)
+        self.trigger.set_pulse(plan.pulse_us)
+        for ch in self._channels:
+            d = int(plan.channel_delays_us.get(ch, 0)) if plan.trigger_mode == "sequence" else 0
+            self.trigger.set_delay(ch, d)
+            run.meta["trigger"]["delays_us"][str(ch)] = d
+
+    def _lights_to_preset(self, run: _Run) -> None:
+        """Lights to the capture preset (recorded with the channels' names), then wait for
+        them to settle and check them."""
+        run.enter("switching the lights to the capture preset")
+        names = run.light_names
+        levels = list(self.lights.set_levels(self._preset(run.plan)))
+        run.meta["light_levels"] = [{"channel": c, "name": names[c] if c < len(names) else f"ch{c}",
                                      "level": v} for c, v in enumerate(levels)]
-            ev.wait(plan.settle_s)
-            check()
-            self.lights.check()
-            for p, angle in enumerate(plan.angles_deg):
-                where = f"moving the turntable to {angle:.2f} deg (position {p})"
-                check()
-                pos = self.turntable.move_to(angle, timeout=plan.move_timeout_s, cancel=ev)
-                shots = [Shot(view_name(i, p), i, p, float(angle)) for i in self._indices]
-                where = f"arming the cameras at position {p}"
-                check()
-                for cam, shot in zip(self.cameras, shots):
-                    cam.arm(shot)
-                pending = [shot.view for shot in shots]
-                where = f"checking the lights at position {p}"
-                self.lights.check()
-                where = f"firing at position {p}"
-                report = self.trigger.fire(timeout=plan.fire_timeout_s, cancel=ev)
-                where = f"collecting the images of position {p}"
-                missing: list[CameraTimeout] = []
-                for cam, shot in zip(self.cameras, shots):
-                    if ev.is_set():            # no further frame: the exposed ones stay uncollected
-                        break
-                    try:
-                        frame = cam.collect(timeout=plan.image_timeout_s)
-                    except CameraTimeout as exc:
-                        missing.append(exc)
-                        continue
-                    except DeviceAborted:
-                        continue
-                    rel = f"images/{shot.view}.png"
-                    write_png(out / rel, frame.image)
-                    pending.remove(shot.view)
-                    if on_frame is not None:
-                        try:
-                            on_frame(out / rel, frame.image)
-                        except Exception as exc:  # noqa: BLE001 - a consumer's failure loses no image
-                            meta["warnings"].append(f"{rel} written, but not handed on: {exc}")
-                            on_frame = None
-                    meta["views"].append({
-                        "name": shot.view, "image": rel, "camera": cam.camera_id, "camera_index": shot.camera_index,
-                        "turntable_index": p, "turntable_deg": float(angle), "turntable_deg_measured": pos.deg,
-                        "exposure_us": frame.exposure_us, "timestamp": frame.timestamp,
-                        "fire_seq": report.seq, "height": int(frame.image.shape[0]),
-                        "width": int(frame.image.shape[1]),
-                    })
-                check()
-                pending = []
-                if missing:
-                    raise CaptureError(missing[0].device if len(missing) == 1 else ", ".join(m.device for m in missing),
-                                       "; ".join(str(m) for m in missing), missing[0])
-            where = "finishing the capture"
-            check()
-        except DriverError as exc:
-            failure = exc
-        finally:
-            # an abort: requested (``ev``), or a device cut short by one (the trigger box's
-            # hardware e-stop input ends a fire ABORTED before the station has noticed)
-            aborted = failure is not None and (ev.is_set() or isinstance(failure, DeviceAborted))
-            reason = abort_reason(ev) if ev.is_set() else str(failure)
-            if aborted:
-                # The abort's thread has stopped the devices already; a command of this thread
-                # may have crossed its stop (a HOME, the lights preset): stop them once more.
-                for err in emergency_stop(None, self.turntable, self.lights):
-                    meta["warnings"].append(f"after the abort: {err}")
-            else:
-                try:
-                    self.lights_idle()
-                except DriverError as exc:
-                    meta["warnings"].append(f"lights could not be set to idle: {exc}")
-            if failure is not None and not aborted and where.startswith(("moving", "homing")):
-                try:                     # leave the axis stopped, not still driving
-                    self.turntable.stop()
-                except DriverError as exc:
-                    meta["warnings"].append(f"turntable could not be stopped: {exc}")
-            for dev, n in zip(devices, seen):
-                meta["warnings"].extend((getattr(dev, "warnings", []) or [])[n:])
-            meta["finished_at"] = _now_iso()
-            if aborted:
-                meta["status"] = "aborted"
-                meta["error"] = f"aborted while {where}: {reason}"
-                meta["aborted"] = {"reason": reason, "while": where, "not_collected": pending,
-                                   "device_error": None if failure.device == "rig" else str(failure)}
-            elif failure is not None:
-                meta["status"] = "failed"
-                meta["failed_device"] = failure.device
-                meta["error"] = f"{where}: {failure}"
-            else:
-                meta["status"] = "ok"
-            (out / "capture.json").write_text(json.dumps(meta, indent=2, default=str))
-        if failure is not None:
-            saved = [v["name"] for v in meta["views"]]
-            if aborted:
-                raise CaptureAborted("rig", f"capture aborted while {where}: {reason} "
-                                     f"({len(saved)} views saved in {out})", reason, failure, saved) from failure
-            cause = failure.cause if isinstance(failure, CaptureError) and failure.cause else failure
-            raise CaptureError(failure.device, f"capture failed while {where}: {failure.detail} "
-                               f"({len(saved)} views saved in {out})", cause, saved) from failure
-        return CaptureResult(out, meta["views"], [li["level"] for li in meta["light_levels"]], meta["warnings"],
-                             time.monotonic() - t0)
+        run.ev.wait(run.plan.settle_s)
+        run.check()
+        self.lights.check()
+
+    def _take_position(self, run: _Run, p: int, angle: float) -> None:
+        """One turntable position: move, arm every camera, check the lights, fire, collect;
+        `CaptureError` naming the cameras whose images did not arrive."""
+        plan = run.plan
+        run.enter(f"moving the turntable to {angle:.2f} deg (position {p})")
+        pos = self.turntable.move_to(angle, timeout=plan.move_timeout_s, cancel=run.ev)
+        shots = [Shot(view_name(i, p), i, p, float(angle)) for i in self._indices]
+        run.enter(f"arming the cameras at position {p}")
+        for cam, shot in zip(self.cameras, shots):
+            cam.arm(shot)
+        run.pending = [shot.view for shot in shots]
+        run.where = f"checking the lights at position {p}"
+        self.lights.check()
+        run.where = f"firing at position {p}"
+        report = self.trigger.fire(timeout=plan.fire_timeout_s, cancel=run.ev)
+        run.where = f"collecting the images of position {p}"
+        missing = self._collect(run, p, angle, shots, pos, report)
+        run.check()
+        run.pending = []
+        if missing:
+            raise CaptureError(missing[0].device if len(missing) == 1 else ", ".join(m.device for m in missing),
+                               "; ".join(str(m) for m in missing), missing[0])
+
+    def _collect(self, run: _Run, p: int, angle: float, shots: list[Shot], pos: TurntablePosition,
+                 report: FireReport) -> list[CameraTimeout]:
+        """Collect and keep one image per camera of a position; returns the cameras' timeouts.
+        Once an abort is requested no further frame is taken (the exposed ones stay uncollected)."""
+        missing: list[CameraTimeout] = []
+        for cam, shot in zip(self.cameras, shots):
+            if run.ev.is_set():
+                break
+            try:
+                frame = cam.collect(timeout=run.plan.image_timeout_s)
+            except CameraTimeout as exc:
+                missing.append(exc)
+                continue
+            except DeviceAborted:
+                continue
+            self._keep_frame(run, cam, shot, frame, p, angle, pos, report)
+        return missing
+
+    def _keep_frame(self, run: _Run, cam: Camera, shot: Shot, frame: Frame, p: int, angle: float,
+                    pos: TurntablePosition, report: FireReport) -> None:
+        """Write one image, hand it on (`on_frame`: a failure is a warning, and it is handed
+        nothing more) and record its view."""
+        rel = f"images/{shot.view}.png"
+        write_png(run.out / rel, frame.image)
+        run.pending.remove(shot.view)
+        if run.on_frame is not None:
+            try:
+                run.on_frame(run.out / rel, frame.image)
+            except Exception as exc:  # noqa: BLE001 - a consumer's failure loses no image
+                run.meta["warnings"].append(f"{rel} written, but not handed on: {exc}")
+                run.on_frame = None
+        run.meta["views"].append({
+            "name": shot.view, "image": rel, "camera": cam.camera_id, "camera_index": shot.camera_index,
+            "turntable_index": p, "turntable_deg": float(angle), "turntable_deg_measured": pos.deg,
+            "exposure_us": frame.exposure_us, "timestamp": frame.timestamp,
+            "fire_seq": report.seq, "height": int(frame.image.shape[0]),
+            "width": int(frame.image.shape[1]),
+        })
+
+    def _wind_down(self, run: _Run, failure: DriverError | None, devices: Sequence,
+                   seen: list[int]) -> tuple[bool, str]:
+        """After the steps, whatever happened: leave the devices safe, gather their warnings,
+        write capture.json with the outcome. Returns (aborted, the abort's reason or the error)."""
+        ev, meta, where = run.ev, run.meta, run.where
+        # an abort: requested (``ev``), or a device cut short by one (the trigger box's
+        # hardware e-stop input ends a fire ABORTED before the station has noticed)
+        aborted = failure is not None and (ev.is_set() or isinstance(failure, DeviceAborted))
+        reason = abort_reason(ev) if ev.is_set() else str(failure)
+        if aborted:
+            # The abort's thread has stopped the devices already; a command of this thread
+            # may have crossed its stop (a HOME, the lights preset): stop them once more.
+            for err in emergency_stop(None, self.turntable, self.lights):
+                meta["warnings"].append(f"after the abort: {err}")
+        else:
+            try:
+                self.lights_idle()
+            except DriverError as exc:
+                meta["warnings"].append(f"lights could not be set to idle: {exc}")
+        if failure is not None and not aborted and where.startswith(("moving", "homing")):
+            try:                     # leave the axis stopped, not still driving
+                self.turntable.stop()
+            except DriverError as exc:
+                meta["warnings"].append(f"turntable could not be stopped: {exc}")
+        for dev, n in zip(devices, seen):
+            meta["warnings"].extend((getattr(dev, "warnings", []) or [])[n:])
+        meta["finished_at"] = _now_iso()
+        if aborted:
+            meta["status"] = "aborted"
+            meta["error"] = f"aborted while {where}: {reason}"
+            meta["aborted"] = {"reason": reason, "while": where, "not_collected": run.pending,
+                               "device_error": None if failure.device == "rig" else str(failure)}
+        elif failure is not None:
+            meta["status"] = "failed"
+            meta["failed_device"] = failure.device
+            meta["error"] = f"{where}: {failure}"
+        else:
+            meta["status"] = "ok"
+        (run.out / "capture.json").write_text(json.dumps(meta, indent=2, default=str))
+        return aborted, reason
+
+    def _raise_failure(self, run: _Run, failure: DriverError, aborted: bool, reason: str) -> NoReturn:
+        """`CaptureAborted` or `CaptureError` for a capture that did not end ok, naming the
+        step and the views saved."""
+        out, where = run.out, run.where
+        saved = [v["name"] for v in run.meta["views"]]
+        if aborted:
+            raise CaptureAborted("rig", f"capture aborted while {where}: {reason} "
+                                 f"({len(saved)} views saved in {out})", reason, failure, saved) from failure
+        cause = failure.cause if isinstance(failure, CaptureError) and failure.cause else failure
+        raise CaptureError(failure.device, f"capture failed while {where}: {failure.detail} "
+                           f"({len(saved)} views saved in {out})", cause, saved) from failure
 
     def close(self) -> None:
         self._cancel_idle()
