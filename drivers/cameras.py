@@ -11,19 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.errors import CameraTimeout, ConfigError, DeviceAborted, DeviceNotFound, ProtocolError
+from drivers.errors import CameraTimeout, ConfigError, DeviceAborted, DeviceNotFound
 from drivers.interfaces import Camera, Frame, Identity, Shot
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
-
-
-def _read_rgb(path: Path, name: str) -> np.ndarray:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ProtocolError(name, f"{path} is not a readable image")
-    return np.ascontiguousarray(img[:, :, ::-1])
 
 
 def _decode_rgb(path: Path) -> np.ndarray | None:
