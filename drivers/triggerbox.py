@@ -7,28 +7,19 @@ import time
 from drivers.errors import ProtocolError
 from drivers.interfaces import FireReport, Identity, TriggerBox
 from drivers.protocol import Reply
-from drivers.serial_line import LineLink, int_or_fail, kv_or_fail
+from drivers.line_device import LineDevice
+from drivers.serial_line import int_or_fail, kv_or_fail
 
 
-class SerialTriggerBox(TriggerBox):
+class SerialTriggerBox(LineDevice, TriggerBox):
     """A trigger box on a serial port or any pyserial URL (``socket://``, ``/dev/pts/N``).
 
     The port is opened on first use and reopened after the link dropped.
     """
 
     def __init__(self, url: str, timeout: float = 0.5, retries: int = 1, name: str | None = None):
-        super().__init__(name or f"trigger box {url}")
-        self.url = url
-        self.link = LineLink(url, self.name, timeout=timeout, retries=retries)
+        super().__init__(url, timeout=timeout, retries=retries, name=name)
         self._identity: Identity | None = None
-
-    @property
-    def warnings(self) -> list[str]:
-        return self.link.warnings
-
-    def connect(self) -> Identity:
-        self.link.open()
-        return self.identity()
 
     def _do_identity(self) -> Identity:
         def parse(r: Reply) -> Identity:
@@ -42,10 +33,6 @@ class SerialTriggerBox(TriggerBox):
     def _ensure_ready(self) -> None:
         if self._identity is None:
             self._do_identity()
-
-    def _ok(self, r: Reply) -> None:
-        if r.data:
-            raise ProtocolError(self.name, f"expected a bare OK, got 'OK {r.data}'")
 
     def _do_set_mask(self, mask: int) -> None:
         self.link.command(f"MASK {mask:02X}", self._ok)
@@ -97,6 +84,3 @@ class SerialTriggerBox(TriggerBox):
 
     def _do_save(self) -> None:
         self.link.command("SAVE", self._ok)
-
-    def _do_close(self) -> None:
-        self.link.close()

@@ -4,30 +4,14 @@ from __future__ import annotations
 from drivers.errors import ProtocolError
 from drivers.interfaces import Identity, Turntable, TurntablePosition
 from drivers.protocol import TURNTABLE_UNITS_PER_DEG as U, Reply
-from drivers.serial_line import LineLink, int_or_fail, kv_or_fail
+from drivers.line_device import LineDevice
+from drivers.serial_line import int_or_fail, kv_or_fail
 
 _STATES = {"IDLE", "MOVING", "HOMING", "FAULT"}
 
 
-class SerialTurntable(Turntable):
+class SerialTurntable(LineDevice, Turntable):
     """A stepper turntable controller on a serial port or pyserial URL."""
-
-    def __init__(self, url: str, timeout: float = 0.5, retries: int = 1, name: str | None = None):
-        super().__init__(name or f"turntable {url}")
-        self.url = url
-        self.link = LineLink(url, self.name, timeout=timeout, retries=retries)
-
-    @property
-    def warnings(self) -> list[str]:
-        return self.link.warnings
-
-    def connect(self) -> Identity:
-        self.link.open()
-        return self.identity()
-
-    def _ok(self, r: Reply) -> None:
-        if r.data:
-            raise ProtocolError(self.name, f"expected a bare OK, got 'OK {r.data}'")
 
     def _do_identity(self) -> Identity:
         def parse(r: Reply) -> Identity:
@@ -69,6 +53,3 @@ class SerialTurntable(Turntable):
 
     def _do_clear(self) -> None:
         self.link.command("CLEAR", self._ok)
-
-    def _do_close(self) -> None:
-        self.link.close()
