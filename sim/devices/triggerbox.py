@@ -1,8 +1,8 @@
 """Trigger box emulator: the device model, its line-protocol face and an in-process backend.
 
-`TriggerBoxModel` holds the state (mask, delays, pulse width, fire counter); `handle_line`
-implements the wire protocol of ``drivers/PROTOCOL.md``; `SimTriggerBox` is the
-`drivers.TriggerBox` backend that calls the model directly (no bytes). Fire listeners are
+`TriggerBoxModel` holds the state (mask, delays, pulse width, fire counter); its command
+table (`LineDeviceModel.handle_line`) implements the wire protocol of ``drivers/PROTOCOL.md``;
+`SimTriggerBox` is the `drivers.TriggerBox` backend that calls the model directly (no bytes). Fire listeners are
 called once per channel at its delay (``listener(channel, seq, t)``), which is how the
 simulated cameras know when they were exposed.
 
@@ -23,20 +23,12 @@ from drivers.interfaces import FireReport, Identity, TriggerBox
 from drivers.protocol import (TRIGGER_CHANNELS, TRIGGER_MAX_DELAY_US, TRIGGER_PULSE_US, LineError,
                               format_error)
 from sim.devices.line import LineCommandError
+from sim.devices.line_model import LineDeviceModel, int_arg
 
 FireListener = Callable[[int, int, float], None]
 
 
-def _int(text: str, base: int = 10) -> int:
-    try:
-        if not text or text.strip() != text or text.startswith(("+", "-")) and base == 16:
-            raise ValueError
-        return int(text, base)
-    except ValueError:
-        raise LineCommandError(LineError.BAD_ARGUMENT) from None
-
-
-class TriggerBoxModel:
+class TriggerBoxModel(LineDeviceModel):
     """State and behaviour of an 8-channel trigger box."""
 
     model = "CSTB-8"
@@ -64,10 +56,7 @@ class TriggerBoxModel:
         self._cut = threading.Event()    # set when the sequence in progress is cut short
         self._seq = 0
 
-    # ---- events
-    def set_event_sink(self, sink: Callable[[str], None] | None) -> None:
-        self._sink = sink
-
+    # ---- events (`set_event_sink`: `LineDeviceModel`)
     def add_fire_listener(self, fn: FireListener) -> None:
         self._listeners.append(fn)
 
@@ -187,70 +176,74 @@ class TriggerBoxModel:
         state = "BUSY" if self.busy else "IDLE"
         return f"STATE={state} MASK={self.mask:02X} PULSE={self.pulse_us} FIRES={self.fires}"
 
-    # ---- wire protocol
-    def handle_line(self, text: str) -> str:
-        cmd, _, rest = text.partition(" ")
-        args = rest.split(" ") if rest else []
-        n = len(args)
+    # ---- wire protocol (the command table, `LineDeviceModel.handle_line`)
+    def _on_id(self) -> str:
+        return f"OK MODEL={self.model} SN={self.serial} FW={self.firmware} CH={self.channels}"
 
-        def need(k: int) -> None:
-            if n != k:
-                raise LineCommandError(LineError.BAD_ARGUMENT)
+    def _on_mask(self, mask: str) -> str:
+        if len(mask) > 4:
+            raise LineCommandError(LineError.BAD_ARGUMENT)
+        self.set_mask(int_arg(mask, 16))
+        return "OK"
 
-        if cmd == "ID?":
-            need(0)
-            return f"OK MODEL={self.model} SN={self.serial} FW={self.firmware} CH={self.channels}"
-        if cmd == "MASK":
-            need(1)
-            if len(args[0]) > 4:
-                raise LineCommandError(LineError.BAD_ARGUMENT)
-            self.set_mask(_int(args[0], 16))
-            return "OK"
-        if cmd == "MASK?":
-            need(0)
-            return f"OK {self.mask:02X}"
-        if cmd == "DELAY":
-            need(2)
-            self.set_delay(_int(args[0]), _int(args[1]))
-            return "OK"
-        if cmd == "DELAY?":
-            need(1)
-            return f"OK {self.get_delay(_int(args[0]))}"
-        if cmd == "PULSE":
-            need(1)
-            self.set_pulse(_int(args[0]))
-            return "OK"
-        if cmd == "PULSE?":
-            need(0)
-            return f"OK {self.pulse_us}"
-        if cmd == "FIRE":
-            need(0)
-            # The acknowledgement leaves before the sequence starts, so it precedes DONE.
-            with self._lock:
-                self._idle_or_busy()
-                if self.estop_asserted:
-                    raise LineCommandError(LineError.ESTOP)
-                if self.mask == 0:
-                    raise LineCommandError(LineError.NO_CHANNELS)
-                if self._sink:
-                    self._sink(f"OK {self.fires + 1}")
-                self.fire()
-            return None  # type: ignore[return-value]
-        if cmd == "ABORT":
-            need(0)
-            self.abort()           # ABORTED <seq> (if a sequence was cut) leaves before this OK
-            return "OK"
-        if cmd == "ESTOP?":
-            need(0)
-            return "OK " + self.estop_text()
-        if cmd == "STATUS?":
-            need(0)
-            return "OK " + self.status_text()
-        if cmd == "SAVE":
-            need(0)
-            self.save()
-            return "OK"
-        raise LineCommandError(LineError.UNKNOWN_COMMAND)
+    def _on_mask_query(self) -> str:
+        return f"OK {self.mask:02X}"
+
+    def _on_delay(self, ch: str, us: str) -> str:
+        self.set_delay(int_arg(ch), int_arg(us))
+        return "OK"
+
+    def _on_delay_query(self, ch: str) -> str:
+        return f"OK {self.get_delay(int_arg(ch))}"
+
+    def _on_pulse(self, us: str) -> str:
+        self.set_pulse(int_arg(us))
+        return "OK"
+
+    def _on_pulse_query(self) -> str:
+        return f"OK {self.pulse_us}"
+
+    def _on_fire(self) -> None:
+        # The acknowledgement leaves before the sequence starts, so it precedes DONE.
+        with self._lock:
+            self._idle_or_busy()
+            if self.estop_asserted:
+                raise LineCommandError(LineError.ESTOP)
+            if self.mask == 0:
+                raise LineCommandError(LineError.NO_CHANNELS)
+            if self._sink:
+                self._sink(f"OK {self.fires + 1}")
+            self.fire()
+        return None
+
+    def _on_abort(self) -> str:
+        self.abort()           # ABORTED <seq> (if a sequence was cut) leaves before this OK
+        return "OK"
+
+    def _on_estop_query(self) -> str:
+        return "OK " + self.estop_text()
+
+    def _on_status_query(self) -> str:
+        return "OK " + self.status_text()
+
+    def _on_save(self) -> str:
+        self.save()
+        return "OK"
+
+    COMMANDS = {
+        "ID?": (0, _on_id),
+        "MASK": (1, _on_mask),
+        "MASK?": (0, _on_mask_query),
+        "DELAY": (2, _on_delay),
+        "DELAY?": (1, _on_delay_query),
+        "PULSE": (1, _on_pulse),
+        "PULSE?": (0, _on_pulse_query),
+        "FIRE": (0, _on_fire),
+        "ABORT": (0, _on_abort),
+        "ESTOP?": (0, _on_estop_query),
+        "STATUS?": (0, _on_status_query),
+        "SAVE": (0, _on_save),
+    }
 
 
 class SimTriggerBox(TriggerBox):

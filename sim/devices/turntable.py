@@ -21,7 +21,7 @@ from drivers.interfaces import Identity, Turntable, TurntablePosition
 from drivers.protocol import (TURNTABLE_ACCEL_DEG_S2, TURNTABLE_SPEED_DEG_S,
                               TURNTABLE_UNITS_PER_DEG as U, LineError, format_error)
 from sim.devices.line import LineCommandError
-from sim.devices.triggerbox import _int
+from sim.devices.line_model import LineDeviceModel, int_arg
 
 
 def _travel(d: float, v: float, a: float) -> tuple[float, Callable[[float], float]]:
@@ -50,7 +50,7 @@ def _travel(d: float, v: float, a: float) -> tuple[float, Callable[[float], floa
     return 2 * ta, s2
 
 
-class TurntableModel:
+class TurntableModel(LineDeviceModel):
     model = "CSTT-360"
     firmware = "2.1.0"
 
@@ -69,9 +69,6 @@ class TurntableModel:
         self.aborted = False             # stopped by ABORT, needs homing (INPOS=0)
         self.aborts: list[tuple[float, float, bool]] = []
         self._sink = None
-
-    def set_event_sink(self, sink) -> None:
-        self._sink = sink
 
     # ---- kinematics
     def _update(self) -> None:
@@ -197,55 +194,64 @@ class TurntableModel:
         inpos = int(st == "IDLE" and not self.aborted)
         return f"STATE={st} POS={pos} INPOS={inpos} HOMED={int(self.homed)} FAULT={self.fault}"
 
-    # ---- wire protocol
-    def handle_line(self, text: str) -> str:
-        cmd, _, rest = text.partition(" ")
-        args = rest.split(" ") if rest else []
+    # ---- wire protocol (the command table, `LineDeviceModel.handle_line`)
+    def _on_id(self) -> str:
+        return f"OK MODEL={self.model} SN={self.serial} FW={self.firmware}"
 
-        def need(k: int) -> None:
-            if len(args) != k:
-                raise LineCommandError(LineError.BAD_ARGUMENT)
+    def _on_home(self) -> str:
+        self.home()
+        return "OK"
 
-        if cmd == "ID?":
-            need(0)
-            return f"OK MODEL={self.model} SN={self.serial} FW={self.firmware}"
-        if cmd == "HOME":
-            need(0)
-            self.home()
-            return "OK"
-        if cmd == "MOVE":
-            need(1)
-            self.move(_int(args[0]) / U)
-            return "OK"
-        if cmd == "POS?":
-            need(0)
-            return f"OK {round(self.position_deg() * U)}"
-        if cmd == "STATUS?":
-            need(0)
-            return "OK " + self.status_text()
-        if cmd in ("SPEED", "ACCEL"):
-            need(1)
-            (self.set_speed if cmd == "SPEED" else self.set_accel)(_int(args[0]) / U)
-            return "OK"
-        if cmd == "SPEED?":
-            need(0)
-            return f"OK {round(self.speed * U)}"
-        if cmd == "ACCEL?":
-            need(0)
-            return f"OK {round(self.accel * U)}"
-        if cmd == "STOP":
-            need(0)
-            self.stop()
-            return "OK"
-        if cmd == "ABORT":
-            need(0)
-            self.abort()
-            return "OK"
-        if cmd == "CLEAR":
-            need(0)
-            self.clear()
-            return "OK"
-        raise LineCommandError(LineError.UNKNOWN_COMMAND)
+    def _on_move(self, pos: str) -> str:
+        self.move(int_arg(pos) / U)
+        return "OK"
+
+    def _on_pos_query(self) -> str:
+        return f"OK {round(self.position_deg() * U)}"
+
+    def _on_status_query(self) -> str:
+        return "OK " + self.status_text()
+
+    def _on_speed(self, v: str) -> str:
+        self.set_speed(int_arg(v) / U)
+        return "OK"
+
+    def _on_accel(self, a: str) -> str:
+        self.set_accel(int_arg(a) / U)
+        return "OK"
+
+    def _on_speed_query(self) -> str:
+        return f"OK {round(self.speed * U)}"
+
+    def _on_accel_query(self) -> str:
+        return f"OK {round(self.accel * U)}"
+
+    def _on_stop(self) -> str:
+        self.stop()
+        return "OK"
+
+    def _on_abort(self) -> str:
+        self.abort()
+        return "OK"
+
+    def _on_clear(self) -> str:
+        self.clear()
+        return "OK"
+
+    COMMANDS = {
+        "ID?": (0, _on_id),
+        "HOME": (0, _on_home),
+        "MOVE": (1, _on_move),
+        "POS?": (0, _on_pos_query),
+        "STATUS?": (0, _on_status_query),
+        "SPEED": (1, _on_speed),
+        "ACCEL": (1, _on_accel),
+        "SPEED?": (0, _on_speed_query),
+        "ACCEL?": (0, _on_accel_query),
+        "STOP": (0, _on_stop),
+        "ABORT": (0, _on_abort),
+        "CLEAR": (0, _on_clear),
+    }
 
 
 class SimTurntable(Turntable):
