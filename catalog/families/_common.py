@@ -87,11 +87,6 @@ def smooth_body(zs, halves_a, halves_b, section=Ellipse) -> list[Run]:
 # ---------------------------------------------------------------- apical parts
 # Each: (params it adds, height it takes, builder(params, z_base, top_section) -> list[Run]).
 
-def _min_half(sec) -> float:
-    a, b = sec.half_extents
-    return min(a, b)
-
-
 def top_params(kind: str, last_w: str, last_d: str) -> list[Param]:
     """Parameters of the apical part; `last_w`/`last_d` name the top profile's width/depth."""
     inner = lambda p: min(p[last_w], p[last_d])  # noqa: E731
