@@ -25,7 +25,12 @@ from typing import Literal
 from pydantic import BaseModel, Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from drivers.cameras import HotFolderCamera, OpenCVCamera
 from drivers.errors import ConfigError
+from drivers.lights import ModbusLightController
+from drivers.rig import Rig
+from drivers.triggerbox import SerialTriggerBox
+from drivers.turntable import SerialTurntable
 
 
 class CameraConfig(BaseModel):
@@ -72,11 +77,6 @@ def load_rig_config(path: str | Path | None = None) -> RigConfig:
 
 def open_devices(cfg: RigConfig):
     """Real drivers for every configured device: dict name -> device (not yet connected)."""
-    from drivers.cameras import HotFolderCamera, OpenCVCamera
-    from drivers.lights import ModbusLightController
-    from drivers.triggerbox import SerialTriggerBox
-    from drivers.turntable import SerialTurntable
-
     out = {}
     if cfg.trigger:
         out["trigger box"] = SerialTriggerBox(cfg.trigger, timeout=cfg.timeout_s)
@@ -94,8 +94,6 @@ def open_devices(cfg: RigConfig):
 
 def rig_from_config(cfg: RigConfig, plan=None, idle_after_s: float = 120.0):
     """A `drivers.Rig` of the configured real devices (trigger box, lights, turntable, cameras)."""
-    from drivers.rig import Rig
-
     missing = [k for k in ("trigger", "lights", "turntable") if not getattr(cfg, k)]
     if missing or not cfg.cameras:
         missing += [] if cfg.cameras else ["cameras"]

@@ -21,7 +21,7 @@ import serial
 
 from drivers.errors import (DeviceAborted, DeviceDisconnected, DeviceNotFound, DeviceRefused, DeviceTimeout,
                             ProtocolError)
-from drivers.protocol import ABORT_COMMAND, DEFAULT_BAUD, MAX_LINE, LineError, Reply, parse_reply
+from drivers.protocol import ABORT_COMMAND, DEFAULT_BAUD, MAX_LINE, LineError, Reply, parse_kv, parse_reply
 
 T = TypeVar("T")
 
@@ -259,8 +259,6 @@ class LineLink:
 
 def kv_or_fail(name: str, reply: Reply, keys: tuple[str, ...]) -> dict[str, str]:
     """Parse ``K=V`` data and require every key of ``keys``."""
-    from drivers.protocol import parse_kv
-
     kv = parse_kv(reply.data)
     missing = [k for k in keys if k not in kv]
     if missing:

@@ -10,10 +10,12 @@ that ``station sim capture`` uses too, so both give identical images for the sam
 from __future__ import annotations
 
 import threading
-import time
+from pathlib import Path
 
 from drivers.errors import CameraTimeout
 from drivers.interfaces import Camera, Frame, Identity, Shot
+from drivers.rig import CapturePlan, Rig
+from sim.degrade import exposure_gain
 
 #: Nominal exposure of the simulated cameras, microseconds (the same as ``sim.capture.EXPOSURE_US``).
 NOMINAL_EXPOSURE_US = 8000
@@ -81,6 +83,8 @@ class SimCamera(Camera):
             deg = shot.turntable_deg
         fn = self.noise_seed_fn
         if fn is None:
+            # here, not at the top: sim.render loads pyrender and OpenGL, which a camera over
+            # another scene (anything with render_view) never needs
             from sim.render import view_noise_seed as fn
         seed = fn(self.capture_seed, self.camera_index, shot.turntable_index)
         img = self.scene.render_view(self.camera_id, float(deg), levels, seed)
@@ -91,8 +95,6 @@ class SimCamera(Camera):
         deg = getattr(self.scene, "degradations", None)
         if deg is None:
             return self._exposure
-        from sim.degrade import exposure_gain
-
         return round(self._exposure * exposure_gain(deg, noise_seed), 3)
 
     def _do_get_exposure(self) -> int | None:
@@ -116,9 +118,8 @@ def capture_through_devices(out_dir, scene, *, line: str = "pty", lights: str = 
     calibration (``rig.json``, ``colmap/``) and, with ``truth``, ``truth/`` as
     `sim.capture.simulate_capture` does. Returns the `drivers.CaptureResult`.
     """
-    from pathlib import Path
-
-    from drivers.rig import CapturePlan, Rig
+    # here, not at the top: sim.capture loads the renderer (pyrender, OpenGL) and
+    # sim.devices.rig the emulated devices' servers (pymodbus), which SimCamera never needs
     from sim.capture import capture_views, write_calibration, write_truth
     from sim.devices.rig import EmulatedRig
 

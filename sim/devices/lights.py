@@ -22,9 +22,10 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from drivers.errors import DeviceRefused
 from sim.errors import RigError
 from drivers.interfaces import Identity, LightController, LightStatusReport
-from drivers.protocol import (LIGHT_DEVICE_ID, LIGHT_INTENSITY_MAX, LIGHT_REGISTER_COUNT,
-                              LIGHT_STROBE_MAX_US, MODBUS_EXCEPTION_TEXT, ChannelReg, LightReg,
-                              LightStatus, channel_address)
+from drivers.lights import status_report
+from drivers.protocol import (LIGHT_DEVICE_ID, LIGHT_INTENSITY_MAX, LIGHT_STROBE_MAX_US, MODBUS_EXCEPTION_TEXT,
+                              ChannelReg, LightReg, LightStatus, channel_address)
+from sim.devices.ptypair import PtyPair
 
 _RO = {LightReg.DEVICE_ID, LightReg.FIRMWARE, LightReg.CHANNELS, LightReg.STATUS,
        LightReg.OPEN_MASK, LightReg.TEMPERATURE}
@@ -231,8 +232,6 @@ class ModbusLightServer:
             async def make():
                 return ModbusTcpServer(device, address=(host, self.port), trace_packet=self.model.trace_packet)
         else:
-            from sim.devices.ptypair import PtyPair
-
             self.pair = PtyPair()
             self.url = f"modbus+rtu://{self.pair.b}?baud={baudrate}&unit={unit}"
 
@@ -317,6 +316,4 @@ class SimLightController(LightController):
 
 
 def _status_report(word: int, open_mask: int, temperature_c: float, channels: int) -> LightStatusReport:
-    from drivers.lights import status_report
-
     return status_report(word, open_mask, temperature_c, channels)

@@ -4,6 +4,9 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+from drivers.lights import ModbusLightController
+from drivers.triggerbox import SerialTriggerBox
+from drivers.turntable import SerialTurntable
 from sim.devices.line import PtyLineServer, TcpLineServer
 from sim.errors import RigError
 from sim.devices.lights import LightModel, ModbusLightServer
@@ -50,10 +53,6 @@ class EmulatedRig:
 
     def drivers(self, timeout: float = 0.3):
         """(trigger box, light controller, turntable) real drivers connected to the emulators."""
-        from drivers.lights import ModbusLightController
-        from drivers.triggerbox import SerialTriggerBox
-        from drivers.turntable import SerialTurntable
-
         u = self.urls
         return (SerialTriggerBox(u["trigger"], timeout=timeout), ModbusLightController(u["lights"], timeout=timeout),
                 SerialTurntable(u["turntable"], timeout=timeout))
