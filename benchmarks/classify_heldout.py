@@ -32,7 +32,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from training import dataset, evaluate  # noqa: E402
+from training import dataset, evaluate, report  # noqa: E402
 from pipeline.classify.runtime import MODELS_DIR, Cascade, load_manifest  # noqa: E402
 
 FIGURES = (("first_level_04_05", "first level, families 04/05"), ("code", "six-digit code"),
@@ -128,7 +128,7 @@ def main() -> None:
             "seed": args.seed, "per_class": args.per_class, "negatives": negatives, "aug_seed": args.aug_seed,
             **({"box_wear": args.box_wear} if args.box_wear else {}), **({"families": list(families)} if families else {}),
             "files": {name: rec["sha256"] for name, rec in manifest["files"].items()},
-            "section": evaluate.section_signature(manifest), "metrics": m}, indent=1) + "\n")
+            "section": report.section_signature(manifest), "metrics": m}, indent=1) + "\n")
         print(f"wrote {out} and {out.with_suffix('.json').name}")
 
 

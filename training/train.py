@@ -738,7 +738,7 @@ def finish(out: Path, heldout_seed: int, docs_dir: Path | None = None, install_d
     write the confusion matrices and ``classifier.md``, optionally install the models."""
     import shutil
 
-    from training import evaluate as ev
+    from training import evaluate as ev, report
     from pipeline.classify.runtime import Cascade
 
     out = Path(out)
@@ -753,7 +753,7 @@ def finish(out: Path, heldout_seed: int, docs_dir: Path | None = None, install_d
     (out / "heldout_predictions.json").write_text(json.dumps(res["rows"], indent=1))
     docs_dir = Path(docs_dir) if docs_dir is not None else out / "docs"
     figs = ev.write_confusions(res["rows"], docs_dir / "classifier")
-    ev.write_report(docs_dir / "classifier.md", manifest, res, figs, "classifier", extra_report)
+    report.write_report(docs_dir / "classifier.md", manifest, res, figs, "classifier", extra_report)
     if install_dir is not None:
         install_dir = Path(install_dir)
         install_dir.mkdir(parents=True, exist_ok=True)

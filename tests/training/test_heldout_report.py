@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from training import evaluate
+from training import evaluate, report
 
 
 def test_wilson_interval_matches_known_values():
@@ -37,7 +37,7 @@ def test_larger_heldout_rows_only_for_the_manifests_own_files(tmp_path):
     (tmp_path / "heldout-7-200.json").write_text(json.dumps(_result(files)))
     (tmp_path / "heldout-8-200.json").write_text(json.dumps(_result({**files, "profile.onnx": "c" * 64}, seed=8)))
     (tmp_path / "heldout-9-200.json").write_text("{not json")
-    rows = evaluate.larger_heldout_lines(tmp_path, manifest)
+    rows = report.larger_heldout_lines(tmp_path, manifest)
     assert len(rows) == 1
     row = rows[0]
     assert "seed 7, 200 per class" in row and "98.3% (1573/1600)" in row
@@ -51,16 +51,16 @@ def test_larger_heldout_rows_only_for_the_manifests_own_section_cue(tmp_path):
     cue = {"kinds": ["superellipse", "rounded", "sharp"], "features": ["a", "b", "c"],
            "weights": [[0.0] * 4] * 3, "mean": [0.0] * 3, "scale": [1.0] * 3, "accuracy": 0.99}
     manifest = {"files": {k: {"sha256": v, "bytes": 1} for k, v in files.items()}, "section": cue}
-    sig = evaluate.section_signature(manifest)
-    assert len(sig) == 64 and evaluate.section_signature({"files": {}}) is None
+    sig = report.section_signature(manifest)
+    assert len(sig) == 64 and report.section_signature({"files": {}}) is None
     # the figures of another calibration (or of none) are not these models'
-    other = evaluate.section_signature({"section": {**cue, "weights": [[1.0] * 4] * 3}})
+    other = report.section_signature({"section": {**cue, "weights": [[1.0] * 4] * 3}})
     assert other != sig
     # its record's own numbers (accuracy, run time) are not part of the model
-    assert evaluate.section_signature({"section": {**cue, "accuracy": 0.5}}) == sig
+    assert report.section_signature({"section": {**cue, "accuracy": 0.5}}) == sig
     (tmp_path / "heldout-7-200.json").write_text(json.dumps({**_result(files), "section": sig}))
     (tmp_path / "heldout-8-200.json").write_text(json.dumps({**_result(files, seed=8), "section": other}))
     (tmp_path / "heldout-9-200.json").write_text(json.dumps(_result(files, seed=9)))
-    rows = evaluate.larger_heldout_lines(tmp_path, manifest)
+    rows = report.larger_heldout_lines(tmp_path, manifest)
     assert len(rows) == 1 and "seed 7, 200 per class" in rows[0]
-    assert len(evaluate.larger_heldout_lines(tmp_path, {"files": manifest["files"]})) == 1  # seed 9: no cue
+    assert len(report.larger_heldout_lines(tmp_path, {"files": manifest["files"]})) == 1  # seed 9: no cue
