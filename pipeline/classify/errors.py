@@ -1,10 +1,10 @@
 """Errors of the classify stage (all derive from `pipeline.errors.PipelineError`).
 
 PipelineError
- +-- ClassifyError            the classify stage cannot run
-      +-- ModelError          a shipped model is missing, unreadable or does not match MANIFEST.json
+ +-- ClassifyError              the classify stage cannot run
+      +-- ClassifierModelError  a shipped model is missing, unreadable or does not match MANIFEST.json
       |    +-- ModelChecksumError   a model file's sha256 differs from the one MANIFEST.json records
-      +-- ViewsInputError     the views stage's silhouettes are missing or empty
+      +-- ViewsInputError       the views stage's silhouettes are missing or empty
 """
 from __future__ import annotations
 
@@ -15,13 +15,17 @@ class ClassifyError(PipelineError):
     """Base class of the classify stage's errors."""
 
 
-class ModelError(ClassifyError):
+class ClassifierModelError(ClassifyError):
     """A classifier model is missing, unreadable or does not match its manifest."""
 
 
-class ModelChecksumError(ModelError):
+class ModelChecksumError(ClassifierModelError):
     """A model file's sha256 is not the one recorded in MANIFEST.json: the station refuses it."""
 
 
 class ViewsInputError(ClassifyError):
     """A silhouette of the views stage is missing, unreadable or empty."""
+
+
+#: the former name, kept only while training/run.py still imports it (to be removed with that import)
+ModelError = ClassifierModelError

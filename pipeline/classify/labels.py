@@ -25,6 +25,8 @@ STAGE_VIEWS: dict[str, tuple[str, ...]] = {
 
 @lru_cache(maxsize=1)
 def all_codes() -> tuple[str, ...]:
+    # the catalog (and its geometry libraries) loads only where the label lists are asked for
+    # (training): the cascade at inference reads its codes from its manifest
     import catalog
 
     return tuple(a.code for a in catalog.archetypes())
@@ -49,6 +51,3 @@ def stage_classes(stage: str) -> tuple[str, ...]:
         return second_levels()
     raise KeyError(f"unknown classifier stage '{stage}', expected one of {', '.join(STAGES)}")
 
-
-def valid_second_levels(first_level: str) -> list[str]:
-    return sorted(c[4:] for c in all_codes() if c[:4] == first_level)

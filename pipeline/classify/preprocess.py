@@ -28,6 +28,8 @@ CANVAS = 128
 INPUT = 96
 PAD = 1.3
 VIEW_NAMES = ("front", "rear", "left", "right", "top", "bottom")
+#: the views the cascade reads (its canvases, the classify stage's silhouettes)
+CASCADE_VIEWS = ("front", "right", "top", "bottom")
 N_FEATURES = 17
 PROFILE_SAMPLES = 128
 PROFILE_VIEWS = ("front", "right")
@@ -206,5 +208,5 @@ def slope_channels(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def product_inputs(sils: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Canvases of every view the cascade uses and the symmetry features."""
-    cans = canvases(sils, ("front", "right", "top", "bottom"))
+    cans = canvases(sils, CASCADE_VIEWS)
     return cans, symmetry_features(cans)

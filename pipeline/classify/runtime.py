@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.classify import labels, preprocess, section
-from pipeline.classify.errors import ModelChecksumError, ModelError
+from pipeline.classify.errors import ClassifierModelError, ModelChecksumError, ViewsInputError
 
 MODELS_DIR = Path(__file__).with_name("models")
 MANIFEST = "MANIFEST.json"
@@ -50,17 +50,17 @@ def load_manifest(models_dir: Path = MODELS_DIR, verify: bool = True) -> dict[st
     models_dir = Path(models_dir)
     path = models_dir / MANIFEST
     if not path.is_file():
-        raise ModelError(f"{path} is missing: no classifier models in {models_dir} (run `station train`)")
+        raise ClassifierModelError(f"{path} is missing: no classifier models in {models_dir} (run `station train`)")
     try:
         man = json.loads(path.read_text())
         files = man["files"]
     except (OSError, ValueError, KeyError) as exc:
-        raise ModelError(f"{path} is not a classifier manifest (expected JSON with 'files'): {exc}") from exc
+        raise ClassifierModelError(f"{path} is not a classifier manifest (expected JSON with 'files'): {exc}") from exc
     if verify:
         for name, meta in files.items():
             f = models_dir / name
             if not f.is_file():
-                raise ModelError(f"model file {f} listed in {path} is missing")
+                raise ClassifierModelError(f"model file {f} listed in {path} is missing")
             got = sha256(f)
             if got != meta["sha256"]:
                 raise ModelChecksumError(
@@ -136,7 +136,7 @@ class Cascade:
     def __init__(self, models_dir: Path, manifest: dict[str, Any], threshold: float = 0.8,
                  rotational_iou: float = 0.95, candidates: int = 3, family_candidates: bool = False,
                  neighbour_candidates: int = 0, rotational_spread: float = preprocess.ROTATIONAL_SPREAD):
-        import onnxruntime as ort
+        import onnxruntime as ort  # the inference runtime, loaded only when a cascade is made
 
         self.n_candidates = candidates
         self.family_candidates = family_candidates
@@ -153,9 +153,9 @@ class Cascade:
         self.profile = manifest.get("profile")
         if self.profile and (int(self.profile["channels"]), int(self.profile["samples"])) != (
                 preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES):
-            raise ModelError(f"{self.dir / MANIFEST} expects profile curves of {self.profile['channels']} x "
-                             f"{self.profile['samples']}, this station computes {preprocess.PROFILE_CHANNELS} x "
-                             f"{preprocess.PROFILE_SAMPLES}: train the model again")
+            raise ClassifierModelError(f"{self.dir / MANIFEST} expects profile curves of {self.profile['channels']} x "
+                                       f"{self.profile['samples']}, this station computes {preprocess.PROFILE_CHANNELS} x "
+                                       f"{preprocess.PROFILE_SAMPLES}: train the model again")
         so = ort.SessionOptions()
         so.intra_op_num_threads = 1  # one small network per product: threads only wait on each other
         so.inter_op_num_threads = 1
@@ -167,12 +167,12 @@ class Cascade:
         if self.profile_net:
             lacking = [k for k in ("model", "output", "classes", "temperature", "weight") if k not in self.profile_net]
             if lacking:
-                raise ModelError(f"{self.dir / MANIFEST}: its profile_net entry lacks {', '.join(lacking)} "
-                                 f"(expected the record `station train` writes)")
+                raise ClassifierModelError(f"{self.dir / MANIFEST}: its profile_net entry lacks {', '.join(lacking)} "
+                                           f"(expected the record `station train` writes)")
             unknown = [c for c in self.profile_net["classes"] if c not in self.stages["first_level"]["classes"]]
             if unknown:
-                raise ModelError(f"{self.dir / MANIFEST}: the profile network's classes {', '.join(unknown)} are not "
-                                 f"first-level classes of the cascade")
+                raise ClassifierModelError(f"{self.dir / MANIFEST}: the profile network's classes {', '.join(unknown)} "
+                                           f"are not first-level classes of the cascade")
             self.profile_session = ort.InferenceSession(str(self.dir / self.profile_net["model"]), so,
                                                         providers=["CPUExecutionProvider"])
 
@@ -182,8 +182,8 @@ class Cascade:
             try:
                 self.section = section.SectionCue.from_manifest(manifest["section"])
             except (KeyError, ValueError) as exc:
-                raise ModelError(f"{self.dir / MANIFEST}: its section entry is not the record `station train` writes: "
-                                 f"{exc}") from exc
+                raise ClassifierModelError(f"{self.dir / MANIFEST}: its section entry is not the record `station train` "
+                                           f"writes: {exc}") from exc
 
     @classmethod
     def load(cls, models_dir: Path = MODELS_DIR, **kw: Any) -> "Cascade":
@@ -195,14 +195,10 @@ class Cascade:
         product's silhouettes."""
         missing = [v for v in self.views if v not in sils]
         if missing:
-            from pipeline.classify.errors import ViewsInputError
-
             raise ViewsInputError(f"silhouettes of views {', '.join(missing)} are missing; the classifier needs "
                                   f"{', '.join(self.views)}")
         for v in self.views:
             if not np.any(sils[v]):
-                from pipeline.classify.errors import ViewsInputError
-
                 raise ViewsInputError(f"the {v} silhouette is empty: no product in that view")
         cans, feats = preprocess.product_inputs(sils)
         img = np.stack([preprocess.to_input(cans[v], self.size) for v in self.views])[None].astype(np.float32)
@@ -224,22 +220,22 @@ class Cascade:
         return out
 
     # -- the cascade ---------------------------------------------------------------------
-    def decide(self, logits: dict[str, np.ndarray], cans: dict[str, np.ndarray] | None = None,
-               feats: np.ndarray | None = None, profiles: np.ndarray | None = None,
-               support: Any = None) -> Classification:
-        """Cascade decision for one product from its raw logits (1-D per stage); `cans` (the
-        canvases) and `profiles` (its (C, L) profile curves) for the rotational test, which
-        without canvases fails and without profiles reads the top and bottom alone; `support`
-        (the top view's support function, `section.support_function`, or a callable giving it)
-        for the section cue, consulted where 0401 and 0201 together hold `section.MIN_MASS`."""
-        st = self.stages
-        p_cat = softmax(logits["catalogable"], st["catalogable"]["temperature"])
-        cat_classes = st["catalogable"]["classes"]
-        p_yes = float(p_cat[cat_classes.index(labels.CATALOGABLE)])
+    def _rotational_test(self, cans: dict[str, np.ndarray] | None,
+                         profiles: np.ndarray | None) -> tuple[float, float, float, bool]:
+        """(top circle IoU, bottom circle IoU, front-side spread, rotational): circular top and
+        bottom canvases (none: not rotational) and front and side silhouettes as wide at every
+        height (no profiles: the top and bottom alone decide)."""
         rot_top = preprocess.circle_iou(cans["top"] > 0) if cans is not None else 0.0
         rot_bot = preprocess.circle_iou(cans["bottom"] > 0) if cans is not None else 0.0
         spread = preprocess.front_side_spread(profiles) if profiles is not None else 0.0
         rotational = min(rot_top, rot_bot) >= self.rotational_iou and spread <= self.rotational_spread
+        return rot_top, rot_bot, spread, rotational
+
+    def _first_level_probabilities(self, logits: dict[str, np.ndarray], rotational: bool) -> np.ndarray:
+        """The first level's calibrated probabilities, with the profile network's read in (where
+        the manifest has one and its logits are given) and, on the rotational path, only the
+        families with circular sections left."""
+        st = self.stages
         fl_classes = st["first_level"]["classes"]
         p_fl = softmax(logits["first_level"], st["first_level"]["temperature"])
         pn = self.profile_net
@@ -250,9 +246,12 @@ class Cascade:
             mask = np.array([c[:2] in ROTATIONAL_FAMILIES for c in fl_classes], float)
             p_fl = p_fl * mask
             p_fl = p_fl / max(p_fl.sum(), 1e-12)
-        sl_classes = st["second_level"]["classes"]
-        p_sl = softmax(logits["second_level"], st["second_level"]["temperature"])
-        q_section = None
+        return p_fl
+
+    def _section_cue(self, p_fl: np.ndarray, fl_classes, support: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(the section cue's kind probabilities, its features), or (None, None) where it is not
+        consulted: no cue in the manifest, no support function, or 0401 and 0201 together under
+        `section.MIN_MASS` (or no box left)."""
         if (self.section is not None and support is not None and section.BOTTLE_FIRST_LEVEL in fl_classes
                 and section.BOX_FIRST_LEVEL in fl_classes):
             box = p_fl[fl_classes.index(section.BOX_FIRST_LEVEL)]
@@ -260,9 +259,13 @@ class Cascade:
             if pair >= section.MIN_MASS and box > 1e-6:  # (the rotational path leaves boxes none)
                 h = support() if callable(support) else support
                 sfeat = section.features(np.asarray(h, np.float64))
-                q_section = self.section.probabilities(sfeat)
-        # joint candidates: P(code) = P(catalogable) P(first level) P(second level | first level)
-        joint: list[tuple[float, str | None]] = [(1 - p_yes, None)]
+                return self.section.probabilities(sfeat), sfeat
+        return None, None
+
+    def _second_level_conditionals(self, p_sl: np.ndarray, fl_classes,
+                                   sl_classes) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """(P(second level | first level), which second levels the catalog holds) for every
+        first level: the second level's probabilities among the codes under it."""
         cond: dict[str, np.ndarray] = {}
         valid: dict[str, np.ndarray] = {}
         for fl in fl_classes:
@@ -270,15 +273,12 @@ class Cascade:
             valid[fl] = np.array([s in codes_here for s in sl_classes], bool)
             q = p_sl * valid[fl]
             cond[fl] = q / max(q.sum(), 1e-12)
-        if q_section is not None:
-            p_fl, cond[section.BOX_FIRST_LEVEL] = section.fuse(p_fl, list(fl_classes), cond[section.BOX_FIRST_LEVEL],
-                                                               list(sl_classes), q_section)
-        for i, fl in enumerate(fl_classes):
-            q, m = cond[fl], valid[fl]
-            for j, s in enumerate(sl_classes):
-                if m[j]:
-                    joint.append((p_yes * p_fl[i] * q[j], fl + s))
-        joint.sort(key=lambda t: -t[0])
+        return cond, valid
+
+    def _candidates(self, joint: list[tuple[float, str | None]]) -> list[tuple[float, str | None]]:
+        """The listed candidates (p, code) from the sorted joint list: the `n_candidates` most
+        likely, then (``family_candidates``) the likeliest of every other macro family, then
+        (``neighbour_candidates``) the first candidates' profile-count neighbours."""
         top = joint[:self.n_candidates]
         if self.family_candidates:
             # and the most likely code of every macro family the first ones leave out, so that
@@ -298,30 +298,42 @@ class Cascade:
                     if n not in listed:
                         listed.add(n)
                         top.append((prob.get(n, 0.0), n))
-        candidates = [{"archetype": c, "catalogable": c is not None, "p": round(float(p), 4)} for p, c in top]
+        return top
+
+    def decide(self, logits: dict[str, np.ndarray], cans: dict[str, np.ndarray] | None = None,
+               feats: np.ndarray | None = None, profiles: np.ndarray | None = None,
+               support: Any = None) -> Classification:
+        """Cascade decision for one product from its raw logits (1-D per stage); `cans` (the
+        canvases) and `profiles` (its (C, L) profile curves) for the rotational test, which
+        without canvases fails and without profiles reads the top and bottom alone; `support`
+        (the top view's support function, `section.support_function`, or a callable giving it)
+        for the section cue, consulted where 0401 and 0201 together hold `section.MIN_MASS`."""
+        st = self.stages
+        p_cat = softmax(logits["catalogable"], st["catalogable"]["temperature"])
+        cat_classes = st["catalogable"]["classes"]
+        p_yes = float(p_cat[cat_classes.index(labels.CATALOGABLE)])
+        rot_top, rot_bot, spread, rotational = self._rotational_test(cans, profiles)
+        fl_classes = st["first_level"]["classes"]
+        p_fl = self._first_level_probabilities(logits, rotational)
+        sl_classes = st["second_level"]["classes"]
+        p_sl = softmax(logits["second_level"], st["second_level"]["temperature"])
+        q_section, sfeat = self._section_cue(p_fl, fl_classes, support)
+        cond, valid = self._second_level_conditionals(p_sl, fl_classes, sl_classes)
+        if q_section is not None:
+            p_fl, cond[section.BOX_FIRST_LEVEL] = section.fuse(p_fl, list(fl_classes), cond[section.BOX_FIRST_LEVEL],
+                                                               list(sl_classes), q_section)
+        joint = _joint_candidates(p_yes, p_fl, cond, valid, fl_classes, sl_classes)
+        candidates = [{"archetype": c, "catalogable": c is not None, "p": round(float(p), 4)}
+                      for p, c in self._candidates(joint)]
         catalogable = p_yes >= 0.5
         conf = {"catalogable": round(max(p_yes, 1 - p_yes), 4)}
         code = fl = None
         if catalogable:
-            i = int(np.argmax(p_fl))
-            fl = fl_classes[i]
-            q = cond[fl]
-            j = int(np.argmax(q))
-            code = fl + sl_classes[j]
-            conf["first_level"] = round(float(p_fl[i]), 4)
-            conf["second_level"] = round(float(q[j]), 4)
+            code, fl, conf["first_level"], conf["second_level"] = _likeliest_code(p_fl, cond, fl_classes, sl_classes)
         needs_review = min(conf.values()) < self.threshold
-        probs = {"catalogable": {c: round(float(p), 4) for c, p in zip(cat_classes, p_cat)},
-                 "first_level": {c: round(float(p), 4) for c, p in zip(fl_classes, p_fl)},
-                 "second_level": {c: round(float(p), 4) for c, p in zip(sl_classes, p_sl)}}
-        fdict = {"top_circle_iou": round(rot_top, 4), "bottom_circle_iou": round(rot_bot, 4)}
-        if profiles is not None:
-            fdict["front_side_spread"] = round(float(spread), 4)
-        if q_section is not None:
-            fdict["section"] = {"features": dict(zip(section.FEATURES, (round(float(x), 4) for x in sfeat))),
-                                "p": {k: round(float(x), 4) for k, x in zip(section.KINDS, q_section)}}
-        if feats is not None:
-            fdict["symmetry"] = [round(float(x), 4) for x in np.ravel(feats)]
+        probs = {"catalogable": _rounded(cat_classes, p_cat), "first_level": _rounded(fl_classes, p_fl),
+                 "second_level": _rounded(sl_classes, p_sl)}
+        fdict = _decision_features(rot_top, rot_bot, spread if profiles is not None else None, q_section, sfeat, feats)
         return Classification(catalogable, code, fl, bool(rotational and catalogable), conf, needs_review,
                               candidates, probs, fdict)
 
@@ -332,3 +344,49 @@ class Cascade:
         lo = self.logits_batch(img, feats, prof)
         return self.decide({k: v[0] for k, v in lo.items()}, cans, feats, prof[0],
                            lambda: section.support_function(sils["top"], mm_per_px))
+
+
+def _joint_candidates(p_yes: float, p_fl: np.ndarray, cond: dict[str, np.ndarray], valid: dict[str, np.ndarray],
+                      fl_classes, sl_classes) -> list[tuple[float, str | None]]:
+    """Every code the catalog holds, and not catalogable (None), with its joint probability
+    P(code) = P(catalogable) P(first level) P(second level | first level), most likely first."""
+    joint: list[tuple[float, str | None]] = [(1 - p_yes, None)]
+    for i, fl in enumerate(fl_classes):
+        q, m = cond[fl], valid[fl]
+        for j, s in enumerate(sl_classes):
+            if m[j]:
+                joint.append((p_yes * p_fl[i] * q[j], fl + s))
+    joint.sort(key=lambda t: -t[0])
+    return joint
+
+
+def _likeliest_code(p_fl: np.ndarray, cond: dict[str, np.ndarray], fl_classes,
+                    sl_classes) -> tuple[str, str, float, float]:
+    """(code, first level, first-level confidence, second-level confidence) of the likeliest
+    first level and, under it, the likeliest second level."""
+    i = int(np.argmax(p_fl))
+    fl = fl_classes[i]
+    q = cond[fl]
+    j = int(np.argmax(q))
+    return fl + sl_classes[j], fl, round(float(p_fl[i]), 4), round(float(q[j]), 4)
+
+
+def _rounded(classes, p: np.ndarray) -> dict[str, float]:
+    """A stage's probabilities by class, to four places."""
+    return {c: round(float(x), 4) for c, x in zip(classes, p)}
+
+
+def _decision_features(rot_top: float, rot_bot: float, spread: float | None, q_section: np.ndarray | None,
+                       sfeat: np.ndarray | None, feats: np.ndarray | None) -> dict[str, Any]:
+    """The measures the decision read (a result's ``features``): the circle IoUs of the top and
+    bottom, the front-side spread (where the profiles were given), the section cue's features and
+    kind probabilities (where it was consulted) and the symmetry measures (where given)."""
+    fdict = {"top_circle_iou": round(rot_top, 4), "bottom_circle_iou": round(rot_bot, 4)}
+    if spread is not None:
+        fdict["front_side_spread"] = round(float(spread), 4)
+    if q_section is not None:
+        fdict["section"] = {"features": dict(zip(section.FEATURES, (round(float(x), 4) for x in sfeat))),
+                            "p": {k: round(float(x), 4) for k, x in zip(section.KINDS, q_section)}}
+    if feats is not None:
+        fdict["symmetry"] = [round(float(x), 4) for x in np.ravel(feats)]
+    return fdict

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.classify import (ClassifyConfig, Cascade, ModelChecksumError, ModelError, ViewsInputError, classify,
+from pipeline.classify import (ClassifyConfig, Cascade, ModelChecksumError, ClassifierModelError, ViewsInputError, classify,
                                classify_silhouettes, load_manifest, MODELS_DIR)
 from pipeline.classify import labels, preprocess
 from pipeline.classify.runtime import softmax
@@ -53,7 +53,7 @@ def test_checksum_mismatch_is_refused(tmp_path):
     with pytest.raises(ModelChecksumError):
         classify_silhouettes({}, ClassifyConfig(models_dir=str(d)))
     (d / "MANIFEST.json").unlink()
-    with pytest.raises(ModelError, match="MANIFEST.json is missing"):
+    with pytest.raises(ClassifierModelError, match="MANIFEST.json is missing"):
         Cascade.load(d)
 
 
@@ -286,5 +286,5 @@ def test_profile_network_joins_the_shipped_cascade(cascade, fresh_products, tmp_
     man = json.loads((d / "MANIFEST.json").read_text())
     del man["profile_net"]["weight"]
     (d / "MANIFEST.json").write_text(json.dumps(man))
-    with pytest.raises(ModelError, match="lacks weight"):
+    with pytest.raises(ClassifierModelError, match="lacks weight"):
         Cascade.load(d)

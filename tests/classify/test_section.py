@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.classify import Cascade, ModelError, MODELS_DIR, section
+from pipeline.classify import Cascade, ClassifierModelError, MODELS_DIR, section
 from pipeline.classify.runtime import load_manifest
 from training import dataset, section_fit
 
@@ -166,7 +166,7 @@ def test_a_malformed_section_entry_is_refused(tmp_path):
     man = json.loads((d / "MANIFEST.json").read_text())
     man["section"]["weights"] = [[1.0, 2.0]]
     (d / "MANIFEST.json").write_text(json.dumps(man))
-    with pytest.raises(ModelError, match="section"):
+    with pytest.raises(ClassifierModelError, match="section"):
         Cascade.load(d)
 
 
