@@ -46,21 +46,17 @@ from typing import Any
 
 from pipeline.stage import write_json
 from station.db import Job, LeaseLost, Owner, Store
+from station.rig import close_backend
+from station.rig_duties import ESTOP_INPUT_RETRY_S, ESTOP_WATCH_S, HARDWARE_ESTOP_REASON, RigDuties
 from station.stages import (Stage, clear_leftovers, commit_run, compose_report, drop_run, first_unfinished, load_stages,
                             open_run, stage_failure)
+
+__all__ = ["ESTOP_INPUT_RETRY_S", "ESTOP_WATCH_S", "EXIT_PARENT_GONE", "HARDWARE_ESTOP_REASON", "ROLES", "Worker",
+           "run_workers"]
 
 log = logging.getLogger("station.worker")
 
 ROLES = ("capture", "process", "all")
-
-#: How often the capture worker looks at the e-stop while a capture runs, s, when the settings
-#: do not say (`Settings.estop_watch_s`).
-ESTOP_WATCH_S = 0.05
-#: After the trigger box's hardware e-stop input could not be read, wait this long before the
-#: next try, s (an unreachable box must not slow the worker's loop down).
-ESTOP_INPUT_RETRY_S = 2.0
-#: The reason the station's e-stop gets when the trigger box's hardware input engages it.
-HARDWARE_ESTOP_REASON = "hardware e-stop input of the trigger box"
 
 
 def _min_confidence(report: dict[str, Any]) -> float | None:
@@ -69,8 +65,10 @@ def _min_confidence(report: dict[str, Any]) -> float | None:
     return min(vals) if vals else None
 
 
-class Worker:
-    """One worker loop. ``stages`` defaults to the list named by ``settings.stages``."""
+class Worker(RigDuties):
+    """One worker loop. ``stages`` defaults to the list named by ``settings.stages``; the rig's
+    side of the capture role (the e-stop, the devices' health, the watched capture) is
+    `station.rig_duties.RigDuties`'."""
 
     def __init__(self, settings, store: Store | None = None, role: str = "all", stages: list[Stage] | None = None,
                  name: str | None = None):
@@ -120,73 +118,6 @@ class Worker:
         self.run_job(job)
         self.jobs_run += 1
         return True
-
-    def _rig_housekeeping(self) -> None:
-        self._estop_input_engaged()        # the trigger box's hardware input engages the e-stop
-        flag = self.store.flag("estop")
-        engaged = flag is not None
-        if engaged and not self._estop_handled:
-            self._stop_rig(_estop_reason(flag))
-            self._estop_handled = True
-            self._next_health = 0.0
-        elif not engaged:
-            self._estop_handled = False
-        if time.monotonic() >= self._next_health:
-            self.report_health()
-
-    def _stop_rig(self, reason: str) -> None:
-        """The e-stop: abort the capture in progress and stop the rig's devices at once
-        (`station.rig.RigBackend.abort`: trigger box and turntable ABORT, lights off)."""
-        try:
-            errors = self._with_rig(lambda rig: rig.abort(reason)) or []
-        except Exception:  # noqa: BLE001 - an unreachable rig: nothing to stop, the e-stop stays engaged
-            log.exception("e-stop: the rig could not be reached")
-            return
-        for err in errors:
-            log.error("e-stop: could not stop %s", err)
-
-    def _estop_input_engaged(self) -> bool:
-        """Read the trigger box's hardware e-stop input; when it is asserted (or was, since the
-        last read: its count changed) engage the station's e-stop, reason
-        `HARDWARE_ESTOP_REASON`. While the input stays asserted a cleared e-stop is engaged
-        again. Returns whether the input is or was asserted."""
-        from station.rig import backend
-
-        if time.monotonic() < self._estop_input_retry_at:
-            return False
-        try:
-            st = backend(self.settings).estop_input()
-        except Exception as exc:  # noqa: BLE001 - an unreachable box (or rig) must not stop the worker's loop
-            self._estop_input_retry_at = time.monotonic() + ESTOP_INPUT_RETRY_S
-            log.debug("e-stop input not read: %s", exc)
-            return False
-        last, self._estop_count = self._estop_count, int(st["count"])
-        pressed = bool(st["asserted"]) or (last is not None and st["count"] != last)
-        if pressed and self.store.flag("estop") is None:
-            self.store.set_flag("estop", {"reason": HARDWARE_ESTOP_REASON, "at": time.time()})
-            log.warning("e-stop engaged by the %s", HARDWARE_ESTOP_REASON)
-        return pressed
-
-    def _with_rig(self, fn) -> Any:
-        from drivers.errors import DriverError
-
-        from station.rig import backend
-
-        try:
-            return fn(backend(self.settings))
-        except DriverError as exc:
-            log.warning("rig: %s", exc)
-            return None
-
-    def report_health(self) -> None:
-        from station.rig import backend
-
-        try:
-            reports = backend(self.settings).health()
-        except Exception as exc:  # noqa: BLE001 - an unreachable rig is a health report too
-            reports = [{"name": "rig", "kind": "rig", "ok": False, "error": str(exc)}]
-        self.store.set_devices(reports)
-        self._next_health = time.monotonic() + self.settings.health_s
 
     # ------------------------------------------------------------------ one job
     def run_job(self, job: Job) -> None:
@@ -286,84 +217,6 @@ class Worker:
             log.warning("worker %s: %s: job %s handed back (it resumes at %s)", self.name, reason, job_id, stage)
         drop_run(self._run_dir)
 
-    def _capture(self, job_dir: Path, st: Stage) -> None:
-        """The capture stage, watched: every ``settings.estop_watch_s`` the station's e-stop flag and the
-        trigger box's hardware e-stop input are looked at; when the e-stop is engaged the rig
-        is stopped at once (`_stop_rig`: the capture is aborted, no further frame is taken, the
-        turntable stops and needs homing, the lights go off) and the capture fails with the
-        e-stop as the reason. What it took is kept in ``capture-failed-<n>/``, its capture.json
-        ``status: "aborted"``."""
-        from drivers.errors import CaptureAborted
-
-        from station.errors import EstopEngaged
-
-        tripped, done, lock = threading.Event(), threading.Event(), threading.Lock()
-        why: list[str] = []
-        watch_s = float(getattr(self.settings, "estop_watch_s", ESTOP_WATCH_S))
-
-        def trip(flag: dict[str, Any]) -> None:
-            with lock:
-                if tripped.is_set():
-                    return
-                why.append(str(flag.get("reason") or "engaged"))
-                tripped.set()
-            self._stop_rig(_estop_reason(flag))
-            self._estop_handled = True
-
-        def watch_flag() -> None:
-            while not done.is_set():
-                try:
-                    flag = self.store.flag("estop")
-                    if flag is not None:
-                        trip(flag)
-                        return
-                except Exception:  # noqa: BLE001 - the watch must outlive a database hiccup
-                    log.exception("e-stop watch")
-                done.wait(watch_s)
-
-        def watch_input() -> None:
-            while not done.wait(watch_s) and not tripped.is_set():
-                try:
-                    if self._estop_input_engaged():
-                        trip({"reason": HARDWARE_ESTOP_REASON})
-                        return
-                except Exception:  # noqa: BLE001
-                    log.exception("e-stop input watch")
-
-        # A worker that only captures hands no frames on: the stages after it run elsewhere.
-        self._with_rig(lambda rig: setattr(rig, "keep_frames", self.role == "all"))
-        self._with_rig(lambda rig: rig.arm_abort())      # an e-stop from now on aborts this capture
-        watchers = [threading.Thread(target=watch_flag, daemon=True, name="estop-watch"),
-                    threading.Thread(target=watch_input, daemon=True, name="estop-input-watch")]
-        for w in watchers:
-            w.start()
-        aborted: CaptureAborted | None = None
-        try:
-            st.run(job_dir, self.settings)
-        except CaptureAborted as exc:
-            aborted = exc
-        finally:
-            done.set()
-            for w in watchers:
-                w.join(timeout=5)
-        if aborted is not None:
-            if not tripped.is_set() and self._estop_input_engaged():
-                trip({"reason": HARDWARE_ESTOP_REASON})   # cut short by the box's input
-            if not tripped.is_set():
-                raise aborted
-            kept = getattr(aborted, "kept", None)
-            where = f"kept in {Path(kept).name}/" if kept is not None else "kept"
-            raise EstopEngaged(f"the e-stop was engaged during the capture ({why[0]}): the rig was stopped and the "
-                               f"capture aborted; the {len(aborted.captured)} views taken are {where} (capture.json "
-                               f"status aborted); clear the e-stop and retry") from aborted
-        if tripped.is_set():       # engaged as the capture finished: it is kept, not used
-            n = 1 + sum(1 for _ in job_dir.glob("capture-failed-*"))
-            if (job_dir / "capture").is_dir():
-                (job_dir / "capture").rename(job_dir / f"capture-failed-{n}")
-                _mark_aborted(job_dir / f"capture-failed-{n}" / "capture.json", _estop_reason({"reason": why[0]}))
-            raise EstopEngaged(f"the e-stop was engaged as the capture finished ({why[0]}): the rig was stopped, "
-                               f"the capture is kept in capture-failed-{n}/; clear the e-stop and retry")
-
     def _heartbeat(self, job_id: int, gen: int, stop: threading.Event, lost: threading.Event) -> None:
         period = max(0.1, self.settings.lease_s / 3.0)
         while not stop.wait(period):
@@ -456,24 +309,6 @@ class Worker:
         clear_leftovers(job_dir, [], gen + 1, idle_s=self.settings.lease_s)
 
 
-def _estop_reason(flag: dict[str, Any]) -> str:
-    """The abort reason of an engaged e-stop (its flag in the store)."""
-    return f"e-stop: {flag.get('reason') or 'engaged'}"
-
-
-def _mark_aborted(capture_json: Path, reason: str) -> None:
-    """Mark a capture that finished as the e-stop was engaged as aborted (all its views kept)."""
-    import json
-
-    try:
-        meta = json.loads(capture_json.read_text())
-        meta.update(status="aborted", error=f"aborted as the capture finished: {reason}",
-                    aborted={"reason": reason, "while": "finishing the capture", "not_collected": []})
-        write_json(capture_json, meta)
-    except (OSError, ValueError):
-        log.exception("marking %s aborted", capture_json)
-
-
 #: Exit status of a worker process whose service process is gone.
 EXIT_PARENT_GONE = 3
 
@@ -505,8 +340,6 @@ def run_workers(settings, role: str, count: int = 1, stop: threading.Event | Non
         stop.set()
         for t in threads:
             t.join(timeout=30)
-        from station.rig import close_backend
-
         close_backend()
         store.close()
 
@@ -524,8 +357,6 @@ def _watch_parent(parent_pid: int, workers: list[Worker], period_s: float = 0.2)
         except Exception:  # noqa: BLE001 - exit anyway: the lease then expires
             log.exception("worker %s: handing its job back", w.name)
     if any(w.role in ("capture", "all") for w in workers):
-        from station.rig import close_backend
-
         t = threading.Thread(target=close_backend, daemon=True)   # the rig's devices, if it can be quick
         t.start()
         t.join(timeout=2)
