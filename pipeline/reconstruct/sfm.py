@@ -33,10 +33,10 @@ incremental mapping) and put into the rig frame by the plate's coded targets:
 pycolmap works in a temporary folder that is removed afterwards; nothing is written into
 the capture or the job folder.
 
-Here: the settings (`SfmConfig`) and `recover_views`; pycolmap's steps are in
-`pipeline.reconstruct.sfm_colmap`, the plate targets' (2-4) in `pipeline.reconstruct.sfm_targets`,
-the poses by turntable angle in `pipeline.reconstruct.sfm_poses` (`views_from_report`,
-importable from here too).
+Here: the settings (`SfmConfig`) and `recover_views`. Step 1 (pycolmap) is in
+`pipeline.reconstruct.sfm_colmap`, the plate targets' part of steps 2-4 in
+`pipeline.reconstruct.sfm_targets`, the poses by turntable angle in
+`pipeline.reconstruct.sfm_poses` (`views_from_report`, importable from here too).
 """
 from __future__ import annotations
 
