@@ -120,47 +120,91 @@ def find_top_plane(
     min_drop, sharpness : 2 mm above and below the maximum the score must be at least
         ``min_drop`` lower and the disagreement (1 - score) ``sharpness`` times larger.
     """
+    z_top = _hull_top(grid)
+    if z_top is None:
+        return TopPlane(False, None, 0.0, 0.0, 0, 0, "empty hull")
+    score = _PlaneScore(grid, views, images, min_elevation_deg, margin_mm, min_points, sample_views)
+    curve, best = _sweep(score, grid, z_top, depth_mm, min_score)
+    report = [(round(h, 2), round(c[0], 4)) for h, c in curve]
+    if best is None:
+        top = max(range(len(curve)), key=lambda k: curve[k][1][0]) if curve else None
+        if top is None:
+            return TopPlane(False, None, z_top, -1.0, 0, 0, "the hull is too low to sweep", report)
+        s_top, n_top, v_top = curve[top][1]
+        return TopPlane(False, None, z_top, s_top, n_top, v_top,
+                        f"no plane where the views agree (best correlation {s_top:.2f}, needed {min_score})", report)
+    H = _refine_height(score, curve[best][0])
+    s, n, nv = score(H)
+    # A flat top is a sharp maximum: 2 mm off it the views disagree several times more (a
+    # dome or a cone has no height where its whole section agrees much better than nearby).
+    side = max(score(H + 2.0)[0], score(H - 2.0)[0])
+    if s - side < min_drop or (1.0 - side) < sharpness * (1.0 - s):
+        return TopPlane(False, None, z_top, s, n, nv,
+                        f"no clear maximum at {H:.2f} mm (correlation {s:.3f}, at most {side:.3f} 2 mm off)", report)
+    return TopPlane(True, H, z_top, s, n, nv, "", report)
+
+
+def _hull_top(grid: FieldGrid) -> float | None:
+    """The hull's top as marching cubes places it: the zero crossing above the last inside
+    layer (None for an empty hull)."""
     nz = np.nonzero((grid.values > 0).any(axis=(0, 1)))[0]
     if nz.size == 0:
-        return TopPlane(False, None, 0.0, 0.0, 0, 0, "empty hull")
+        return None
     z_top = float(grid.origin[2] + nz[-1] * grid.spacing)
-    # The hull's top as marching cubes places it: the zero crossing above the last inside layer.
     col = grid.values[..., nz[-1]]
     above = grid.values[..., min(nz[-1] + 1, grid.values.shape[2] - 1)]
     i = np.unravel_index(np.argmax(col), col.shape)
     v0, v1 = float(col[i]), float(above[i])
     if v1 < 0 < v0:
         z_top += grid.spacing * v0 / (v0 - v1)
-    grey: dict[str, np.ndarray] = {}
+    return z_top
 
-    def sample(H: float) -> tuple[np.ndarray | None, int, list[View]]:
-        pts = _section_points(grid, H, margin_mm)
-        if len(pts) < min_points:
+
+class _PlaneScore:
+    """The views' agreement on the plane z = H (`find_top_plane`'s parameters of the same
+    names): called with H, (mean pairwise correlation or -1, plane points, views used)."""
+
+    def __init__(self, grid: FieldGrid, views: list[View], images: dict[str, np.ndarray], min_elevation_deg: float,
+                 margin_mm: float, min_points: int, sample_views: int) -> None:
+        self.grid, self.views, self.images = grid, views, images
+        self.min_elevation_deg, self.margin_mm = min_elevation_deg, margin_mm
+        self.min_points, self.sample_views = min_points, sample_views
+        self.grey: dict[str, np.ndarray] = {}  # view name -> its smoothed grey image
+
+    def sample(self, H: float) -> tuple[np.ndarray | None, int, list[View]]:
+        """The steep views' grey levels at the plane's points (a (views, points) array; None
+        with too few points or views), the number of points, and those views."""
+        pts = _section_points(self.grid, H, self.margin_mm)
+        if len(pts) < self.min_points:
             return None, len(pts), []
         c = pts.mean(axis=0)
-        steep = [v for v in views if _elevation_deg(v, c) >= min_elevation_deg]
-        if len(steep) > sample_views:
-            steep = [steep[k] for k in np.round(np.linspace(0, len(steep) - 1, sample_views)).astype(int)]
+        steep = [v for v in self.views if _elevation_deg(v, c) >= self.min_elevation_deg]
+        if len(steep) > self.sample_views:
+            steep = [steep[k] for k in np.round(np.linspace(0, len(steep) - 1, self.sample_views)).astype(int)]
         if len(steep) < 3:
             return None, len(pts), steep
         rows = []
         P = np.ascontiguousarray(pts, dtype=np.float32)
         for v in steep:
-            g = grey.get(v.name)
+            g = self.grey.get(v.name)
             if g is None:
-                g = grey[v.name] = cv2.GaussianBlur(cv2.cvtColor(images[v.name], cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 0.8)
+                g = self.grey[v.name] = cv2.GaussianBlur(cv2.cvtColor(self.images[v.name], cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 0.8)
             uv, _ = project32(v, P)
             rows.append(bilinear(g, uv, -1.0))  # any number of points (a large top holds tens of thousands)
         return np.array(rows), len(pts), steep
 
-    def score(H: float) -> tuple[float, int, int]:
-        S, n, used = sample(H)
+    def __call__(self, H: float) -> tuple[float, int, int]:
+        S, n, used = self.sample(H)
         if S is None:
             return -1.0, n, len(used)
         return _agreement(S, 1.5), n, len(used)
 
-    # Down from the top, until the score has fallen well below a maximum above the bar
-    # (the first such maximum is the top; a lower one would be a step or a shoulder).
+
+def _sweep(score: _PlaneScore, grid: FieldGrid, z_top: float, depth_mm: float,
+           min_score: float) -> tuple[list[tuple[float, tuple[float, int, int]]], int | None]:
+    """The coarse sweep down from the top, until the score has fallen well below a maximum
+    above the bar (the first such maximum is the top; a lower one would be a step or a
+    shoulder): ((height, score) per step, highest first; the index of that maximum or None)."""
     curve: list[tuple[float, tuple[float, int, int]]] = []
     H = z_top - STEP_MM / 2
     best = None
@@ -173,16 +217,12 @@ def find_top_plane(
         if best is not None and curve[k][1][0] < curve[best][1][0] - 0.25:
             break
         H -= STEP_MM
-    report = [(round(h, 2), round(c[0], 4)) for h, c in curve]
-    if best is None:
-        top = max(range(len(curve)), key=lambda k: curve[k][1][0]) if curve else None
-        if top is None:
-            return TopPlane(False, None, z_top, -1.0, 0, 0, "the hull is too low to sweep", report)
-        s_top, n_top, v_top = curve[top][1]
-        return TopPlane(False, None, z_top, s_top, n_top, v_top,
-                        f"no plane where the views agree (best correlation {s_top:.2f}, needed {min_score})", report)
-    # Refine around the coarse maximum, then the vertex of a parabola through the best three.
-    Hc = curve[best][0]
+    return curve, best
+
+
+def _refine_height(score: _PlaneScore, Hc: float) -> float:
+    """The height of the best score around the coarse maximum ``Hc`` (steps of `FINE_MM`),
+    then the vertex of a parabola through the best three."""
     fine_h = np.arange(Hc + STEP_MM, Hc - STEP_MM - 1e-9, -FINE_MM)
     fine = np.array([score(h)[0] for h in fine_h])
     j = int(np.argmax(fine))
@@ -192,14 +232,7 @@ def find_top_plane(
         den = a - 2 * b + c
         if den < 0:
             H -= FINE_MM * 0.5 * (a - c) / den
-    s, n, nv = score(H)
-    # A flat top is a sharp maximum: 2 mm off it the views disagree several times more (a
-    # dome or a cone has no height where its whole section agrees much better than nearby).
-    side = max(score(H + 2.0)[0], score(H - 2.0)[0])
-    if s - side < min_drop or (1.0 - side) < sharpness * (1.0 - s):
-        return TopPlane(False, None, z_top, s, n, nv,
-                        f"no clear maximum at {H:.2f} mm (correlation {s:.3f}, at most {side:.3f} 2 mm off)", report)
-    return TopPlane(True, H, z_top, s, n, nv, "", report)
+    return H
 
 
 CLIP_SLAB_MM = 20.0
