@@ -28,10 +28,27 @@ fi
 if [ ! -x "$VENV/bin/python" ]; then
     "$PY" -m venv "$VENV"
 fi
-stamp="$VENV/.installed-$(sha1sum pyproject.toml | cut -c1-12)"
+# Installed once per version of this script and of pyproject.toml: later runs (every `make test`)
+# only compare the stamp.
+stamp="$VENV/.installed-$(cat pyproject.toml scripts/setup.sh | sha1sum | cut -c1-12)"
 if [ ! -f "$stamp" ]; then
-    "$VENV/bin/python" -m pip install -q --upgrade pip
-    "$VENV/bin/python" -m pip install -q -e ".[test]"
+    pip=("$VENV/bin/python" -m pip)
+    "${pip[@]}" install -q --upgrade pip
+    # opencv-contrib-python-headless (a dependency) and the plain builds all install `cv2`: remove
+    # the plain ones, and with them a contrib build that shared its files (reinstalled below).
+    for plain in opencv-python-headless opencv-python; do
+        if "${pip[@]}" show -q "$plain" >/dev/null 2>&1; then
+            echo "setup: removing $plain (replaced by opencv-contrib-python-headless)"
+            "${pip[@]}" uninstall -y -q "$plain" opencv-contrib-python-headless
+        fi
+    done
+    # The `train` extra's torch==2.13.0 is the CPU build whose wheel lies on this machine's disk
+    # (pip's find-links); naming it here keeps pip from taking another build of 2.13.0 (CUDA, GBs).
+    "${pip[@]}" install -q "torch==2.13.0+cpu" || {
+        echo "setup: torch 2.13.0+cpu (the CPU wheel) is not available to pip" >&2
+        exit 1
+    }
+    "${pip[@]}" install -q -e ".[test,train]"
     rm -f "$VENV"/.installed-*
     touch "$stamp"
 fi
