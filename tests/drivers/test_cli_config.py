@@ -1,6 +1,8 @@
 """`station rig selftest`, `station rig calibrate` and the device configuration."""
 from __future__ import annotations
 
+import sys
+
 import pytest
 from typer.testing import CliRunner
 
@@ -53,10 +55,9 @@ def test_selftest_bad_config(tmp_path):
     assert r.exit_code == 2 and "does not exist" in r.output
 
 
-def test_calibrate_without_pipeline_module(tmp_path):
-    import importlib.util
-    if importlib.util.find_spec("pipeline.calibrate") is not None:
-        pytest.skip("pipeline.calibrate exists")
+def test_calibrate_without_pipeline_module(tmp_path, monkeypatch):
+    """A station built without rig calibration says so (here pipeline.calibrate made unimportable)."""
+    monkeypatch.setitem(sys.modules, "pipeline.calibrate", None)
     r = runner.invoke(app, ["rig", "calibrate", str(tmp_path), "--out", str(tmp_path / "rig.json")])
     assert r.exit_code == 1 and "pipeline.calibrate" in r.output
 

@@ -3,23 +3,26 @@ same images, byte for byte, as the simulated rig itself (`station sim capture`) 
 same seed."""
 from __future__ import annotations
 
-import importlib.util
 import json
 
-import pytest
+import cv2
+import numpy as np
 import trimesh
+from typer.testing import CliRunner
 
-pytest.importorskip("sim.render")
-pytest.importorskip("sim.capture")
+from sim.cameras import capture_through_devices
+from sim.capture import simulate_capture
+from sim.products import from_mesh_file, from_trimesh
+from sim.render import build_scene
+from sim.rig import rig_preset
+from station.cli import _load
+from station.cli.apps import app
 
 
 def _assert_same_images(a_dir, b_dir, images):
     """Byte-identical PNGs. The offscreen renderer (Mesa llvmpipe) has been seen to differ by
     one level in a single pixel of one view in fifty between processes, so a view may differ
     by at most that much, and at most one view in ten may differ at all."""
-    import cv2
-    import numpy as np
-
     differing = []
     for rel in images:
         a, b = (a_dir / rel).read_bytes(), (b_dir / rel).read_bytes()
@@ -35,17 +38,10 @@ def _assert_same_images(a_dir, b_dir, images):
 
 
 def _small_rig():
-    from sim.rig import rig_preset
-
     return rig_preset("ci", width=320, height=240, turntable_deg=(0.0, 90.0))
 
 
 def test_device_capture_equals_simulated_capture(tmp_path, line="pty", lights="tcp"):
-    from sim.cameras import capture_through_devices
-    from sim.capture import simulate_capture
-    from sim.products import from_trimesh
-    from sim.render import build_scene
-
     seed = 7
     rig = _small_rig()
     product = from_trimesh(trimesh.creation.cylinder(radius=40, height=120), "cylinder")
@@ -64,17 +60,7 @@ def test_device_capture_equals_simulated_capture(tmp_path, line="pty", lights="t
     assert (tmp_path / "dev" / "rig.json").read_text() == (sim_dir / "rig.json").read_text()
 
 
-@pytest.mark.skipif(importlib.util.find_spec("station.cli.sim_cmd") is None, reason="station sim capture not built")
 def test_device_capture_equals_station_sim_capture_cli(tmp_path):
-    from typer.testing import CliRunner
-
-    from sim.cameras import capture_through_devices
-    from sim.products import from_mesh_file
-    from sim.render import build_scene
-    from sim.rig import rig_preset
-    from station.cli import _load
-    from station.cli.apps import app
-
     seed = 3
     mesh = tmp_path / "cyl.ply"
     trimesh.creation.cylinder(radius=40, height=120).export(mesh)

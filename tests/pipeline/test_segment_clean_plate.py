@@ -16,10 +16,9 @@ import trimesh
 
 from pipeline.errors import SegmentationError
 from pipeline.reconstruct import ReconstructConfig, SegmentConfig, load_capture, reconstruct, segment_capture
-
-capture = pytest.importorskip("sim.capture")
-from sim.degrade import Degradations  # noqa: E402
-from sim.products import Appearance  # noqa: E402
+from sim import capture
+from sim.degrade import Degradations
+from sim.products import Appearance
 
 # A grey within a few levels of the plate's (0.42, 0.42, 0.44), drawn by the simulator for
 # a random product: its faces over the plate differ from it by 3-5 levels only.

@@ -1,28 +1,21 @@
 """The reconstruct stage on a rendered capture from the simulated rig (CI preset, 25 views)."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
 import trimesh
 
 from pipeline.reconstruct import ReconstructConfig, load_capture, reconstruct, reconstruct_from_masks
+from sim.capture import simulate_capture
 from tests.pipeline import synth
+from tests.sim.conftest import REAL_SCANS
 
 
 @pytest.fixture(scope="module")
 def sim_capture(tmp_path_factory):
-    capture = pytest.importorskip("sim.capture")
     root = tmp_path_factory.mktemp("simcap")
-    from tests.sim.conftest import REAL_SCANS
-
-    scan = REAL_SCANS / "YcbTomatoSoupCan.ply"
-    try:
-        capture.simulate_capture(root, scan, rig="ci", seed=3, depth=False)
-    except Exception as exc:  # no headless OpenGL on this machine
-        pytest.skip(f"simulated rig unavailable: {exc}")
+    simulate_capture(root, REAL_SCANS / "YcbTomatoSoupCan.ply", rig="ci", seed=3, depth=False)
     return root
 
 

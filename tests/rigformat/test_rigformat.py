@@ -223,7 +223,6 @@ def test_simulated_and_hardware_captures_are_read_by_one_function(tmp_path):
     """The simulated capture (`sim.capture.simulate_capture`) and the hardware rig's capture
     (`drivers.Rig.capture` with the calibration the station reads, `station.rig.RealRigBackend`)
     write rig.json that `rigformat.read_rig` reads, the pipeline through it."""
-    pytest.importorskip("sim.render")
     import trimesh
 
     from drivers.rig import CapturePlan, Rig

@@ -7,18 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import catalog
+
 #: The real scanned products (YCB, KIT) with their manifest, kept in the repository.
 REAL_SCANS = Path(__file__).resolve().parents[2] / "validation" / "real-scans"
 
 
 def catalog_code() -> str:
     """A catalog archetype to capture (the first box, else the first archetype)."""
-    try:
-        import catalog
-
-        archs = list(catalog.archetypes())
-    except Exception as exc:  # the catalog is another package; say why the test cannot run
-        pytest.skip(f"catalog not available: {exc}")
+    archs = list(catalog.archetypes())
     boxes = [a for a in archs if a.family == "02"]
     return (boxes or archs)[0].code
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
+import catalog
 from sim.degrade import Degradations, apply_sensor, exposure_gain
 from sim.errors import ProductError, RigError, SimError
 from sim.products import APPEARANCE_KINDS, from_archetype, from_mesh_file, from_trimesh, make_appearance, texture_layout
@@ -56,11 +57,7 @@ def test_mesh_file_errors(tmp_path):
 
 
 def test_catalog_products():
-    catalog = pytest.importorskip("catalog")
-    try:
-        archs = list(catalog.archetypes())
-    except Exception as exc:
-        pytest.skip(f"catalog not available: {exc}")
+    archs = list(catalog.archetypes())
     a = archs[0]
     p = from_archetype(a.code)
     assert p.archetype == a.code and p.parameters

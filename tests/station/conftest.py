@@ -6,9 +6,7 @@ import time
 
 import pytest
 import trimesh
-
-pytest.importorskip("fastapi")
-pytest.importorskip("sim.render")
+from fastapi.testclient import TestClient
 
 FAKE_STAGES = "tests.station.fakestages:STAGES"
 
@@ -41,8 +39,6 @@ class Station:
     """The app, a test client and (started on demand) an in-process worker."""
 
     def __init__(self, settings):
-        from fastapi.testclient import TestClient
-
         from station.app import create_app
 
         self.settings = settings

@@ -9,13 +9,24 @@ import shutil
 from pathlib import Path
 
 import pytest
+from playwright import sync_api
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run",
         "--disable-component-update", "--disable-sync", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 
-pytestmark = [pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="chromium is not installed"),
-              pytest.mark.timeout(300)]
+pytestmark = pytest.mark.timeout(300)
+
+
+def require_chromium() -> None:
+    """Fails (never skips) the browser tests when Debian's chromium, which set-up installs, is missing."""
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: the dashboard's browser tests drive Debian's chromium, which "
+                    "scripts/setup.sh installs when run as root (apt-get install chromium)", pytrace=False)
+
+
+def setup_module() -> None:
+    require_chromium()
 
 
 REAL = bool(os.environ.get("STATION_SCREENSHOT"))
@@ -42,7 +53,6 @@ def server(tmp_path, product_mesh):
 
 
 def test_dashboard_capture_to_done_and_job_page(server, tmp_path):
-    sync_api = pytest.importorskip("playwright.sync_api")
     url, station = server
     errors: list[str] = []
     with sync_api.sync_playwright() as pw:

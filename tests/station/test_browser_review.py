@@ -12,19 +12,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from playwright import sync_api
 
 from tests.station.reviewstages import make_job, review_settings
-from tests.station.test_browser import ARGS, CHROMIUM
+from tests.station.test_browser import ARGS, CHROMIUM, require_chromium
 
-pytestmark = [pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="chromium is not installed"),
-              pytest.mark.timeout(120)]
+pytestmark = pytest.mark.timeout(120)
+
+
+def setup_module() -> None:
+    require_chromium()
 
 OUT_OF_RANGE = {"height": 400.0, "squareness": 6.0, "width_0": 80.0, "depth_0": 10.0}
 
 
 @pytest.fixture(scope="module")
 def browser():
-    sync_api = pytest.importorskip("playwright.sync_api")
     with sync_api.sync_playwright() as pw:
         b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
         yield b

@@ -1,12 +1,11 @@
-"""A small real training run (needs torch, the `train` extra; skipped without it)."""
+"""A small real training run (torch, from the `train` extra that set-up installs)."""
 from __future__ import annotations
 
 import json
 
 import numpy as np
 import pytest
-
-torch = pytest.importorskip("torch")
+import torch
 
 
 def test_small_training_run_exports_a_matching_onnx(tmp_path):
