@@ -46,6 +46,7 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -58,8 +59,12 @@ from pipeline.reconstruct import (ReconstructConfig, carve_hull, clip_roof, load
                                   reconstruct, reconstruct_from_masks)
 from pipeline.reconstruct.planes import clip_above  # noqa: E402
 from pipeline.reconstruct.capture import BACKGROUNDS, FRAMES  # noqa: E402
-from pipeline.reconstruct.sfm import recover_views  # noqa: E402
-from pipeline.views import SIX_VIEWS, ViewsConfig, make_views  # noqa: E402
+from pipeline.reconstruct.sfm import recover_views, views_from_report  # noqa: E402
+from pipeline.views import (SIX_VIEWS, ViewsConfig, boundary_error_px, make_views, render_ortho, shift_to_grid,  # noqa: E402
+                            silhouette_iou)
+from sim.capture import fine_truth_masks, simulate_capture  # noqa: E402
+from sim.degrade import Degradations  # noqa: E402
+from sim.rig import rotz  # noqa: E402
 
 
 def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 30000) -> np.ndarray:
@@ -72,10 +77,6 @@ def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 30000) -> 
 
 def real_views(cap_dir: Path) -> list:
     """The capture's views at their real poses (truth.json's off-calibration poses where given)."""
-    from dataclasses import replace
-
-    from sim.rig import rotz
-
     cap = load_capture(cap_dir)
     real = json.loads((cap_dir / "truth" / "truth.json").read_text()).get("real_camera_poses") or {}
     out = []
@@ -99,8 +100,6 @@ def camera_errors(recovered: list, real: list) -> dict:
 
 def view_errors(job: Path, cap_dir: Path) -> dict:
     """Run the views stage on ``job`` and compare its six silhouettes with the truth mesh's."""
-    from pipeline.views import boundary_error_px, render_ortho, silhouette_iou
-
     make_views(job, ViewsConfig(color=False), capture_dir=cap_dir)
     doc = json.loads((job / "views" / "views.json").read_text())
     pose = np.asarray(doc["pose_in_rig"])
@@ -118,8 +117,6 @@ def view_errors(job: Path, cap_dir: Path) -> dict:
 
 def yaw_agreement(job_a: Path, job_b: Path) -> dict:
     """IoU of the front, right and top silhouettes of two jobs of the same product."""
-    from pipeline.views import shift_to_grid, silhouette_iou
-
     da = json.loads((job_a / "views" / "views.json").read_text())
     db = json.loads((job_b / "views" / "views.json").read_text())
     out = {}
@@ -181,8 +178,6 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
     secs = time.perf_counter() - t0
     out: dict = {}
     if sfm is not None:
-        from pipeline.reconstruct.sfm import views_from_report
-
         out = {"sfm_s": sfm.get("seconds") or sum(sfm["timings_s"].values()), "registered": sfm["registered"],
                "sfm_views": sfm["sfm_views"], "placed": sfm["views_placed"], "reproj_px": sfm["reprojection_px"],
                "edge_pct": sfm["targets"]["edge_error_mean_pct"], "corner_rms": sfm["targets"]["corner_rms_mm"],
@@ -214,7 +209,7 @@ def run_one(cap_dir: Path, job: Path, truth_masks: bool, mode: str = "calibrated
             "held_s": held_s, "held_times": held_times, **out}
 
 
-def main() -> None:
+def _parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rig", default="default")
     ap.add_argument("--n", type=int, default=5)
@@ -233,68 +228,70 @@ def main() -> None:
     args = ap.parse_args()
     if (args.views or args.yaw) and args.truth_masks:
         ap.error("--views and --yaw run the views stage on the stage's reconstruction: leave out --truth-masks")
-    from sim.capture import fine_truth_masks, simulate_capture
-    from sim.degrade import Degradations
+    return args
 
-    degr = Degradations(off_calibration_deg=args.off_deg, off_calibration_mm=args.off_mm) if args.mode == "sfm" else None
 
-    products: list = []
+def _products(args: argparse.Namespace) -> list:
+    """The products to capture: the real scans' files (``--real``), or None (random) each."""
     if args.real is not None:
         man = json.loads((args.real / "manifest.json").read_text())
-        products = [str(args.real / it["file"]) for it in man["items"]][: args.n]
-    else:
-        products = [None] * args.n
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for i, prod in enumerate(products):
-            cap = Path(tmp) / f"cap{i}"
-            simulate_capture(cap, prod, rig=args.rig, seed=args.seed + i, degradations=degr, depth=False)
-            fm = fine_truth_masks(prod, args.rig, args.seed + i, FINE_SCALE, degradations=degr)
-            r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode, fm, not args.no_coverage,
-                       args.clip_silhouettes, not args.no_limb_fit)
-            del fm
-            r["product"] = Path(prod).stem if prod else r["archetype"]
-            rows.append(r)
-            held = f" ({r['held_s']:.2f} held)" if r["held_s"] is not None else ""
-            print(f"{r['product']!s:>24} views {r['views']:3d}  {r['seconds']:6.2f} s {r['backgrounds']:>4}{held}  impl {r['impl_mean']:.3f}/{r['impl_p95']:.3f} mm"
-                  f" (1x {r['impl1_mean']:.3f}/{r['impl1_p95']:.3f})"
-                  f"  method {r['method_mean']:.3f}/{r['method_p95']:.3f} mm  roof cut {r['roof_cut_mm']:.2f} mm", flush=True)
-            if args.views or args.yaw:
-                r["views_err"] = view_errors(Path(tmp) / f"job{i}", cap)
-                ve = r["views_err"]
-                print(f"{'':>24} views: IoU min {min(x['iou'] for x in ve.values()):.4f} (front {ve['front']['iou']:.4f},"
-                      f" right {ve['right']['iou']:.4f}, top {ve['top']['iou']:.4f})"
-                      f"  boundary px max {max(x['boundary_px'] for x in ve.values()):.2f}", flush=True)
-            if args.yaw:
-                info = json.loads((cap / "truth" / "truth.json").read_text())
-                yaw0 = float(np.degrees(np.arctan2(info["pose"][1][0], info["pose"][0][0])))
-                delta = float(np.random.default_rng(args.seed + i).uniform(30.0, 150.0))
-                capb, jobb = Path(tmp) / f"cap{i}_yaw", Path(tmp) / f"job{i}_yaw"
-                simulate_capture(capb, prod if prod else info["archetype"], rig=args.rig, seed=args.seed + i,
-                                 params=None if prod else info["parameters"], yaw_deg=yaw0 + delta, degradations=degr,
-                                 depth=False)
-                cfg_b = ReconstructConfig(mode=args.mode)
-                cfg_b.segment.coverage = not args.no_coverage
-                cfg_b.segment.limb_fit = not args.no_limb_fit
-                reconstruct(capb, jobb, cfg_b)
-                make_views(jobb, ViewsConfig(color=False), capture_dir=capb)
-                r["yaw_iou"] = yaw_agreement(Path(tmp) / f"job{i}", jobb)
-                r["yaw_delta"] = delta
-                print(f"{'':>24} yaw +{delta:.0f} deg: front {r['yaw_iou']['front']:.4f}  right {r['yaw_iou']['right']:.4f}"
-                      f"  top {r['yaw_iou']['top']:.4f}", flush=True)
-            for d in (cap, Path(tmp) / f"job{i}", Path(tmp) / f"cap{i}_yaw", Path(tmp) / f"job{i}_yaw"):
-                shutil.rmtree(d, ignore_errors=True)  # a capture is a few hundred MB
-            if "sfm_s" in r:
-                print(f"{'':>24} sfm {r['sfm_s']:6.2f} s  registered {r['registered']}/{r['sfm_views']} (placed {r['placed']}/{r['views']})"
-                      f"  reproj {r['reproj_px']:.3f} px  targets rms {r['corner_rms']:.3f} mm, edges {r['edge_pct']:+.2f} %"
-                      f"  scale {r['scale_pct']:+.3f} %  centres {r['centre_mean']:.2f}/{r['centre_max']:.2f} mm", flush=True)
-    fam: dict[str, list] = {}
-    for r in rows:
-        fam.setdefault(str(r["archetype"])[:2] if r["archetype"] else "scan", []).append(r)
-    print(f"\nmedians ({args.mode} mode):")
-    for k, rs in sorted(fam.items()):
-        print(f"  family {k}: n={len(rs)}  method mean {np.median([r['method_mean'] for r in rs]):.3f} mm"
-              f"  p95 {np.median([r['method_p95'] for r in rs]):.3f} mm")
+        return [str(args.real / it["file"]) for it in man["items"]][: args.n]
+    return [None] * args.n
+
+
+def _yaw_check(r: dict, i: int, prod: str | None, cap: Path, tmp: str, args: argparse.Namespace,
+               degr: Degradations | None) -> None:
+    """Capture product ``i`` again at another yaw and put the views' agreement into ``r``."""
+    info = json.loads((cap / "truth" / "truth.json").read_text())
+    yaw0 = float(np.degrees(np.arctan2(info["pose"][1][0], info["pose"][0][0])))
+    delta = float(np.random.default_rng(args.seed + i).uniform(30.0, 150.0))
+    capb, jobb = Path(tmp) / f"cap{i}_yaw", Path(tmp) / f"job{i}_yaw"
+    simulate_capture(capb, prod if prod else info["archetype"], rig=args.rig, seed=args.seed + i,
+                     params=None if prod else info["parameters"], yaw_deg=yaw0 + delta, degradations=degr,
+                     depth=False)
+    cfg_b = ReconstructConfig(mode=args.mode)
+    cfg_b.segment.coverage = not args.no_coverage
+    cfg_b.segment.limb_fit = not args.no_limb_fit
+    reconstruct(capb, jobb, cfg_b)
+    make_views(jobb, ViewsConfig(color=False), capture_dir=capb)
+    r["yaw_iou"] = yaw_agreement(Path(tmp) / f"job{i}", jobb)
+    r["yaw_delta"] = delta
+    print(f"{'':>24} yaw +{delta:.0f} deg: front {r['yaw_iou']['front']:.4f}  right {r['yaw_iou']['right']:.4f}"
+          f"  top {r['yaw_iou']['top']:.4f}", flush=True)
+
+
+def _product_row(i: int, prod: str | None, tmp: str, args: argparse.Namespace, degr: Degradations | None) -> dict:
+    """Capture product ``i``, reconstruct it, print its lines; its row (the capture and job removed)."""
+    cap = Path(tmp) / f"cap{i}"
+    simulate_capture(cap, prod, rig=args.rig, seed=args.seed + i, degradations=degr, depth=False)
+    fm = fine_truth_masks(prod, args.rig, args.seed + i, FINE_SCALE, degradations=degr)
+    r = run_one(cap, Path(tmp) / f"job{i}", args.truth_masks, args.mode, fm, not args.no_coverage,
+                args.clip_silhouettes, not args.no_limb_fit)
+    del fm
+    r["product"] = Path(prod).stem if prod else r["archetype"]
+    held = f" ({r['held_s']:.2f} held)" if r["held_s"] is not None else ""
+    print(f"{r['product']!s:>24} views {r['views']:3d}  {r['seconds']:6.2f} s {r['backgrounds']:>4}{held}  impl {r['impl_mean']:.3f}/{r['impl_p95']:.3f} mm"
+          f" (1x {r['impl1_mean']:.3f}/{r['impl1_p95']:.3f})"
+          f"  method {r['method_mean']:.3f}/{r['method_p95']:.3f} mm  roof cut {r['roof_cut_mm']:.2f} mm", flush=True)
+    if args.views or args.yaw:
+        r["views_err"] = view_errors(Path(tmp) / f"job{i}", cap)
+        ve = r["views_err"]
+        print(f"{'':>24} views: IoU min {min(x['iou'] for x in ve.values()):.4f} (front {ve['front']['iou']:.4f},"
+              f" right {ve['right']['iou']:.4f}, top {ve['top']['iou']:.4f})"
+              f"  boundary px max {max(x['boundary_px'] for x in ve.values()):.2f}", flush=True)
+    if args.yaw:
+        _yaw_check(r, i, prod, cap, tmp, args, degr)
+    for d in (cap, Path(tmp) / f"job{i}", Path(tmp) / f"cap{i}_yaw", Path(tmp) / f"job{i}_yaw"):
+        shutil.rmtree(d, ignore_errors=True)  # a capture is a few hundred MB
+    if "sfm_s" in r:
+        print(f"{'':>24} sfm {r['sfm_s']:6.2f} s  registered {r['registered']}/{r['sfm_views']} (placed {r['placed']}/{r['views']})"
+              f"  reproj {r['reproj_px']:.3f} px  targets rms {r['corner_rms']:.3f} mm, edges {r['edge_pct']:+.2f} %"
+              f"  scale {r['scale_pct']:+.3f} %  centres {r['centre_mean']:.2f}/{r['centre_max']:.2f} mm", flush=True)
+    return r
+
+
+def _print_timings(rows: list[dict]) -> None:
+    """The medians of the stage's seconds: warm and cold backgrounds, held frames, per step."""
     warm = [r["seconds"] for r in rows if r["backgrounds"] == "warm"]
     if warm:  # the empty-rig images decoded by an earlier job of the same process (a running station)
         print(f"  seconds with the empty-rig images already decoded: {np.median(warm):.2f} (n={len(warm)}); "
@@ -310,18 +307,34 @@ def main() -> None:
     if steps:
         print("  stage steps, median s" + (" (backgrounds decoded)" if warm else "") + ": "
               + ", ".join(f"{k} {np.median([r['stage_times'].get(k, 0.0) for r in warm_rows]):.2f}" for k in steps))
+
+
+def _print_views(rows: list[dict]) -> None:
+    """The medians and extremes of the views' IoU and boundary error, over all and per view."""
+    ious = np.array([[r["views_err"][n]["iou"] for n in SIX_VIEWS] for r in rows])
+    bpx = np.array([[r["views_err"][n]["boundary_px"] for n in SIX_VIEWS] for r in rows])
+    print(f"  views: IoU median {np.median(ious):.4f}, lowest {ious.min():.4f}; products with every view over 0.99:"
+          f" {int((ious.min(1) > 0.99).sum())}/{len(rows)}; median boundary error (px) median {np.median(bpx):.2f},"
+          f" largest {bpx.max():.2f}")
+    for j, n in enumerate(SIX_VIEWS):
+        print(f"    {n:>6}: IoU median {np.median(ious[:, j]):.4f}, lowest {ious[:, j].min():.4f};"
+              f" boundary px median {np.median(bpx[:, j]):.2f}, largest {bpx[:, j].max():.2f}")
+
+
+def _print_medians(rows: list[dict], args: argparse.Namespace) -> None:
+    fam: dict[str, list] = {}
+    for r in rows:
+        fam.setdefault(str(r["archetype"])[:2] if r["archetype"] else "scan", []).append(r)
+    print(f"\nmedians ({args.mode} mode):")
+    for k, rs in sorted(fam.items()):
+        print(f"  family {k}: n={len(rs)}  method mean {np.median([r['method_mean'] for r in rs]):.3f} mm"
+              f"  p95 {np.median([r['method_p95'] for r in rs]):.3f} mm")
+    _print_timings(rows)
     print(f"  all: seconds {np.median([r['seconds'] for r in rows]):.2f}  impl mean {np.median([r['impl_mean'] for r in rows]):.3f}"
           f"  p95 {np.median([r['impl_p95'] for r in rows]):.3f} mm (ideal 1x: {np.median([r['impl1_mean'] for r in rows]):.3f}"
           f" / {np.median([r['impl1_p95'] for r in rows]):.3f})  method mean {np.median([r['method_mean'] for r in rows]):.3f} mm")
     if args.views or args.yaw:
-        ious = np.array([[r["views_err"][n]["iou"] for n in SIX_VIEWS] for r in rows])
-        bpx = np.array([[r["views_err"][n]["boundary_px"] for n in SIX_VIEWS] for r in rows])
-        print(f"  views: IoU median {np.median(ious):.4f}, lowest {ious.min():.4f}; products with every view over 0.99:"
-              f" {int((ious.min(1) > 0.99).sum())}/{len(rows)}; median boundary error (px) median {np.median(bpx):.2f},"
-              f" largest {bpx.max():.2f}")
-        for j, n in enumerate(SIX_VIEWS):
-            print(f"    {n:>6}: IoU median {np.median(ious[:, j]):.4f}, lowest {ious[:, j].min():.4f};"
-                  f" boundary px median {np.median(bpx[:, j]):.2f}, largest {bpx[:, j].max():.2f}")
+        _print_views(rows)
     if args.yaw:
         yi = np.array([[r["yaw_iou"][n] for n in ("front", "right", "top")] for r in rows])
         print(f"  yaw: front-view IoU median {np.median(yi[:, 0]):.4f}, lowest {yi[:, 0].min():.4f}; all three views over"
@@ -330,6 +343,14 @@ def main() -> None:
         print(f"  sfm: seconds {np.median([r['sfm_s'] for r in rows]):.2f}  |scale error| {np.median([abs(r['scale_pct']) for r in rows]):.3f} %"
               f"  centre mean {np.median([r['centre_mean'] for r in rows]):.2f} mm  registered "
               f"{min(r['registered'] for r in rows)}..{max(r['registered'] for r in rows)} of {rows[0]['sfm_views']}")
+
+
+def main() -> None:
+    args = _parse_args()
+    degr = Degradations(off_calibration_deg=args.off_deg, off_calibration_mm=args.off_mm) if args.mode == "sfm" else None
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = [_product_row(i, prod, tmp, args, degr) for i, prod in enumerate(_products(args))]
+    _print_medians(rows, args)
 
 
 if __name__ == "__main__":
