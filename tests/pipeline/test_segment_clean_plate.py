@@ -177,7 +177,8 @@ def test_edge_matting_keeps_a_dim_rim_beside_a_bright_print():
     background; the residual test (colour neither background nor a blend of it with F) keeps
     it. (A rim lighter than the plate along the print's colour reads as a faint blend with the
     print and is not recovered this way.)"""
-    from pipeline.reconstruct.segment import _pixel_noise, edge_matting
+    from pipeline.reconstruct.clean_plate import _pixel_noise
+    from pipeline.reconstruct.segment import edge_matting
 
     rng = np.random.default_rng(0)
     h, w, sigma = 160, 200, 4.0
@@ -238,7 +239,7 @@ def test_shifted_difference_sees_a_product_over_a_target_edge():
     """A registered empty-rig image a pixel off: against the nearest colour within a pixel, the
     target's own black/white edge differs by nothing, a grey product over that edge still
     differs (a per-channel range over the window would take any grey between black and white)."""
-    from pipeline.reconstruct.segment import _shifted_difference
+    from pipeline.reconstruct.clean_plate import _shifted_difference
 
     h, w = 40, 60
     bg = np.full((h, w, 3), 230.0, np.float32)
@@ -299,6 +300,7 @@ def test_rim_test_finds_missed_edge_pixels(tmp_path, monkeypatch):
     missed, and adds fewer wrong ones than it finds."""
     import functools
 
+    import pipeline.reconstruct.clean_plate as clean_plate
     import pipeline.reconstruct.segment as seg
 
     cap_dir = capture.simulate_capture(tmp_path / "cap", "040201", rig="ci", seed=9, depth=False)
@@ -306,7 +308,7 @@ def test_rim_test_finds_missed_edge_pixels(tmp_path, monkeypatch):
     matting = seg.edge_matting
     counts = {}
     for rim in (False, True):
-        monkeypatch.setattr(seg, "edge_matting", functools.partial(matting, rim_test=rim))
+        monkeypatch.setattr(clean_plate, "edge_matting", functools.partial(matting, rim_test=rim))
         fp = fn = 0
         for v in cap.views:
             t = _truth(cap_dir, v.name)
