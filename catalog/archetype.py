@@ -8,6 +8,7 @@ import numpy as np
 
 from catalog.errors import ParameterError
 from catalog.params import Param, ParamSchema
+from catalog.recipe import MeasureRecipe
 
 FAMILIES = {
     "01": "envelope",
@@ -30,6 +31,7 @@ class Archetype:
     overall : params -> (width X, depth Y, height Z) of the product, mm.
     circular : params -> the same params with circular sections (rotational development);
         None where the family has none.
+    recipe : how the measure stage reads it on its views (`catalog.recipe.MeasureRecipe`).
     """
 
     code: str
@@ -41,6 +43,7 @@ class Archetype:
     first_level: str = ""
     second_level: str = ""
     circular: Optional[Callable[[dict], dict]] = None
+    recipe: Optional[MeasureRecipe] = None
 
     @property
     def family(self) -> str:

@@ -13,6 +13,7 @@ from scipy.interpolate import PchipInterpolator
 
 from catalog.archetype import Archetype
 from catalog.params import Accept, Bound, ParamSchema, visible_mm
+from catalog.recipe import MeasureRecipe
 from catalog.sections import SuperEllipse
 from catalog.shape import Run, Stack
 from catalog.families._common import (
@@ -28,6 +29,8 @@ _DEFAULT_PROFILES = {
     5: [(60, 40), (72, 47), (64, 42), (70, 46), (54, 36)],
 }
 MIN_GAP = 6.0    # mm between profile stations
+#: The parameter that sets the apical part's height, per kind of top (a flat top has none).
+APICAL_HEIGHT = {"dome": "dome_height", "cone": "cone_height", "neck_cap": "shoulder_height"}
 MAX_STEP = 1.45  # largest size ratio between neighbouring profiles
 MAX_SLOPE = 1.6  # largest change of half-size per mm of height between profiles (about 58 degrees)
 
@@ -215,6 +218,8 @@ def _archetype(family: str, first: int, second: int, n: int, top: str, linear: b
         first_level=first_desc,
         second_level=TOP_NAMES[top],
         circular=_circular(n, linear),
+        recipe=MeasureRecipe("bottle", step_px=8 if linear else 6, options={"profiles": n, "top": top},
+                             stations="linear" if linear else "smooth", apical=APICAL_HEIGHT.get(top), rim=True),
     )
 
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from catalog.archetype import Archetype
 from catalog.params import Accept, Bound, ParamSchema, visible_mm
+from catalog.recipe import MeasureRecipe
 from catalog.sections import BulgedRect, Rect, RoundedRect
 from catalog.shape import ExtrudedProfile, Run, Stack
 from catalog.families._common import F, S, T, P
@@ -99,13 +100,15 @@ BULGE_VISIBLE = Accept(lambda p: max(p["bulge_front"], p["bulge_side"]) >= max(2
 ARCHETYPES = [
     Archetype("020101", "sharp box", "rectangular profile extruded; flat top, sharp edges.",
               ParamSchema(tuple(_base())), _sharp, _whd,
-              first_level="one rectangular profile extruded", second_level="flat top, sharp edges"),
+              first_level="one rectangular profile extruded", second_level="flat top, sharp edges",
+              recipe=MeasureRecipe("box", step_px=10)),
     Archetype("020102", "rounded-edge box", "rounded-rectangle profile extruded; flat top.",
               ParamSchema(tuple(_base() + [
                   P("corner_radius", 1, 60, 8, T, "radius of the vertical edges (top view)",
                     hi_b=Bound(lambda p: min(p["width"], p["depth"]) / 2 - 1, "less than half the smaller side, minus 1 mm")),
               ]), accept=ROUNDED_VISIBLE), _rounded, _whd,
-              first_level="one rounded-rectangle profile extruded", second_level="flat top, rounded vertical edges"),
+              first_level="one rounded-rectangle profile extruded", second_level="flat top, rounded vertical edges",
+              recipe=MeasureRecipe("box", step_px=10, options={"corner_radius_start_mm": 5.0})),
     Archetype("020103", "box with tapered lid", "rectangular body with a lid that tapers to a smaller flat top.",
               ParamSchema(tuple(_base() + [
                   P("lid_height", 4, 120, 30, F, "height of the tapered part",
@@ -115,13 +118,15 @@ ARCHETYPES = [
                   P("lid_top_depth", 4, 216, 36, S, "depth of the lid's flat top",
                     hi_b=Bound(lambda p: p["depth"] - 4, "shallower than the box by at least 4 mm")),
               ]), accept=TAPER_VISIBLE), _tapered, _whd,
-              first_level="one rectangular profile extruded", second_level="tapered lid"),
+              first_level="one rectangular profile extruded", second_level="tapered lid",
+              recipe=MeasureRecipe("lidded_box", step_px=10, options={"lid": "tapered"}, low_lid=True)),
     Archetype("020104", "box with arched lid", "rectangular body with a lid arched across its width.",
               ParamSchema(tuple(_base() + [
                   P("lid_height", 3, 120, 20, F, "rise of the arch over the side walls",
                     hi_b=Bound(lambda p: min(0.45 * p["height"], p["width"] / 2), "at most 0.45 of the height and half the width")),
               ]), accept=ARCH_VISIBLE), _arched, _whd,
-              first_level="one rectangular profile extruded", second_level="arched lid"),
+              first_level="one rectangular profile extruded", second_level="arched lid",
+              recipe=MeasureRecipe("lidded_box", step_px=10, options={"lid": "arched"})),
     Archetype("020201", "box with bulging faces",
               "carton whose faces bow outward between its edges, most at mid-height; flat top and bottom.",
               ParamSchema(tuple(_base() + [
@@ -130,5 +135,6 @@ ARCHETYPES = [
                   P("bulge_side", 0, 12, 1.5, F, "how far the side faces bow out at their middle (X)",
                     hi_b=Bound(lambda p: 0.12 * p["depth"], "at most 0.12 of the depth")),
               ]), accept=BULGE_VISIBLE), _bulged, _bulged_overall,
-              first_level="rectangular profiles joined by a smooth loft, bulging faces", second_level="flat top"),
+              first_level="rectangular profiles joined by a smooth loft, bulging faces", second_level="flat top",
+              recipe=MeasureRecipe("bulged_box", step_px=10)),
 ]

@@ -8,6 +8,7 @@ import numpy as np
 
 from catalog.archetype import Archetype
 from catalog.params import Accept, Bound, ParamSchema, visible_mm
+from catalog.recipe import MeasureRecipe
 from catalog.sections import Ellipse
 from catalog.shape import Run, Stack
 from catalog.families._common import F, S, P
@@ -57,11 +58,20 @@ def _overall(p: Mapping[str, float]):
 FILLED_VISIBLE = Accept(lambda p: (p["depth"] - p["seal_thickness"]) / 2 >= visible_mm(max(_overall(p))),
                         "body thicker than the seal by at least the visible size on each side")
 
+
+def _recipe(standup: bool) -> MeasureRecipe:
+    """Film body and seal bands read on the side profile; the seals are what a hull hides."""
+    return MeasureRecipe("envelope", step_px=8, options={"standup": standup},
+                         held_bands=("seal_height", "seal_thickness"))
+
+
 ARCHETYPES = [
     Archetype("010101", "flat pillow pouch", "film pouch sealed at top and bottom, filled to a lens-shaped section.",
               ParamSchema(tuple(_params(False)), accept=FILLED_VISIBLE), _make(False), _overall,
-              first_level="one film body between seals", second_level="flat seal on top"),
+              first_level="one film body between seals", second_level="flat seal on top",
+              recipe=_recipe(standup=False)),
     Archetype("010102", "stand-up pouch", "film pouch standing on a gusseted elliptical base, sealed flat on top.",
               ParamSchema(tuple(_params(True)), accept=FILLED_VISIBLE), _make(True), _overall,
-              first_level="one film body on a gusseted base", second_level="flat seal on top, gusseted base"),
+              first_level="one film body on a gusseted base", second_level="flat seal on top, gusseted base",
+              recipe=_recipe(standup=True)),
 ]

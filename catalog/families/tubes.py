@@ -8,6 +8,7 @@ import numpy as np
 
 from catalog.archetype import Archetype
 from catalog.params import Accept, Bound, ParamSchema, visible_mm
+from catalog.recipe import MeasureRecipe
 from catalog.sections import Ellipse
 from catalog.shape import Run, Stack
 from catalog.families._common import F, S, P
@@ -90,9 +91,11 @@ ARCHETYPES = [
     Archetype("030101", "squeeze tube, round screw cap",
               "tube standing on a round screw cap; conical shoulder; round body flattening into a crimp seal.",
               ParamSchema(tuple(_params(False))), _make(False), _overall(False),
-              first_level="round body flattening into a crimp", second_level="round screw cap"),
+              first_level="round body flattening into a crimp", second_level="round screw cap",
+              recipe=MeasureRecipe("tube", step_px=6, options={"flip": False})),
     Archetype("030102", "squeeze tube, oval flip-top cap",
               "tube standing on an oval flip-top cap; conical shoulder; round body flattening into a crimp seal.",
               ParamSchema(tuple(_params(True)), accept=OVAL_VISIBLE), _make(True), _overall(True),
-              first_level="round body flattening into a crimp", second_level="oval flip-top cap"),
+              first_level="round body flattening into a crimp", second_level="oval flip-top cap",
+              recipe=MeasureRecipe("tube", step_px=6, options={"flip": True})),
 ]

@@ -7,7 +7,8 @@
 Steps: silhouette curves of the front, right (side) and top views (`cv2.findContours`,
 sub-pixel edges, 1D median filter; `pipeline.measure.silhouette`); derivative analysis of the
 half-front and half-side profiles placing the archetype's reference geometries in Z, sizes
-read at those heights (`pipeline.measure.families`); refinement by least squares over the
+read at those heights (`pipeline.measure.derivative`, by the reader the archetype's catalog
+recipe names in `pipeline.measure.families`); refinement by least squares over the
 archetype's parameters against the model's own silhouettes, residual reported
 (`pipeline.measure.fit`); section-shape parameters fitted to the top outline (corner radius)
 or, for a bottle's squareness, to the half-profile of the diagonal ``front_right`` view, which
@@ -18,7 +19,7 @@ shows a rolled rim (a band standing out from the wall and falling again at the c
 can's seam), the lid is modeled recessed inside it, as deep as the rim band is tall: the
 silhouettes cannot see into a rim (`top_rim`, `recessed_lid`; ``recessed_lid=False`` turns it
 off). The stations of a smooth (PCHIP) body that the derivative analysis cannot place are
-searched on the profiles themselves (`pipeline.measure.families.smooth_station_search`).
+searched on the profiles themselves (`pipeline.measure.stations.smooth_station_search`).
 
 Outputs under ``job/measure/``:
   ``measurements.json``  archetype, rotational, parameters (name -> value), and per parameter
@@ -48,8 +49,14 @@ The package's modules, one responsibility each (this module re-exports their pub
   `pipeline.measure.ranges`     parameters against their catalog ranges and constraints;
   `pipeline.measure.roof`       a visual hull's roof over a flat top;
   `pipeline.measure.rims`       a rolled rim round a rotational top and the recessed lid;
-  `pipeline.measure.silhouette`, `families`, `fit`, `shapes`: the profiles, the first values,
-                                the least-squares refinement and the model's own outlines.
+  `pipeline.measure.retries`    the refinement's second tries (stations, apical part, held bands);
+  `pipeline.measure.families`   the readers of first values (`READERS`), one per kind of archetype:
+                                each archetype names its reader and settings in its catalog recipe
+                                (`catalog.recipe.MeasureRecipe`);
+  `pipeline.measure.derivative` the derivative analysis (slope changes, walks, end values);
+  `pipeline.measure.stations`   a bottle body's profile stations searched on the profiles;
+  `pipeline.measure.silhouette`, `fit`, `shapes`: the profiles, the least-squares refinement and
+                                the model's own outlines.
 """
 from __future__ import annotations
 

@@ -5,17 +5,19 @@ for the candidate choice: the profile and top outline residuals, the parameters 
 whether its defining features show)."""
 from __future__ import annotations
 
-import itertools
 import time
 from typing import Any
 
 import cv2
 import numpy as np
 
+import catalog
 from pipeline.measure.config import MeasureConfig
 from pipeline.measure.errors import UnmeasurableError
-from pipeline.measure.families import Initial, measure_initial
+from pipeline.measure.derivative import Initial
+from pipeline.measure.families import measure_initial, recipe_of, step_px
 from pipeline.measure.fit import LOSS_SCALE_MM, _rows, profile_residual, refine, refine_diagonal, refine_top
+from pipeline.measure.retries import refit
 from pipeline.measure.ranges import check_ranges
 from pipeline.measure.rims import recessed_lid, top_rim
 from pipeline.measure.roof import flat_topped, profile_below, roof_start
@@ -36,39 +38,16 @@ VIEWS_HEIGHT_TOLERANCE_MM = 2.0
 ROOF_MIN_MM = 0.5
 #: Silhouettes whose centre lines are farther than this (mm) off the Z axis get a warning.
 OFF_AXIS_MM = 2.0
-#: A first fit worse than this (mm RMS) is refined again from other placements of its stations.
-RETRY_RMS_MM = 0.08
-#: The apical part's height and the stations are placed together for a bottle fitting up to this badly (mm RMS).
-APICAL_RETRY_MAX_RMS_MM = 4.0
-#: The stations' starts are kept this far (mm) above the base and under the body's top.
-STATION_MARGIN_MM = 6.0
-#: Least slope change of the profiles that places a station's start (`combined_changes`).
-STATION_SLOPE_CHANGE = 0.01
-#: Station heights of the coarse grid of starts, between the margins.
-STATION_GRID = 14
-#: Starts refined, the most promising first.
-REFINE_STARTS = 2
-#: The end profiles are read this far (mm) inside the base and the top edge.
-END_PROFILE_MM = 0.3
 #: First value of a section's squareness exponent in its fit (2: an ellipse; higher: squarer).
 SQUARENESS_START = 3.0
 #: A rotational product's squareness: its sections are circles.
 CIRCLE_SQUARENESS = 2.0
 #: Rays packed over each rounded corner of the top outline for its corner radius.
 CORNER_RAYS = 60
-#: Heights of a bottle's apical part tried with the stations: APICAL_GRID from APICAL_MIN_MM up to
-#: APICAL_MAX_SHARE of the product's height (and at least half a millimetre more)...
-APICAL_MIN_MM = 4.0
-APICAL_MAX_SHARE = 0.35
-APICAL_GRID = 12
-#: ...each with the stations searched on a grid of this many heights (`smooth_station_search`).
-APICAL_STATION_GRID = 12
 
 
 def get_archetype(code: str):
     """The catalog's archetype ``code``; an unknown code is an `UnmeasurableError`."""
-    import catalog
-
     try:
         return catalog.get(code)
     except catalog.UnknownArchetype as exc:
@@ -143,18 +122,14 @@ def _one_blas_thread():
     return threadpool_limits(1, user_api="blas")
 
 
-#: Archetypes whose own top can narrow as steeply as a hull's roof over a flat top: a tapered lid
-#: rising to a ridge a few mm deep.
-LOW_LIDS = ("020103",)
-
-
 def measure(views: dict[str, View], code: str, config: MeasureConfig | None = None,
             rotational: bool | None = None) -> dict[str, Any]:
     """Measure archetype ``code`` on loaded views (front, right, top). Returns the
     measurements document (see the module docstring)."""
     with _one_blas_thread():
         doc = _measure(views, code, config, rotational)
-        if code in LOW_LIDS and doc.get("roof_cut_mm") and any(not m["in_range"] for m in doc["measurements"]):
+        if recipe_of(get_archetype(code)).low_lid and doc.get("roof_cut_mm") \
+                and any(not m["in_range"] for m in doc["measurements"]):
             # what looked like a hull's roof over the flat top may be the product's own low lid (a
             # tapered lid rising to a ridge): measured without the cut, it is kept where it fits
             # within the ranges
@@ -166,11 +141,8 @@ def measure(views: dict[str, View], code: str, config: MeasureConfig | None = No
         return doc
 
 
-def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
-             rotational: bool | None, roof_cut: bool = True) -> dict[str, Any]:
-    cfg = config or MeasureConfig()
-    arch = get_archetype(code)
-    t0 = time.perf_counter()
+def _profiles(views: dict[str, View], code: str, cfg: MeasureConfig):
+    """(front, side, diagonal or None, blobs): the views' half-profiles with the base on z = 0."""
     for name in ("front", "right"):
         if name not in views:
             raise UnmeasurableError(f"archetype {code} is measured on the front and right views; the '{name}' view is missing")
@@ -186,30 +158,24 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
     for P in (F, S) if D is None else (F, S, D):
         P.z = P.z - zb
         P.z_top, P.z_bottom = P.z_top - zb, P.z_bottom - zb
-    reasons: list[str] = []
-    warnings: list[str] = []
-    roof_mm = 0.0
-    if flat_topped(arch) and roof_cut:
-        zr = max(roof_start(F), roof_start(S))
-        if zr < F.z_top - ROOF_MIN_MM:
-            roof_mm = F.z_top - zr
-            warnings.append(f"a {F.z_top - zr:.1f} mm roof stands over the flat top (the reconstruction's, where no "
-                            f"camera looks along the top): the top is measured at its rim, {zr:.1f} mm")
-            F, S = profile_below(F, zr), profile_below(S, zr)
-    top = views.get("top")
-    round_ = False
-    spread = None
-    if top is not None and arch.can_rotate:
-        round_, spread = is_round(top, F, S, cfg)
-    if rotational is None:
-        rotational = bool(round_)
-    elif rotational and not arch.can_rotate:
-        raise UnmeasurableError(f"archetype {code} ({arch.name}) has no rotational development")
-    off = float(np.median(F.centre)), float(np.median(S.centre))
-    if max(abs(off[0]), abs(off[1])) > OFF_AXIS_MM:
-        warnings.append(f"the silhouettes are off the Z axis by ({off[0]:.2f}, {off[1]:.2f}) mm: the product is not symmetric about its axis")
+    return F, S, D, blobs
 
-    t1 = time.perf_counter()
+
+def _cut_roof(arch, F: Profile, S: Profile, roof_cut: bool, warnings: list[str]):
+    """(front, side, roof mm): a flat-topped archetype's profiles cut under a hull's roof."""
+    if not (flat_topped(arch) and roof_cut):
+        return F, S, 0.0
+    zr = max(roof_start(F), roof_start(S))
+    if zr >= F.z_top - ROOF_MIN_MM:
+        return F, S, 0.0
+    roof_mm = F.z_top - zr
+    warnings.append(f"a {F.z_top - zr:.1f} mm roof stands over the flat top (the reconstruction's, where no "
+                    f"camera looks along the top): the top is measured at its rim, {zr:.1f} mm")
+    return profile_below(F, zr), profile_below(S, zr), roof_mm
+
+
+def _residual_cost(arch, F: Profile, S: Profile, rotational: bool):
+    """The refinement's robust objective over the front/side profiles, for a parameter set."""
     fr, sr = _rows(F), _rows(S)
 
     def cost(p):
@@ -220,85 +186,13 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
             return np.inf
         return float(np.sum(np.sqrt(1 + (r / LOSS_SCALE_MM) ** 2) - 1))
 
-    ini: Initial = measure_initial(arch, F, S, cost)
-    start = arch.defaults()
-    start.update(ini.values)
-    if rotational:
-        start = arch.circular(start)
-    top_names = [p.name for p in arch.params if p.view.value == "top"]
-    free = [p.name for p in arch.params if p.name not in top_names
-            and not (rotational and p.name.startswith("depth_"))]
-    fit = refine(arch, start, free, F, S, rotational, cfg.max_nfev)
-    if fit.rms_mm > RETRY_RMS_MM and (arch.family == "05" or any(k.startswith("z_") for k in free)):
-        # stations of a smooth loft are weak features: also start from stations spread evenly
-        # and from the strongest slope changes of the profiles
-        from pipeline.measure.families import combined_changes, smooth_station_search, step_px, top_half
+    return cost
 
-        zn = sorted((k for k in free if k.startswith("z_")), key=lambda k: int(k[2:]))
-        if zn:
-            bt = fit.params["height"] - sum(fit.params.get(k, 0.0) for k in ("dome_height", "shoulder_height", "neck_height", "cap_height", "cone_height"))
-            starts = [("evenly spread stations", list(np.linspace(0, bt, len(zn) + 2)[1:-1]))]
-            ch = combined_changes(F, S, step_px(code), STATION_MARGIN_MM, bt - STATION_MARGIN_MM,
-                                  thresh=STATION_SLOPE_CHANGE)
-            ch = sorted(z for z, _ in sorted(ch, key=lambda t: -t[1])[: len(zn)])
-            if len(ch) == len(zn):
-                starts.append(("strongest slope changes", ch))
-            # and from the best of a coarse grid of station heights (sizes read there); a
-            # smooth body's stations are searched on the profiles instead (below)
-            best, best_c = None, np.inf
-            for combo in ([] if arch.family == "05" else itertools.combinations(
-                    np.linspace(STATION_MARGIN_MM, bt - STATION_MARGIN_MM, STATION_GRID), len(zn))):
-                trial = dict(fit.params)
-                for k, z in zip(zn, combo):
-                    trial[k] = float(z)
-                    trial[f"width_{k[2:]}"] = 2 * float(F.at(z))
-                    trial[f"depth_{k[2:]}"] = 2 * float(S.at(z))
-                c = cost(trial)
-                if c < best_c:
-                    best, best_c = list(combo), c
-            if best is not None:
-                starts.append(("the best of a coarse grid of stations", best))
-            if arch.family in ("04", "05"):
-                # the body is a PCHIP (05) or straight walls (04) through its stations: search the
-                # station heights on the profiles themselves (no model built, every set of a grid
-                # and then each station on finer steps), then refine from there
-                zs_, _ = smooth_station_search(F, S, bt, len(zn), linear=arch.family == "04")
-                if len(zs_) == len(zn):
-                    starts.append(("the station heights that best interpolate the profiles", zs_))
-            alts = []
-            for how, zs in starts:
-                alt = dict(fit.params)
-                for k, z in zip(zn, zs):
-                    alt[k] = float(z)
-                    alt[f"width_{k[2:]}"] = 2 * float(F.at(z))
-                    alt[f"depth_{k[2:]}"] = 2 * float(S.at(z))
-                if rotational:
-                    alt = arch.circular(alt)
-                alts.append((cost(alt), how, alt))
-                if how.startswith("the station heights"):
-                    # and the end profiles read on the silhouettes too (the first fit may have
-                    # left them far off with the stations)
-                    last = len(zn) + 1
-                    alt = dict(alt)
-                    alt["width_0"], alt["depth_0"] = 2 * float(F.at(END_PROFILE_MM)), 2 * float(S.at(END_PROFILE_MM))
-                    alt[f"width_{last}"], alt[f"depth_{last}"] = 2 * top_half(F, bt), 2 * top_half(S, bt)
-                    if rotational:
-                        alt = arch.circular(alt)
-                    alts.append((cost(alt), how + " (end profiles read there)", alt))
-            alts.sort(key=lambda t: t[0])
-            for _, how, alt in alts[:REFINE_STARTS]:  # refine from the most promising starts
-                fit2 = refine(arch, alt, free, F, S, rotational, cfg.max_nfev)
-                if fit2.rms_mm < fit.rms_mm:
-                    fit = fit2
-                    for k in zn:
-                        ini.trace[k]["feature"] = ini.trace[k]["feature"].split("; refined from")[0] + f"; refined from {how}"
-    if RETRY_RMS_MM < fit.rms_mm < APICAL_RETRY_MAX_RMS_MM and arch.family in ("04", "05") and any(k.startswith("z_") for k in free):
-        # (up to a fit 4 mm RMS off: a real product's hull, the YCB mustard bottle's say, can leave
-        # the first fit with its shoulder twice too tall and every station below it misplaced)
-        fit = _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini)
-    if arch.family == "01":
-        fit = _held_seals(arch, fit, free, F, S, rotational, cfg, warnings)
-    params = dict(fit.params)
+
+def _fit_top(arch, params, top_names, views, D, blobs, rotational, ini, reasons):
+    """The top-view parameters (a section's squareness, a rounded corner's radius) fitted to the
+    diagonal view or the top outline: (params, their fits)."""
+    top = views.get("top")
     top_fit = {}
     for name in top_names:
         if rotational:
@@ -329,10 +223,11 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
         params[name] = v
         top_fit[name] = {"rms_mm": rms, "uncertainty": u}
         ini.set(name, x0, "top", "section shape fitted to the top outline radius (180 rays)")
-    if rotational:
-        params = arch.circular(params)
-    t2 = time.perf_counter()
+    return params, top_fit
 
+
+def _records(arch, params, ini, start, fit, top_fit, rotational, cfg, reasons) -> list[dict[str, Any]]:
+    """One record per parameter: value, where it was read, first value, uncertainty, range."""
     bad = check_ranges(arch, params)
     records = []
     for p in arch.params:
@@ -352,12 +247,61 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
         if u is not None and (not np.isfinite(u) or u > cfg.max_uncertainty_mm):
             reasons.append(f"{p.name} cannot be measured reliably from these views (uncertainty {u:.2f} {p.unit})")
         records.append(rec)
+    return records
+
+
+def _rotational(arch, code, views, F, S, cfg, rotational):
+    """(rotational, the top outline's spread): asked for, or read from a round top."""
+    top = views.get("top")
+    round_, spread = False, None
+    if top is not None and arch.can_rotate:
+        round_, spread = is_round(top, F, S, cfg)
+    if rotational is None:
+        rotational = bool(round_)
+    elif rotational and not arch.can_rotate:
+        raise UnmeasurableError(f"archetype {code} ({arch.name}) has no rotational development")
+    return rotational, spread
+
+
+def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
+             rotational: bool | None, roof_cut: bool = True) -> dict[str, Any]:
+    cfg = config or MeasureConfig()
+    arch = get_archetype(code)
+    recipe_of(arch)
+    t0 = time.perf_counter()
+    F, S, D, blobs = _profiles(views, code, cfg)
+    reasons: list[str] = []
+    warnings: list[str] = []
+    F, S, roof_mm = _cut_roof(arch, F, S, roof_cut, warnings)
+    rotational, spread = _rotational(arch, code, views, F, S, cfg, rotational)
+    off = float(np.median(F.centre)), float(np.median(S.centre))
+    if max(abs(off[0]), abs(off[1])) > OFF_AXIS_MM:
+        warnings.append(f"the silhouettes are off the Z axis by ({off[0]:.2f}, {off[1]:.2f}) mm: the product is not symmetric about its axis")
+
+    t1 = time.perf_counter()
+    cost = _residual_cost(arch, F, S, rotational)
+    ini: Initial = measure_initial(arch, F, S, cost)
+    start = arch.defaults()
+    start.update(ini.values)
+    if rotational:
+        start = arch.circular(start)
+    top_names = [p.name for p in arch.params if p.view.value == "top"]
+    free = [p.name for p in arch.params if p.name not in top_names
+            and not (rotational and p.name.startswith("depth_"))]
+    fit = refine(arch, start, free, F, S, rotational, cfg.max_nfev)
+    fit = refit(arch, fit, free, F, S, rotational, cfg, cost, ini, warnings)
+    params, top_fit = _fit_top(arch, dict(fit.params), top_names, views, D, blobs, rotational, ini, reasons)
+    if rotational:
+        params = arch.circular(params)
+    t2 = time.perf_counter()
+
+    records = _records(arch, params, ini, start, fit, top_fit, rotational, cfg, reasons)
     if fit.rms_mm > cfg.max_rms_mm:
         reasons.append(f"archetype {code} does not fit the silhouettes: residual {fit.rms_mm:.2f} mm RMS "
                        f"(expected under {cfg.max_rms_mm:g} mm)")
     doc = {
         "archetype": code, "name": arch.name, "family": arch.family, "rotational": bool(rotational),
-        "top_outline_spread": spread, "units": "mm", "mm_per_px": F.mm_per_px, "step_px": _step(code),
+        "top_outline_spread": spread, "units": "mm", "mm_per_px": F.mm_per_px, "step_px": step_px(arch),
         "parameters": {k: round(float(v), 4) for k, v in params.items()},
         "measurements": records,
         "refinement": {"method": "scipy.optimize.least_squares (trf, soft_l1) over the front/side profiles",
@@ -370,99 +314,22 @@ def _measure(views: dict[str, View], code: str, config: MeasureConfig | None,
         "timings_s": {"profiles": round(t1 - t0, 4), "fit": round(t2 - t1, 4)},
     }
     if rotational:
-        prof = revolve_profile(F, S, cfg.profile_tolerance_mm, cfg.profile_max_points)
-        rim = top_rim(F, S, cfg) if cfg.recessed_lid else None
-        if rim is not None and arch.family in ("04", "05"):
-            prof = recessed_lid(prof, rim)
-            doc["rim"] = {k: round(v, 3) for k, v in rim.items()}
-            doc["warnings"].append(f"a rim stands {rim['crest_radius_mm'] - rim['wall_radius_mm']:.2f} mm proud round the top: "
-                                   f"the lid is modeled recessed {rim['depth_mm']:.1f} mm inside it (the views cannot see into the rim)")
-        doc["profile"] = prof.round(4).tolist()
+        _revolved(doc, arch, F, S, cfg)
     doc["_profiles"] = (F, S)
     return doc
 
 
-#: A pouch's seal bands are the thinnest thing a station measures: on a visual hull the band
-#: above the filled body is lost in the tents the body's outline casts, so the fit can run its
-#: height down to nothing and its thickness past any film's. Fitted out of their range, they are
-#: held at the nearest end of it and the rest fitted again, where that fits about as well.
-SEALS = ("seal_height", "seal_thickness")
-SEAL_HOLD_TOLERANCE = 0.1   # share of the residual the held fit may add...
-SEAL_HOLD_MARGIN_MM = 0.05  # ...and mm
-
-
-def _held_seals(arch, fit, free, F, S, rotational, cfg, warnings):
-    """A pouch whose seal bands were fitted out of their catalog ranges, fitted again with them
-    held at the ranges' nearest ends (see `SEALS`); kept where its residual stays within
-    `SEAL_HOLD_TOLERANCE` and `SEAL_HOLD_MARGIN_MM` of the free fit's, with a warning."""
-    schema = {p.name: p for p in arch.params}
-    held = {k: min(max(fit.params[k], schema[k].min), schema[k].max) for k in SEALS
-            if k in fit.params and not schema[k].min <= fit.params[k] <= schema[k].max}
-    if not held:
-        return fit
-    start = {**fit.params, **held}
-    fit2 = refine(arch, start, [k for k in free if k not in held], F, S, rotational, cfg.max_nfev)
-    if fit2.rms_mm > fit.rms_mm * (1 + SEAL_HOLD_TOLERANCE) + SEAL_HOLD_MARGIN_MM:
-        return fit
-    for k, v in held.items():
-        warnings.append(f"{k} fitted to {fit.params[k]:.2f} mm, out of its range [{schema[k].min:g}, {schema[k].max:g}] mm: "
-                        f"the views cannot show the seal band (a visual hull's tents hide it), held at {v:g} mm")
-    return fit2
-
-
-def _apical_and_stations(arch, fit, free, F, S, rotational, cfg, cost, ini):
-    """Last resort for a bottle that still fits poorly: the apical part's height and the
-    body's stations placed together (the stations are searched on the profiles below each
-    candidate height of the apical part), refined from the best; kept where it fits better.
-    (A linear bottle's straight shoulder looks like one more profile: the first fit can spend a
-    station on it and leave the body one short.)"""
-    from catalog.families._common import top_total
-    from catalog.families.bottles import CURVED_TOPS, LINEAR_TOPS
-    from pipeline.measure.families import smooth_station_search, top_half
-
-    linear = arch.family == "04"
-    top = (LINEAR_TOPS if linear else CURVED_TOPS)[int(arch.code[4:6])]
-    name = {"dome": "dome_height", "cone": "cone_height", "neck_cap": "shoulder_height"}.get(top)
-    if name is None:
-        return fit
-    zn = sorted((k for k in free if k.startswith("z_")), key=lambda k: int(k[2:]))
-    H = fit.params["height"]
-    rest = top_total(top, fit.params) - fit.params[name]
-    best, best_c = None, cost(fit.params)
-    for c in np.linspace(APICAL_MIN_MM, max(APICAL_MIN_MM + 0.5, APICAL_MAX_SHARE * H), APICAL_GRID):
-        p = dict(fit.params)
-        p[name] = float(c)
-        bt = H - rest - c
-        zs, _ = smooth_station_search(F, S, bt, len(zn), n_grid=APICAL_STATION_GRID, linear=linear)
-        if len(zs) != len(zn):
-            continue
-        for k, z in zip(zn, zs):
-            p[k] = float(z)
-        for j, z in [(int(k[2:]), z) for k, z in zip(zn, zs)] + [(0, END_PROFILE_MM)]:
-            p[f"width_{j}"] = 2 * float(F.at(min(z, H - END_PROFILE_MM)))
-            p[f"depth_{j}"] = 2 * float(S.at(min(z, H - END_PROFILE_MM)))
-        p[f"width_{len(zn) + 1}"], p[f"depth_{len(zn) + 1}"] = 2 * top_half(F, bt), 2 * top_half(S, bt)
-        if rotational:
-            p = arch.circular(p)
-        v = cost(p)
-        if v < best_c:
-            best, best_c = p, v
-    if best is None:
-        return fit
-    fit2 = refine(arch, best, free, F, S, rotational, cfg.max_nfev)
-    if fit2.rms_mm >= fit.rms_mm:
-        return fit
-    for k in zn + [name]:
-        if k in ini.trace:
-            ini.trace[k]["feature"] = ini.trace[k]["feature"].split("; refined from")[0] + \
-                "; refined from the apical height and stations placed together"
-    return fit2
-
-
-def _step(code: str) -> int:
-    from pipeline.measure.families import step_px
-
-    return step_px(code)
+def _revolved(doc: dict[str, Any], arch, F: Profile, S: Profile, cfg: MeasureConfig) -> None:
+    """A rotational product's revolve profile, with a recessed lid inside a rim where its recipe
+    models one."""
+    prof = revolve_profile(F, S, cfg.profile_tolerance_mm, cfg.profile_max_points)
+    rim = top_rim(F, S, cfg) if cfg.recessed_lid else None
+    if rim is not None and arch.recipe.rim:
+        prof = recessed_lid(prof, rim)
+        doc["rim"] = {k: round(v, 3) for k, v in rim.items()}
+        doc["warnings"].append(f"a rim stands {rim['crest_radius_mm'] - rim['wall_radius_mm']:.2f} mm proud round the top: "
+                               f"the lid is modeled recessed {rim['depth_mm']:.1f} mm inside it (the views cannot see into the rim)")
+    doc["profile"] = prof.round(4).tolist()
 
 
 def top_outline_rms(views: dict[str, View], code: str, doc: dict[str, Any]) -> float | None:

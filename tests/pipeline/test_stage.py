@@ -67,6 +67,7 @@ def test_stage_json_records_the_tuning_constants_of_the_stages_package(tmp_path,
     import json
 
     import pipeline.measure.candidate as cand
+    import pipeline.measure.retries as retries
     import pipeline.measure.fit as fit
     from pipeline.measure import MeasureConfig
     from pipeline.stage import open_stage, tuning_constants
@@ -75,13 +76,13 @@ def test_stage_json_records_the_tuning_constants_of_the_stages_package(tmp_path,
         st.results["x"] = 1
     doc = json.loads((tmp_path / "measure" / "stage.json").read_text())
     const = doc["constants"]
-    assert const["pipeline.measure.candidate.RETRY_RMS_MM"] == cand.RETRY_RMS_MM
+    assert const["pipeline.measure.retries.RETRY_RMS_MM"] == retries.RETRY_RMS_MM
     assert const["pipeline.measure.fit.LOSS_SCALE_MM"] == fit.LOSS_SCALE_MM
     assert "pipeline.measure.candidate.LOSS_SCALE_MM" not in const      # imported there from fit
     assert const["pipeline.measure.candidate.DIAGONAL"] == pytest.approx([0.5 ** 0.5, 0.5 ** 0.5])
     assert all(isinstance(v, (int, float, list)) for v in const.values())
-    monkeypatch.setattr(cand, "RETRY_RMS_MM", 0.5)
-    assert tuning_constants("pipeline.measure")["pipeline.measure.candidate.RETRY_RMS_MM"] == 0.5
+    monkeypatch.setattr(retries, "RETRY_RMS_MM", 0.5)
+    assert tuning_constants("pipeline.measure")["pipeline.measure.retries.RETRY_RMS_MM"] == 0.5
     # a stage without a config of pipeline's records none
     with open_stage(tmp_path, "other", {}, None):
         pass
