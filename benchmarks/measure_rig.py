@@ -398,7 +398,7 @@ def evaluate_review(rows: list[dict], review_file: str = "") -> list[str]:
     return out
 
 
-def main() -> None:
+def _arguments() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--per-archetype", type=int, default=10)
     ap.add_argument("--seed", default="611", help="data seed (with --report-only, several comma-separated: their rows together)")
@@ -426,18 +426,11 @@ def main() -> None:
     ap.add_argument("--remeasure", action="store_true",
                     help="run the products already under --work again from --from-stage (their views kept); a "
                          "product already run again from there is skipped")
-    a = ap.parse_args()
-    from training.train import training_seeds
+    return ap.parse_args()
 
-    seeds = [int(x) for x in str(a.seed).split(",") if x]
-    if len(seeds) != 1 and not a.report_only:
-        sys.exit("several --seed values only with --report-only")
-    if set(seeds) & {s for t in (1, 2, 3) for s in training_seeds(t)}:
-        sys.exit(f"--seed {a.seed}: a training seed; choose another")
-    if a.fit_choice is not None and len(seeds) != 1:
-        sys.exit("--fit-choice fits on the rows of one data seed")
-    codes = [c for c in a.codes.split(",") if c] or None
-    items = [(s_, it) for s_ in seeds for it in plan(a.per_archetype, s_, codes)]
+
+def _run_items(a: argparse.Namespace, items) -> list[dict]:
+    """Every planned product run (or its row read, or refitted), as the options say."""
     rows = []
     t0 = time.time()
     for k, (data_seed, (code, i, params, seed)) in enumerate(items):
@@ -459,6 +452,23 @@ def main() -> None:
               f"true fit {t.get('entry', {}).get('profile_rms_mm', float('nan')):.3f} mm, "
               f"deviation {t.get('deviation_mm', {}).get('mean', float('nan')):.3f} mm ({r['seconds']:.0f} s, "
               f"{time.time() - t0:.0f} s in all)", flush=True)
+    return rows
+
+
+def main() -> None:
+    a = _arguments()
+    from training.run import training_seeds
+
+    seeds = [int(x) for x in str(a.seed).split(",") if x]
+    if len(seeds) != 1 and not a.report_only:
+        sys.exit("several --seed values only with --report-only")
+    if set(seeds) & {s for t in (1, 2, 3) for s in training_seeds(t)}:
+        sys.exit(f"--seed {a.seed}: a training seed; choose another")
+    if a.fit_choice is not None and len(seeds) != 1:
+        sys.exit("--fit-choice fits on the rows of one data seed")
+    codes = [c for c in a.codes.split(",") if c] or None
+    items = [(s_, it) for s_ in seeds for it in plan(a.per_archetype, s_, codes)]
+    rows = _run_items(a, items)
     lines = ["# Every archetype on the rig's own views", "",
              f"Written by `benchmarks/measure_rig.py --per-archetype {a.per_archetype} --seed {a.seed} --rig {a.rig}`"
              f" ({len(rows)} products; data seed {a.seed}, never used for training or tuning). Each product is captured by "
