@@ -8,9 +8,13 @@
                  of `sim.rig`)
     net          the networks in PyTorch (MobileNetV3-small with the profile branch, the profile
                  network)
-    train        training, temperature scaling, ONNX export, the whole `station train` run
+    train        the shared network's training, temperature scaling, ONNX export
+    profile_net  the profile network's training (its members kept for later runs), the fusion weight
+    run          the whole `station train` run: data sets, both networks, section cue, evaluation, report
     section_fit  the section cue's calibration (its logistic model and the outlines it is fitted on)
-    evaluate     the held-out evaluation with onnxruntime, confusion matrices, ``classifier.md``
+    evaluate     the held-out evaluation with onnxruntime, its confidence intervals, confusion matrices
+    report       ``classifier.md``: the template ``classifier_doc.md`` filled in from the manifest
+    doc_template the template's tags, and the generated block that keeps a page's hand-written parts
 
 The runtime the station runs lives in `pipeline.classify` (the cascade on onnxruntime, the
 preprocessing, the section cue's features and fitted model, the shipped models); this package

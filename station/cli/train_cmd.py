@@ -67,7 +67,7 @@ def train(
         fail("station train needs PyTorch: install the 'train' extra (pip install -e '.[train]')")
     from pipeline.classify.runtime import MODELS_DIR
     from training.dataset import heldout_negatives
-    from training.train import run_training
+    from training.run import run_training
 
     man = run_training(out, seed=seed, per_first_level=per_class, negatives=negatives,
                        variants=variants, hull_share=hull_share, box_wear=box_wear, heldout_seed=heldout_seed,

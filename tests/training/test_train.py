@@ -72,7 +72,7 @@ def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
 
     from pipeline.classify import preprocess
     from pipeline.classify.runtime import Cascade, ModelChecksumError, softmax
-    from training import dataset, train
+    from training import dataset, profile_net, train
     from training.net import ProfileNet
 
     prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
@@ -83,9 +83,9 @@ def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
     spec = next(s for s in dataset.plan(5, 3, 0) if s.code and s.code[:2] == "04")
     full = dataset.render_product(spec, 1, upright_first=False)[0]["profiles"]
     np.testing.assert_allclose(d["profiles"][0], full, atol=1e-6)
-    entry = train.train_profile_net(prof, tmp_path / "models", epochs=1, batch=4, log=lambda m: None)
-    assert entry["classes"] == list(train.profile_classes()) and entry["temperature"] > 0
-    again = train.train_profile_net(prof, tmp_path / "again", epochs=1, batch=4, log=lambda m: None)
+    entry = profile_net.train_profile_net(prof, tmp_path / "models", epochs=1, batch=4, log=lambda m: None)
+    assert entry["classes"] == list(profile_net.profile_classes()) and entry["temperature"] > 0
+    again = profile_net.train_profile_net(prof, tmp_path / "again", epochs=1, batch=4, log=lambda m: None)
     assert again["sha256"] == entry["sha256"]  # deterministic
     # onnxruntime and torch agree on the exported network
     net = ProfileNet(preprocess.PROFILE_CHANNELS, preprocess.PROFILE_SAMPLES, 8).eval()
@@ -103,8 +103,8 @@ def test_profile_network_trains_exports_and_joins_the_cascade(tmp_path):
     man["files"][entry["model"]] = {"sha256": entry.pop("sha256"), "bytes": entry.pop("bytes")}
     man["profile_net"] = {**entry, "weight": 0.0}
     (tmp_path / "models" / "MANIFEST.json").write_text(json.dumps(man))
-    fusion = train.choose_fusion_weight(tmp_path / "models", npz)
-    assert fusion["weight"] in train.FUSION_WEIGHTS and len(fusion["validation"]) == len(train.FUSION_WEIGHTS)
+    fusion = profile_net.choose_fusion_weight(tmp_path / "models", npz)
+    assert fusion["weight"] in profile_net.FUSION_WEIGHTS and len(fusion["validation"]) == len(profile_net.FUSION_WEIGHTS)
     cas = Cascade.load(tmp_path / "models")
     data = dataset.load(npz)
     X, F, Pb = train.make_batch(data["images"][:2], None, 32, data["profiles"][:2])
@@ -136,15 +136,15 @@ def test_profile_ensemble_averages_its_members_and_does_not_depend_on_the_proces
     import onnxruntime as ort
 
     from pipeline.classify import preprocess
-    from training import dataset, train
+    from training import dataset, profile_net
 
     prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
-    one = train.train_profile_net(prof, tmp_path / "one", epochs=1, batch=4, log=lambda m: None)
+    one = profile_net.train_profile_net(prof, tmp_path / "one", epochs=1, batch=4, log=lambda m: None)
     lines: list[str] = []
-    two = train.train_profile_net(prof, tmp_path / "two", epochs=1, batch=4, members=2, workers=2, log=lines.append)
+    two = profile_net.train_profile_net(prof, tmp_path / "two", epochs=1, batch=4, members=2, workers=2, log=lines.append)
     # the side-by-side networks' progress comes back to the caller's log
     assert any("profile network 1/2, epoch 1/1" in m for m in lines) and any("2/2, epoch 1/1" in m for m in lines)
-    seq = train.train_profile_net(prof, tmp_path / "seq", epochs=1, batch=4, members=2, workers=1, log=lambda m: None)
+    seq = profile_net.train_profile_net(prof, tmp_path / "seq", epochs=1, batch=4, members=2, workers=1, log=lambda m: None)
     assert two["sha256"] == seq["sha256"]  # the same networks whether trained side by side or one after the other
     assert two["members"] == 2 and two["parameters"] == 2 * one["parameters"]
     assert two["training"]["processes"] == 2 and [m["torch_seed"] for m in two["training"]["members"]] == [0, 1]
@@ -155,43 +155,43 @@ def test_profile_ensemble_averages_its_members_and_does_not_depend_on_the_proces
     run = lambda d: ort.InferenceSession(str(d / "profile.onnx"), providers=["CPUExecutionProvider"]).run(
         None, {"profiles": P})[0]
     got, first = run(tmp_path / "two"), run(tmp_path / "one")
-    second = train.train_profile_net(prof, tmp_path / "s1", seed=1, epochs=1, batch=4, log=lambda m: None)
+    second = profile_net.train_profile_net(prof, tmp_path / "s1", seed=1, epochs=1, batch=4, log=lambda m: None)
     assert losses(second, 0) == losses(two, 1)
     np.testing.assert_allclose(got, (first + run(tmp_path / "s1")) / 2, atol=1e-5)
     with pytest.raises(ValueError, match="members"):
-        train.train_profile_net(prof, tmp_path / "none", members=0, log=lambda m: None)
+        profile_net.train_profile_net(prof, tmp_path / "none", members=0, log=lambda m: None)
 
 
 def test_profile_members_are_kept_and_a_later_run_adds_to_them(tmp_path):
-    from training import dataset, train
+    from training import dataset, profile_net
 
     prof = dataset.generate_profiles(tmp_path / "prof", seed=5, per_first_level=3, families=("04", "05"), log=None)
     quiet = lambda m: None  # noqa: E731
-    train.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=2, log=quiet)
+    profile_net.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=2, log=quiet)
     assert sorted(p.name for p in (tmp_path / "run").glob("profile_member_*.npz")) == [
         "profile_member_0.npz", "profile_member_1.npz"]
     lines: list[str] = []
-    three = train.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=3, log=lines.append)
+    three = profile_net.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=3, log=lines.append)
     assert sum("reusing" in m for m in lines) == 2 and any("profile network 3/3, epoch 1/1" in m for m in lines)
     assert not any("profile network 1/3, epoch" in m for m in lines)
     assert [bool(m.get("reused")) for m in three["training"]["members"]] == [True, True, False]
     # the same ONNX model as three networks trained from scratch
-    fresh = train.train_profile_net(prof, tmp_path / "fresh", epochs=1, batch=4, members=3, log=quiet)
+    fresh = profile_net.train_profile_net(prof, tmp_path / "fresh", epochs=1, batch=4, members=3, log=quiet)
     assert fresh["sha256"] == three["sha256"]
     # other settings, or a damaged file, train the member again
     lines.clear()
     (tmp_path / "run" / "profile_member_1.npz").write_bytes(b"not an npz")
-    again = train.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=2, log=lines.append)
+    again = profile_net.train_profile_net(prof, tmp_path / "run", epochs=1, batch=4, members=2, log=lines.append)
     assert sum("reusing" in m for m in lines) == 1 and any("profile network 2/2, epoch 1/1" in m for m in lines)
     curve = lambda e: [(h["loss"], h["val"]) for h in e["training"]["members"][1]["history"]]  # noqa: E731
     assert curve(again) == curve(fresh)
     lines.clear()
-    hulled = train.train_profile_net(prof, tmp_path / "run", epochs=2, batch=4, members=2, hull=0.5,
+    hulled = profile_net.train_profile_net(prof, tmp_path / "run", epochs=2, batch=4, members=2, hull=0.5,
                                      log=lines.append)
     assert not any("reusing" in m for m in lines)
     # another hull share is another training: exact curves give another network
     lines.clear()
-    exact = train.train_profile_net(prof, tmp_path / "run", epochs=2, batch=4, members=2, hull=0.0, log=lines.append)
+    exact = profile_net.train_profile_net(prof, tmp_path / "run", epochs=2, batch=4, members=2, hull=0.0, log=lines.append)
     assert not any("reusing" in m for m in lines)
     assert hulled["training"]["hull"] == 0.5 and exact["training"]["hull"] == 0.0
     assert exact["sha256"] != hulled["sha256"]
@@ -216,15 +216,15 @@ def test_station_train_runs_both_networks_and_resumes_a_trained_shared_network(t
     fusion weight, the held-out evaluation, classifier.md and the installed models; a second run
     in the same folder reuses the shared network and trains the same profile network."""
     from pipeline.classify.runtime import Cascade, load_manifest
-    from training import train
+    from training import profile_net, run
 
     kw = dict(seed=3, per_first_level=3, negatives=7, heldout_seed=9, heldout_per_first_level=1, heldout_negatives=3,
               epochs=1, size=32, width=0.25, workers=1, profile_per_first_level=3, profile_epochs=1,
               section_per_kind=6)
     logs: list[str] = []
-    man = train.run_training(tmp_path / "run", install_dir=tmp_path / "installed", log=logs.append, **kw)
+    man = run.run_training(tmp_path / "run", install_dir=tmp_path / "installed", log=logs.append, **kw)
     assert set(man["files"]) == {"cascade.onnx", "profile.onnx"}
-    assert man["profile_net"]["weight"] in train.FUSION_WEIGHTS and man["heldout"]["products"] == 12 + 3
+    assert man["profile_net"]["weight"] in profile_net.FUSION_WEIGHTS and man["heldout"]["products"] == 12 + 3
     assert not any("reusing" in m for m in logs)
     inst = load_manifest(tmp_path / "installed")  # both files installed, checksums right
     assert inst["files"] == man["files"]
@@ -236,13 +236,13 @@ def test_station_train_runs_both_networks_and_resumes_a_trained_shared_network(t
     assert inst["section"] == man["section"] and Cascade.load(tmp_path / "installed").section is not None
     assert "The section cue" in report and "--section-per-kind 6" in report
     with pytest.raises(ValueError, match="section cue"):
-        train.run_training(tmp_path / "other", log=logs.append, **{**kw, "heldout_seed": 5})
+        run.run_training(tmp_path / "other", log=logs.append, **{**kw, "heldout_seed": 5})
     logs.clear()
-    again = train.run_training(tmp_path / "run", log=logs.append, **kw)
+    again = run.run_training(tmp_path / "run", log=logs.append, **kw)
     assert any("reusing the shared network" in m for m in logs)
     assert again["files"] == man["files"]
     # other settings train the shared network again
     logs.clear()
-    train.run_training(tmp_path / "run", log=logs.append, **{**kw, "epochs": 2, "profile_per_first_level": 0})
+    run.run_training(tmp_path / "run", log=logs.append, **{**kw, "epochs": 2, "profile_per_first_level": 0})
     assert not any("reusing" in m for m in logs)
     assert set(load_manifest(tmp_path / "run" / "models")["files"]) == {"cascade.onnx"}

@@ -29,33 +29,33 @@ def test_station_train_draws_the_hull_share_the_report_takes_for_its_default():
 def test_station_train_gives_the_profile_network_the_hull_share_the_shipped_run_used():
     import inspect
 
-    from training import dataset, train
+    from training import dataset, run
     from station.cli import train_cmd
 
     opt = inspect.signature(train_cmd.train).parameters["profile_hull"].default
     assert opt.default == dataset.PROFILE_HULL_SHARE
-    assert inspect.signature(train.run_training).parameters["profile_hull"].default == dataset.PROFILE_HULL_SHARE
+    assert inspect.signature(run.run_training).parameters["profile_hull"].default == dataset.PROFILE_HULL_SHARE
 
 
 def test_station_train_defaults_to_exact_boxes_and_renders_a_set_of_other_settings_again(tmp_path):
     import inspect
     import json
 
-    from training import dataset, train
+    from training import dataset, run
     from station.cli import train_cmd
 
     assert inspect.signature(train_cmd.train).parameters["box_wear"].default.default == dataset.BOX_WEAR_SHARE
-    assert inspect.signature(train.run_training).parameters["box_wear"].default == dataset.BOX_WEAR_SHARE
+    assert inspect.signature(run.run_training).parameters["box_wear"].default == dataset.BOX_WEAR_SHARE
     npz = tmp_path / "train" / "dataset.npz"
     want = {"seed": 1, "per_first_level": 10, "negatives": 5, "variants": 1, "hull_share": 0.0, "box_wear": 0.5}
-    assert train.stale_training_set(npz, want) is None  # nothing rendered yet
+    assert run.stale_training_set(npz, want) is None  # nothing rendered yet
     npz.parent.mkdir()
     npz.write_bytes(b"")
     # an older set's record has no box_wear: it was rendered with exact boxes
     (npz.parent / "dataset.json").write_text(json.dumps({"seed": 1, "per_first_level": 10, "negatives": 5,
                                                          "variants": 1}))
-    assert train.stale_training_set(npz, want) == "box_wear 0.0, not 0.5"
-    assert train.stale_training_set(npz, {**want, "box_wear": 0.0}) is None
-    assert "seed 1, not 2" in train.stale_training_set(npz, {**want, "seed": 2, "box_wear": 0.0})
+    assert run.stale_training_set(npz, want) == "box_wear 0.0, not 0.5"
+    assert run.stale_training_set(npz, {**want, "box_wear": 0.0}) is None
+    assert "seed 1, not 2" in run.stale_training_set(npz, {**want, "seed": 2, "box_wear": 0.0})
     (npz.parent / "dataset.json").write_text("{")
-    assert "no readable dataset.json" in train.stale_training_set(npz, want)
+    assert "no readable dataset.json" in run.stale_training_set(npz, want)
