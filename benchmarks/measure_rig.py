@@ -457,7 +457,7 @@ def _run_items(a: argparse.Namespace, items) -> list[dict]:
 
 def main() -> None:
     a = _arguments()
-    from training.run import training_seeds
+    from training.train import training_seeds
 
     seeds = [int(x) for x in str(a.seed).split(",") if x]
     if len(seeds) != 1 and not a.report_only:
