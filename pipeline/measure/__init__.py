@@ -55,7 +55,7 @@ The package's modules, one responsibility each (this module re-exports their pub
                                 (`catalog.recipe.MeasureRecipe`);
   `pipeline.measure.derivative` the derivative analysis (slope changes, walks, end values);
   `pipeline.measure.stations`   a bottle body's profile stations searched on the profiles;
-  `pipeline.measure.silhouette`, `fit`, `shapes`: the profiles, the least-squares refinement and
+  `pipeline.measure.silhouette`, `fit`, `outlines`: the profiles, the least-squares refinement and
                                 the model's own outlines.
 """
 from __future__ import annotations

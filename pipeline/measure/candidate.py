@@ -335,7 +335,7 @@ def _revolved(doc: dict[str, Any], arch, F: Profile, S: Profile, cfg: MeasureCon
 def top_outline_rms(views: dict[str, View], code: str, doc: dict[str, Any]) -> float | None:
     """RMS difference (mm) between the top view's outline radius and that of the model measured
     as ``code`` (``doc``), along `TOP_ANGLES`; None without a top view or model outline."""
-    from pipeline.measure.shapes import make_shape, polygon_radial, ring_polygons
+    from pipeline.measure.outlines import make_shape, polygon_radial, ring_polygons
 
     top = views.get("top")
     if top is None:

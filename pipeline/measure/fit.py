@@ -1,5 +1,5 @@
 """Refinement: least squares over the archetype's parameters, comparing the model's own
-orthographic silhouettes (`pipeline.measure.shapes`) with the measured half-profiles.
+orthographic silhouettes (`pipeline.measure.outlines`) with the measured half-profiles.
 
 The fit is not bounded by the catalog's ranges (a value outside them is reported by the
 caller, not clamped): only by physical limits (positive sizes).
@@ -12,7 +12,7 @@ from typing import Mapping
 import numpy as np
 from scipy.optimize import least_squares
 
-from pipeline.measure.shapes import (
+from pipeline.measure.outlines import (
     make_shape, outline_polylines, polygon_radial, right_chain, ring_polygons, row_mean_half, support_outline,
 )
 from pipeline.measure.silhouette import Profile

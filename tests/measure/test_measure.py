@@ -10,7 +10,7 @@ import trimesh
 
 import catalog
 from pipeline.measure import CutOffError, EmptyViewError, UnmeasurableError, measure, measure_views
-from pipeline.measure.shapes import half_size_at, make_shape, outline_polylines
+from pipeline.measure.outlines import half_size_at, make_shape, outline_polylines
 from pipeline.measure.silhouette import load_views, vertical_profile
 from pipeline.measure.synthetic import write_views
 from pipeline.model import model_from_measurements

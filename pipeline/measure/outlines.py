@@ -72,10 +72,6 @@ def half_size_at(poly: np.ndarray, zq: np.ndarray, closed: bool = False) -> np.n
     return np.where(np.isfinite(out), np.maximum(out, 0.0), 0.0)
 
 
-def shape_height(front: np.ndarray) -> tuple[float, float]:
-    return float(front[:, 1].min()), float(front[:, 1].max())
-
-
 def ring_polygons(shape) -> list[np.ndarray]:
     """The (n, 2) XY polygons of every ring of a stack (the top view's outline is their union);
     for an extruded profile its footprint, the rectangle of the profile's width by the depth."""
