@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from pipeline.classify.errors import ModelError
+from pipeline.classify.errors import ClassifierModelError
 from pipeline.classify.runtime import MANIFEST, PROFILE_FAMILIES, Cascade, load_manifest
 from training import dataset, evaluate, report, section_fit
 from training.profile_net import choose_fusion_weight, train_profile_net
@@ -181,7 +181,7 @@ def _trained_shared(models: Path, seed: int, per_first_level: int, negatives: in
         return None
     try:
         man = load_manifest(models)
-    except ModelError:
+    except ClassifierModelError:
         return None
     t = man.get("training", {})
     same = (t.get("data_seed") == seed and t.get("per_first_level") == per_first_level

@@ -25,7 +25,3 @@ class ModelChecksumError(ClassifierModelError):
 
 class ViewsInputError(ClassifyError):
     """A silhouette of the views stage is missing, unreadable or empty."""
-
-
-#: the former name, kept only while training/run.py still imports it (to be removed with that import)
-ModelError = ClassifierModelError
