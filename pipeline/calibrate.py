@@ -16,7 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline.errors import CaptureError
+from pipeline.errors import CaptureFolderError
 from pipeline.reconstruct.calibration import detect_targets
 from pipeline.reconstruct.capture import load_capture
 from rigformat import write_rig
@@ -46,11 +46,11 @@ def calibrate_rig(capture_dir: Path, out: Path, min_markers: int = 4, keep_backg
 
     ``capture_dir`` holds images/ and a rig.json whose plate targets are right (camera values
     there are the starting guess). Returns per camera the re-projection RMS (px), views and
-    targets used. Raises `CaptureError` when a camera sees too few targets.
+    targets used. Raises `CaptureFolderError` when a camera sees too few targets.
     """
     cap = load_capture(Path(capture_dir))
     if not cap.markers or not cap.aruco_dictionary:
-        raise CaptureError(f"{cap.root / 'rig.json'} lists no plate targets to calibrate against")
+        raise CaptureFolderError(f"{cap.root / 'rig.json'} lists no plate targets to calibrate against")
     known = {m["id"]: m["corners"].astype(np.float32) for m in cap.markers}
     report: dict[str, Any] = {}
     by_cam: dict[str, list] = {}
@@ -69,7 +69,7 @@ def calibrate_rig(capture_dir: Path, out: Path, min_markers: int = 4, keep_backg
             img.append(np.concatenate([found[i] for i in ids]).astype(np.float32))
             used.append(v)
         if not used:
-            raise CaptureError(f"camera {cid} sees fewer than {min_markers} plate targets in every view: cannot calibrate it")
+            raise CaptureFolderError(f"camera {cid} sees fewer than {min_markers} plate targets in every view: cannot calibrate it")
         K0 = cam.K.copy()
         d0 = cam.dist.copy()
         flags = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3

@@ -5,9 +5,9 @@ turn any of them into a failed job state with the message as its reason. Message
 the file, view or parameter and say what was expected.
 
 PipelineError
- +-- CaptureError          the capture folder does not match its contract
+ +-- CaptureFolderError    the capture folder does not match its contract
  |    +-- ImageError       an image is missing, empty, unreadable or of the wrong size
- +-- ConfigError           a stage configuration value is out of range
+ +-- StageConfigError      a stage configuration value is out of range
  +-- SegmentationError     no product could be separated from the background
  +-- ReconstructionError   the views do not agree on a product (empty hull, ...)
  +-- StageInputError       a stage's input folder (an earlier stage's output) is missing
@@ -19,15 +19,15 @@ class PipelineError(Exception):
     """Base class of every error raised by a pipeline stage."""
 
 
-class CaptureError(PipelineError):
+class CaptureFolderError(PipelineError):
     """The capture folder (images/, rig.json, capture.json) does not match its contract."""
 
 
-class ImageError(CaptureError):
+class ImageError(CaptureFolderError):
     """An image is missing, empty, unreadable or does not match its camera in rig.json."""
 
 
-class ConfigError(PipelineError):
+class StageConfigError(PipelineError):
     """A stage configuration value is out of range."""
 
 

@@ -30,7 +30,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from pipeline.errors import ConfigError, StageInputError
+from pipeline.errors import StageConfigError, StageInputError
 
 STAGE_FILE = "stage.json"
 STAGE_FORMAT_VERSION = 1
@@ -46,18 +46,18 @@ class StageConfig:
     """Base of every stage configuration: a dataclass whose every field has a ``help``."""
 
     def validate(self) -> None:
-        """Raise `ConfigError` naming the field when a value is out of range."""
+        """Raise `StageConfigError` naming the field when a value is out of range."""
         for f in dataclasses.fields(self):
             lo, hi = f.metadata.get("min"), f.metadata.get("max")
             v = getattr(self, f.name)
             if lo is not None and v < lo or hi is not None and v > hi:
-                raise ConfigError(
+                raise StageConfigError(
                     f"{type(self).__name__}.{f.name} = {v!r} is out of range, expected "
                     f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
                 )
             choices = f.metadata.get("choices")
             if choices is not None and v not in choices:
-                raise ConfigError(
+                raise StageConfigError(
                     f"{type(self).__name__}.{f.name} = {v!r} is not one of {', '.join(map(repr, choices))}"
                 )
 
@@ -65,19 +65,19 @@ class StageConfig:
     def from_options(cls, options: dict[str, Any] | None, where: str | None = None) -> "StageConfig":
         """The config of ``options`` (a TOML table: name -> value, nested tables for nested
         configs), checked: an unknown name, a value of the wrong type (an int is a float, a
-        bool is not a number) or out of range raises `ConfigError` naming ``where`` and the
+        bool is not a number) or out of range raises `StageConfigError` naming ``where`` and the
         field, with the options there are."""
         where = where or cls.__name__
         fields = {f.name: f for f in dataclasses.fields(cls)}
         if options is None:
             options = {}
         if not isinstance(options, dict):
-            raise ConfigError(f"{where}: expected a table of options, got {type(options).__name__}")
+            raise StageConfigError(f"{where}: expected a table of options, got {type(options).__name__}")
         values: dict[str, Any] = {}
         for name, value in options.items():
             f = fields.get(name)
             if f is None:
-                raise ConfigError(f"{where}: unknown option {name!r}; the options are {', '.join(sorted(fields))}")
+                raise StageConfigError(f"{where}: unknown option {name!r}; the options are {', '.join(sorted(fields))}")
             default = f.default if f.default is not dataclasses.MISSING else (
                 f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
             if isinstance(default, StageConfig):
@@ -87,8 +87,8 @@ class StageConfig:
         cfg = cls(**values)
         try:
             cfg.validate()
-        except ConfigError as exc:
-            raise ConfigError(f"{where}: {exc}") from None
+        except StageConfigError as exc:
+            raise StageConfigError(f"{where}: {exc}") from None
         return cfg
 
     def to_dict(self) -> dict[str, Any]:
@@ -101,10 +101,10 @@ class StageConfig:
 
 
 def _checked(value: Any, default: Any, where: str) -> Any:
-    """``value`` for a field whose default is ``default``, or ConfigError when its type is not
+    """``value`` for a field whose default is ``default``, or StageConfigError when its type is not
     the field's (None defaults take anything)."""
-    def bad(expected: str) -> ConfigError:
-        return ConfigError(f"{where} = {value!r}: expected {expected}")
+    def bad(expected: str) -> StageConfigError:
+        return StageConfigError(f"{where} = {value!r}: expected {expected}")
 
     if default is None:
         return value

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Union
 
-from pipeline.errors import ConfigError, PipelineError
+from pipeline.errors import StageConfigError, PipelineError
 from station.errors import SettingsError
 
 if TYPE_CHECKING:
@@ -125,7 +125,7 @@ def stage_config(cls, settings: StageSettings, name: str):
     a wrong option is a `SettingsError` naming the table."""
     try:
         return cls.from_options(stage_options(settings, name), f"[pipeline.{name}]")
-    except ConfigError as exc:
+    except StageConfigError as exc:
         raise SettingsError(str(exc)) from None
 
 

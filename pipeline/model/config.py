@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.errors import ConfigError
+from pipeline.errors import StageConfigError
 from pipeline.stage import StageConfig, option
 
 
@@ -19,4 +19,4 @@ class ModelConfig(StageConfig):
         lods = self.lods
         if (not isinstance(lods, (tuple, list)) or len(lods) > 8
                 or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 12 for n in lods)):
-            raise ConfigError(f"ModelConfig.lods = {lods!r}: expected at most 8 whole triangle budgets of at least 12")
+            raise StageConfigError(f"ModelConfig.lods = {lods!r}: expected at most 8 whole triangle budgets of at least 12")

@@ -13,7 +13,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline.errors import CaptureError, ImageError
+from pipeline.errors import CaptureFolderError, ImageError
 from rigformat import Pinhole, RigDescription, RigFileError, read_rig
 
 #: Sub-folder of a capture with the empty rig's images, one per view, named as the views
@@ -210,7 +210,7 @@ class Capture:
         for v in self.views:
             if v.name == name:
                 return v
-        raise CaptureError(f"view '{name}' is not in {self.root / 'rig.json'}")
+        raise CaptureFolderError(f"view '{name}' is not in {self.root / 'rig.json'}")
 
 
 #: Plate diameter of a rig.json that gives none, mm.
@@ -220,22 +220,22 @@ DEFAULT_PLATE_DIAMETER = 400.0
 def load_capture(root: Path) -> Capture:
     """Read ``root/rig.json`` and check that every view's image exists.
 
-    Raises `CaptureError` naming the file and field when the folder does not match the
+    Raises `CaptureFolderError` naming the file and field when the folder does not match the
     capture contract (rig.json as `rigformat.read_rig` checks it). Images are read lazily
     (`View.read_image`).
     """
     root = Path(root)
     if not root.is_dir():
-        raise CaptureError(f"capture folder {root} does not exist")
+        raise CaptureFolderError(f"capture folder {root} does not exist")
     rig_path = root / "rig.json"
     if not rig_path.is_file():
-        raise CaptureError(f"{rig_path} is missing: a capture folder holds images/, rig.json and capture.json")
+        raise CaptureFolderError(f"{rig_path} is missing: a capture folder holds images/, rig.json and capture.json")
     try:
         rig = read_rig(rig_path)
     except RigFileError as exc:
-        raise CaptureError(str(exc)) from exc
+        raise CaptureFolderError(str(exc)) from exc
     if not rig.views:
-        raise CaptureError(f"{rig_path}: no views, expected a list under 'views'")
+        raise CaptureFolderError(f"{rig_path}: no views, expected a list under 'views'")
     cams = {c.id: c for c in rig.cameras}
     views: list[View] = []
     for v in rig.views:

@@ -135,7 +135,7 @@ def _write_mesh(st: StageRun, grid: FieldGrid, cfg: ReconstructConfig) -> None:
 def reconstruct(capture_dir: Path, job_dir: Path, config: ReconstructConfig | None = None) -> dict[str, Any]:
     """Run the reconstruct stage on ``capture_dir``; writes ``job_dir/reconstruct``; returns its stage.json content.
 
-    Raises `CaptureError` / `ImageError` for a capture that does not match its contract,
+    Raises `CaptureFolderError` / `ImageError` for a capture that does not match its contract,
     `SegmentationError` when no view shows a product, `ReconstructionError` when the views
     carve nothing; the job folder is left as it was.
     """

@@ -25,7 +25,7 @@ def process(
     """Run reconstruct, views, classify, measure, model (and validate, where the capture has
     ground truth) on one capture folder; write report.json. A job folder that was interrupted
     resumes after its last finished stage."""
-    from pipeline.errors import CaptureError, ConfigError, PipelineError, StageInputError
+    from pipeline.errors import CaptureFolderError, StageConfigError, PipelineError, StageInputError
     from station.process import ProcessInputError, process_capture
 
     from station.errors import SettingsError
@@ -38,7 +38,7 @@ def process(
         fail(str(exc), EXIT_BAD_INPUT)
     except ProcessInputError as exc:
         fail(str(exc), EXIT_BAD_INPUT)
-    except (StageInputError, CaptureError, ConfigError) as exc:
+    except (StageInputError, CaptureFolderError, StageConfigError) as exc:
         fail(str(exc), EXIT_BAD_INPUT)
     except PipelineError as exc:
         fail(_failure_message(exc, out), EXIT_FAILURE)

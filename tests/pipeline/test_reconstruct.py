@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.errors import CaptureError, ImageError, PipelineError, ReconstructionError, SegmentationError
+from pipeline.errors import CaptureFolderError, ImageError, PipelineError, ReconstructionError, SegmentationError
 from pipeline.reconstruct import ReconstructConfig, SegmentConfig, reconstruct
 from tests.pipeline import synth
 
@@ -102,7 +102,7 @@ def test_images_that_do_not_match_rig_json(shaded_capture, tmp_path):
     with pytest.raises(ImageError, match=r"c01_t00.png of view c01_t00 is missing"):
         reconstruct(cap, tmp_path / "job")
     (cap / "rig.json").write_text("{not json")
-    with pytest.raises(CaptureError, match="rig.json is not readable JSON"):
+    with pytest.raises(CaptureFolderError, match="rig.json is not readable JSON"):
         reconstruct(cap, tmp_path / "job")
     assert _job_is_clean(tmp_path / "job")
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from pipeline.errors import ConfigError, PipelineError, StageInputError
+from pipeline.errors import StageConfigError, PipelineError, StageInputError
 from pipeline.stage import StageConfig, open_stage, option, read_stage
 
 
@@ -46,9 +46,9 @@ def test_failed_stage_leaves_the_previous_output(tmp_path):
 
 
 def test_config_range_and_choices_are_checked(tmp_path):
-    with pytest.raises(ConfigError, match=r"DemoConfig.scale = 20.0 is out of range"):
+    with pytest.raises(StageConfigError, match=r"DemoConfig.scale = 20.0 is out of range"):
         DemoConfig(scale=20.0).validate()
-    with pytest.raises(ConfigError, match="DemoConfig.mode = 'c' is not one of"):
+    with pytest.raises(StageConfigError, match="DemoConfig.mode = 'c' is not one of"):
         with open_stage(tmp_path, "demo", inputs={}, config=DemoConfig(mode="c")):
             pass
     assert not (tmp_path / "demo").exists()

@@ -209,11 +209,11 @@ def test_other_checks_name_the_field(tmp_path):
 
 
 def test_the_pipeline_names_the_field_too(tmp_path):
-    from pipeline.errors import CaptureError
+    from pipeline.errors import CaptureFolderError
     from pipeline.reconstruct.capture import load_capture
 
     path = _broken(tmp_path, lambda d: d["cameras"][3].pop("K"))
-    with pytest.raises(CaptureError, match=r"rig\.json: cameras\[3\]\.K \(camera c03\) is missing"):
+    with pytest.raises(CaptureFolderError, match=r"rig\.json: cameras\[3\]\.K \(camera c03\) is missing"):
         load_capture(path.parent)
 
 
