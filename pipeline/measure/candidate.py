@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 import catalog
+from catalog.params import visibility_scale
 from pipeline.measure.config import MeasureConfig
 from pipeline.measure.errors import UnmeasurableError
 from pipeline.measure.derivative import Initial
@@ -22,6 +23,8 @@ from pipeline.measure.ranges import check_ranges
 from pipeline.measure.rims import recessed_lid, top_rim
 from pipeline.measure.roof import flat_topped, profile_below, roof_start
 from pipeline.measure.silhouette import Profile, View, product_blob, top_radial, vertical_profile
+from pipeline.measure.choice import out_of_range
+from pipeline.measure.outlines import make_shape, polygon_radial, ring_polygons
 
 #: Directions along which the top outline's radius is read (180 rays).
 TOP_ANGLES = np.linspace(0, 2 * np.pi, 180, endpoint=False)
@@ -335,8 +338,6 @@ def _revolved(doc: dict[str, Any], arch, F: Profile, S: Profile, cfg: MeasureCon
 def top_outline_rms(views: dict[str, View], code: str, doc: dict[str, Any]) -> float | None:
     """RMS difference (mm) between the top view's outline radius and that of the model measured
     as ``code`` (``doc``), along `TOP_ANGLES`; None without a top view or model outline."""
-    from pipeline.measure.outlines import make_shape, polygon_radial, ring_polygons
-
     top = views.get("top")
     if top is None:
         return None
@@ -374,8 +375,6 @@ def measure_candidate(views: dict[str, View], code: str, p: float, cfg: MeasureC
 
 
 def _out_of_range(code: str, params: dict[str, float]) -> tuple[int, int]:
-    from pipeline.measure.choice import out_of_range
-
     return out_of_range(code, params)
 
 
@@ -383,8 +382,6 @@ def shows_features(code: str, params: dict[str, float], scale: float = 1.0) -> b
     """Whether measured parameters show the features that tell archetype ``code`` from its catalog
     neighbours (its sampling predicate: a bulge, a dome, a taper of at least max(3 mm, 2%), that
     size times ``scale``); None for an archetype without one or parameters it cannot judge."""
-    from catalog.params import visibility_scale
-
     acc = get_archetype(code).schema.accept
     if acc is None:
         return None

@@ -8,6 +8,8 @@ from __future__ import annotations
 from typing import Any
 
 from pipeline.measure.config import MeasureConfig
+from pipeline.measure.choice import CHOICE_PATH, load_choice, out_of_range
+from pipeline.measure.errors import ModelFileError
 
 
 NESTED_TOLERANCE = 0.1
@@ -62,9 +64,6 @@ def candidate_scores(fits: list[dict[str, Any]], cfg: MeasureConfig) -> dict[int
 def _choice_model(cfg: MeasureConfig):
     """The calibrated choice's model; a missing file is an error that names it, never a silent
     fall back to the hand-set weights."""
-    from pipeline.measure.choice import CHOICE_PATH, load_choice
-    from pipeline.measure.errors import ModelFileError
-
     model = load_choice(cfg.choice_file)
     if model is None:
         raise ModelFileError(f"the calibrated choice's model {cfg.choice_file or CHOICE_PATH} is missing "
@@ -78,8 +77,6 @@ def _profile_rms(fit: dict[str, Any]) -> float:
 
 def _shape_bad(fit: dict[str, Any]) -> int:
     """How many of a candidate's shape parameters were measured out of range."""
-    from pipeline.measure.choice import out_of_range
-
     if "shape_out_of_range" in fit:
         return int(fit["shape_out_of_range"])
     try:

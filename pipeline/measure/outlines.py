@@ -12,13 +12,13 @@ from typing import Mapping
 
 import numpy as np
 
+from catalog.model import circular_profile
+from catalog.shape import ExtrudedProfile, Revolved, Stack, _ring_count
+
 
 def make_shape(arch, params: Mapping[str, float], rotational: bool = False):
     """The archetype's shape for ``params`` without the catalog's range checks (a fit tries
     values outside them; the final values are validated)."""
-    from catalog.model import circular_profile
-    from catalog.shape import Stack
-
     p = dict(params)
     if rotational and arch.circular is not None:
         p = arch.circular(p)
@@ -31,8 +31,6 @@ def make_shape(arch, params: Mapping[str, float], rotational: bool = False):
 def outline_polylines(shape) -> tuple[np.ndarray, np.ndarray, bool]:
     """(front (m, 2) of (x, z), side (k, 2) of (y, z), front_closed) silhouette outlines:
     open right-half polylines bottom to top, or for an extruded profile its closed polygon."""
-    from catalog.shape import ExtrudedProfile, Revolved, Stack
-
     if isinstance(shape, Stack):
         f, s = [], []
         for run in shape.runs:
@@ -75,8 +73,6 @@ def half_size_at(poly: np.ndarray, zq: np.ndarray, closed: bool = False) -> np.n
 def ring_polygons(shape) -> list[np.ndarray]:
     """The (n, 2) XY polygons of every ring of a stack (the top view's outline is their union);
     for an extruded profile its footprint, the rectangle of the profile's width by the depth."""
-    from catalog.shape import ExtrudedProfile, Stack, _ring_count
-
     if isinstance(shape, ExtrudedProfile):
         x = np.asarray(shape.profile, float)[:, 0]
         h = shape.depth / 2
@@ -95,8 +91,6 @@ def support_outline(shape, direction: np.ndarray) -> np.ndarray | None:
     vector; the extent of every ring along it, ring by ring up the stack). Rings joined slot by
     slot interpolate between their extents, as `outline_polylines` does for the front and side.
     None for a shape that is not a stack."""
-    from catalog.shape import Stack, _ring_count
-
     if not isinstance(shape, Stack):
         return None
     d = np.asarray(direction, float)[:2]
