@@ -4,7 +4,8 @@ Mesa by default).
 Creating a context is slow, so one is kept for the whole process, with framebuffers for the
 few region sizes rendered (`_Renderer`); `render_scene` renders a scene in it and
 `release_renderers` frees it. ``render_lock`` serialises everything that uses it: scenes may be
-rendered from any thread.
+rendered from any thread. Scenes are `OrderedScene`s, whose lights are bound in the same order
+in every process, so that equal scenes give equal images.
 
 Importing this module selects the EGL platform (unless ``PYOPENGL_PLATFORM`` says otherwise)
 before pyrender loads, so the other render modules import it before pyrender.
@@ -96,6 +97,28 @@ class _Renderer(pyrender.Renderer):
             self._delete_main_framebuffer()
         self._fb_sets.clear()
         super().delete()
+
+
+class OrderedScene(pyrender.Scene):
+    """pyrender's scene with its lights in the order they were added.
+
+    pyrender keeps light nodes in sets and gives them the shader's light slots in iteration
+    order, which follows the nodes' addresses and so changes from process to process. The
+    shader sums the lights in slot order, and the same float terms summed in another order
+    round a few pixels of an image one level apart: captures with the same seed differed
+    between runs. In insertion order, every process binds the lights alike."""
+
+    def __init__(self, *args, **kwargs):
+        self._added: dict[pyrender.Node, int] = {}
+        super().__init__(*args, **kwargs)
+
+    def add_node(self, node, parent_node=None):
+        self._added.setdefault(node, len(self._added))
+        super().add_node(node, parent_node)
+
+    @property
+    def light_nodes(self):
+        return sorted(super().light_nodes, key=self._added.__getitem__)
 
 
 @dataclass

@@ -26,6 +26,7 @@ import numpy as np
 
 # sim.gl_context first: it selects the EGL platform (and patches numpy) before pyrender loads
 from sim.gl_context import ContextLost, render_lock, render_scene, release_renderers, shared_context  # noqa: F401
+from sim.gl_context import OrderedScene
 
 import pyrender
 
@@ -161,7 +162,7 @@ class SimScene:
         entry = self._entry
         if entry is not None and entry[0] is ctx:
             return entry
-        scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
+        scene = OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
         mesh, cull = _product_mesh(self.product, self.appearance, self.pose)
         scene.add(mesh)
         lights = []

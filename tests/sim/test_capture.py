@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import filecmp
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -11,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from tests.sim.conftest import REAL_SCANS, load_json, view_camera
+from tests.sim.conftest import REAL_SCANS, catalog_code, load_json, view_camera
 
 
 def _detector():
@@ -154,6 +156,48 @@ def test_same_seed_is_byte_identical(tmp_path):
         img = scene.render_view(f"c{ci:02d}", 0.0, [1.0] * len(rig.lights), view_noise_seed(11, ci, 0))
         write_image(tmp_path / "one.png", img)
         assert filecmp.cmp(tmp_path / "one.png", a / "images" / f"c{ci:02d}_t00.png", shallow=False)
+
+
+def _capture_in_new_process(out: Path, seed: int) -> subprocess.Popen:
+    """``station sim capture`` of the catalog product in a process of its own: its 25 views
+    at one turntable position, 1600 x 1200 pixels, ``images/`` only."""
+    cmd = [sys.executable, "-m", "station", "sim", "capture", "--archetype", catalog_code(), "--seed", str(seed),
+           "--width", "1600", "--turntable", "0", "--no-truth", "--no-background", "--out", str(out)]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def test_same_seed_is_byte_identical_across_processes(tmp_path):
+    """Nothing in an image may depend on the process that renders it. pyrender bound the
+    lights in an order that followed their nodes' addresses, and the shader's sum over lights
+    in another order left a pixel or two of 3 to 9 of these 25 images one level apart."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    procs = [_capture_in_new_process(a, 3), _capture_in_new_process(b, 3)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    images = sorted(p.relative_to(a) for p in a.rglob("*.png"))
+    assert len(images) == 25
+    differ = [str(rel) for rel in images if not filecmp.cmp(a / rel, b / rel, shallow=False)]
+    assert not differ, f"{len(differ)} of {len(images)} images differ between two captures of seed 3: {differ}"
+
+
+def test_lights_bound_in_channel_order():
+    """Every scene binds the rig's lights in channel order, whatever their nodes' addresses
+    (the scenes are kept alive, so that their nodes lie at different addresses)."""
+    from sim.products import from_trimesh
+    from sim.render import build_scene
+    from sim.rig import rig_preset
+
+    scene = build_scene(from_trimesh(trimesh.creation.box((50.0, 50.0, 50.0)), "cube"),
+                        rig_preset("ci", width=64, height=48), seed=0)
+    entries = []
+    for _ in range(8):
+        scene._entry = None  # build the pyrender scene anew
+        entries.append(scene._scene())
+    for _, gl_scene, lights, _, _ in entries:
+        nodes = [node for _, node in lights if node is not None]
+        assert len(nodes) >= 2
+        assert list(gl_scene.light_nodes) == nodes
 
 
 def test_lights_off_is_dark():
