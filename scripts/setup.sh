@@ -49,6 +49,11 @@ if [ ! -f "$stamp" ]; then
         exit 1
     }
     "${pip[@]}" install -q -e ".[test,train]"
+    # usd-core (a dependency) must bring the ARKit compliance checker the USDZ export is tested with
+    "$VENV/bin/python" -c "from pxr import UsdUtils; UsdUtils.ComplianceChecker" || {
+        echo "setup: usd-core has no UsdUtils.ComplianceChecker (pyproject.toml pins usd-core==26.5)" >&2
+        exit 1
+    }
     rm -f "$VENV"/.installed-*
     touch "$stamp"
 fi
