@@ -16,6 +16,13 @@ import catalog
 from station.overrides import overrides
 from station.stage_core import Stage, read_doc
 
+#: The grey model's files a report lists under ``outputs`` (the model stage's output keys).
+MODEL_OUTPUTS = ("step", "glb", "obj", "stl")
+#: The textured model's files (the texture stage's output keys, docs/texture.md "Exports"):
+#: texture.png, model_textured.glb, model.obj / .mtl / .png, model.usdz, the subdivision cage.
+TEXTURE_OUTPUTS = ("texture", "textured_glb", "textured_obj", "textured_mtl", "textured_png", "usdz",
+                   "cage_usda", "cage_obj")
+
 
 def measured_overlays(job_dir: Path) -> dict[str, list[dict[str, Any]]]:
     """The measured dimensions drawn on the orthographic views, in view pixels.
@@ -222,7 +229,7 @@ def _gather_stages(job_dir: Path, stages: list[Stage],
             report["needs_review"] = True
             report["review_reasons"].append(st.name)
         for key, rel in (doc.get("outputs") or {}).items():
-            if isinstance(rel, str) and key in ("step", "glb", "obj", "stl") and (job_dir / st.name / rel).is_file():
+            if isinstance(rel, str) and key in MODEL_OUTPUTS + TEXTURE_OUTPUTS and (job_dir / st.name / rel).is_file():
                 report["outputs"][key] = f"{st.name}/{rel}"
         t = float((doc.get("timings_s") or {}).get("total", 0.0))
         report["timings_s"][st.name] = t
@@ -311,7 +318,8 @@ def compose_report(job_dir: Path, stages: list[Stage], job: dict[str, Any] | Non
     A stage that writes ``report.json`` itself wins; otherwise the report gathers the
     ``results`` of every stage's ``stage.json`` (keys ``catalogable``, ``archetype``,
     ``rotational``, ``confidence``, ``candidates``, ``parameters``, ``pose_in_rig``, ``mesh``,
-    ``outputs``: only files that exist), the timings and the warnings, and says:
+    ``outputs``: the model files and the textured ones, `MODEL_OUTPUTS` and `TEXTURE_OUTPUTS`,
+    only files that exist), the timings and the warnings, and says:
 
     - ``parameters``: what the model was built from (`_set_parameters`), ``parameter_sources``
       where each value came from (``measured``; ``operator``, from ``overrides.json``;

@@ -17,10 +17,24 @@ from station.api.deps import JobFilePath, JobId, Offset, OperatorDep, SettingsDe
 from station.api.schemas import CaptureCreate, JobDetail, JobList, JobPublic, Override, Rerun, Review
 from station.db import STATES
 from station.errors import UploadError
+from station.report import MODEL_OUTPUTS, TEXTURE_OUTPUTS
 
 router = APIRouter(tags=["jobs"])
 
-OUTPUT_KINDS = ("step", "glb", "obj", "stl")
+#: The textured model's downloads (`station.report.TEXTURE_OUTPUTS`): kind -> (media type, the
+#: download's name, from the job's stem; None: the file's own name, for the OBJ, its MTL and its
+#: PNG, which name one another).
+TEXTURE_DOWNLOADS = {
+    "texture": ("image/png", "{stem}-texture.png"),
+    "textured_glb": ("model/gltf-binary", "{stem}-textured.glb"),
+    "textured_obj": ("text/plain", None),
+    "textured_mtl": ("text/plain", None),
+    "textured_png": ("image/png", None),
+    "usdz": ("model/vnd.usdz+zip", "{stem}.usdz"),
+    "cage_usda": ("text/plain", "{stem}-cage.usda"),
+    "cage_obj": ("text/plain", "{stem}-cage.obj"),
+}
+OUTPUT_KINDS = MODEL_OUTPUTS + TEXTURE_OUTPUTS
 
 
 def _job_or_404(store, job_id: int):
@@ -144,7 +158,9 @@ def job_file(job_id: JobId, path: JobFilePath, store: StoreDep) -> FileResponse:
 
 @router.get("/jobs/{job_id}/outputs/{kind}")
 def job_output(job_id: JobId, kind: str, store: StoreDep, settings: SettingsDep):
-    """Download an output: step, glb, obj, stl, report, or zip (the whole job folder)."""
+    """Download an output: step, glb, obj, stl; the textured model's texture, textured_glb,
+    textured_obj, textured_mtl, textured_png, usdz, cage_usda, cage_obj; report, or zip (the
+    whole job folder)."""
     job = _job_or_404(store, job_id)
     folder = Path(job.folder)
     stem = f"{job.sku.replace('/', '_')}-{job.id:06d}"
@@ -158,7 +174,11 @@ def job_output(job_id: JobId, kind: str, store: StoreDep, settings: SettingsDep)
     rel = (rep.get("outputs") or {}).get(kind)
     if not rel:
         raise HTTPException(404, f"job {job_id} has no {kind.upper()} output (state {job.state})")
-    return FileResponse(_inside(folder, rel), filename=f"{stem}.{kind}")
+    path = _inside(folder, rel)
+    if kind in TEXTURE_DOWNLOADS:
+        media, name = TEXTURE_DOWNLOADS[kind]
+        return FileResponse(path, filename=name.format(stem=stem) if name else path.name, media_type=media)
+    return FileResponse(path, filename=f"{stem}.{kind}")
 
 
 def _zip_job(folder: Path, stem: str, settings) -> FileResponse:

@@ -1,6 +1,6 @@
 // The job page: state, why it needs review, images, orthographic views with the measured
 // primitives, archetype and candidates, editable parameters, downloads, and the 3D preview of
-// the GLB (three.js, vendored).
+// the GLB (three.js, vendored): the textured model where the texture stage made one, else the grey one.
 import * as THREE from "three";
 import { GLTFLoader } from "/static/vendor/three/GLTFLoader.js";
 import { OrbitControls } from "/static/vendor/three/OrbitControls.js";
@@ -13,6 +13,10 @@ let current = null, catalog = null, viewerKey = null, formArchetype = null, para
 const FINAL = ["done", "needs_review", "failed", "rejected"];
 const REVIEWABLE = ["done", "needs_review", "rejected"];
 const MODELS = ["step", "glb", "obj", "stl"];
+// the textured model's files (station.report.TEXTURE_OUTPUTS) and their links' labels
+const TEXTURED = [["textured_glb", "textured GLB"], ["usdz", "USDZ"], ["textured_obj", "textured OBJ"],
+  ["textured_mtl", "MTL"], ["textured_png", "OBJ texture"], ["texture", "texture PNG"],
+  ["cage_usda", "SubD cage USD"], ["cage_obj", "SubD cage OBJ"]];
 const num = v => (typeof v === "number" && isFinite(v));
 const fmt = v => num(v) ? String(+v.toFixed(3)) : esc(v ?? "");
 
@@ -62,6 +66,7 @@ function render(j) {
   const outs = rep.outputs || {};
   $("downloads").innerHTML = MODELS.filter(k => outs[k])
     .map(k => `<a href="/api/v1/jobs/${id}/outputs/${k}">${k.toUpperCase()}</a>`)
+    .concat(TEXTURED.filter(([k]) => outs[k]).map(([k, label]) => `<a href="/api/v1/jobs/${id}/outputs/${k}" data-kind="${k}">${label}</a>`))
     .concat(j.report ? [`<a href="/api/v1/jobs/${id}/outputs/report">report</a>`] : [])
     .concat([`<a href="/api/v1/jobs/${id}/outputs/zip">job zip</a>`]).join(" · ");
   renderReview(j, rep);
@@ -235,11 +240,13 @@ function initViewer() {
 function clearModel() {
   loadToken++;
   if (scene) scene.children.filter(c => c.userData.model).forEach(c => scene.remove(c));
-  canvas.dataset.loaded = ""; canvas.dataset.version = "";
+  canvas.dataset.loaded = ""; canvas.dataset.version = ""; canvas.dataset.kind = "";
   $("viewer-dims").hidden = true; $("viewer-dims").textContent = "";
 }
 function renderViewer(j, rep) {
-  const glb = FINAL.includes(j.state) ? (rep.outputs || {}).glb : null;   // a job running again builds a new one
+  const outs = FINAL.includes(j.state) ? (rep.outputs || {}) : {};   // a job running again builds a new one
+  const kind = outs.textured_glb ? "textured_glb" : outs.glb ? "glb" : null;   // the textured model, else the grey one
+  const glb = kind ? outs[kind] : null;
   const msg = $("viewer-msg");
   if (!glb) {
     if (viewerKey !== null) { clearModel(); viewerKey = null; }
@@ -253,9 +260,9 @@ function renderViewer(j, rep) {
   const key = `${glb}@${version}`;
   if (key === viewerKey) return;
   viewerKey = key;
-  loadGlb(`/api/v1/jobs/${id}/outputs/glb?v=${encodeURIComponent(version)}`, version);
+  loadGlb(`/api/v1/jobs/${id}/outputs/${kind}?v=${encodeURIComponent(version)}`, version, kind);
 }
-function loadGlb(url, version) {
+function loadGlb(url, version, kind) {
   if (!renderer && !initViewer()) return;
   const token = ++loadToken;
   const msg = $("viewer-msg"); msg.textContent = "loading model...";
@@ -278,7 +285,7 @@ function loadGlb(url, version) {
     dims.textContent = `${mm(ext.x)} × ${mm(ext.z)} × ${mm(ext.y)} mm (width × depth × height) · grid 50 mm`;
     dims.dataset.mm = [ext.x, ext.z, ext.y].map(v => (v * 1000).toFixed(3)).join(",");
     dims.hidden = false;
-    msg.textContent = ""; canvas.dataset.loaded = "1"; canvas.dataset.version = version;
+    msg.textContent = ""; canvas.dataset.loaded = "1"; canvas.dataset.version = version; canvas.dataset.kind = kind;
   }, undefined, err => { if (token === loadToken) msg.textContent = "could not load the model: " + err; });
 }
 
