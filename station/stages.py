@@ -46,7 +46,7 @@ __all__ = ["OWN_PACKAGES", "RUN_OWNER", "STAGES", "PipelineOptions", "Stage", "S
            "clear_leftovers", "commit_run", "compose_report", "drop_run", "finished", "first_unfinished",
            "load_stages", "measure_stage", "measured_overlays", "model_stage", "open_run", "overrides",
            "read_doc", "reconstruct_stage", "relative_paths", "skip_stage", "stage_config", "stage_failure",
-           "stage_options", "validate_stage", "views_stage"]
+           "stage_options", "texture_stage", "validate_stage", "views_stage"]
 
 
 def check_pipeline(pipeline: dict[str, Any] | None, stages: list[Stage] | None = None) -> dict[str, Any]:
@@ -162,6 +162,16 @@ def model_stage(job_dir: Path, settings: StageSettings) -> None:
     _amend_stage(job_dir / "model", {"needs_review": True} if dropped else {}, dropped)
 
 
+def texture_stage(job_dir: Path, settings: StageSettings) -> None:
+    """Bakes the product's appearance from the capture onto the model (where one was built)."""
+    from pipeline.texture import TextureConfig, texture_model
+
+    if _results(job_dir, "model").get("skipped") or not (job_dir / "model" / "model.json").is_file():
+        skip_stage(job_dir, "texture", "no model was built")
+        return
+    texture_model(job_dir, stage_config(TextureConfig, settings, "texture"), capture_dir=job_dir / "capture")
+
+
 def validate_stage(job_dir: Path, settings: StageSettings) -> None:
     """Compares the model with the ground truth where the capture has one (simulated rig)."""
     from pipeline.validate import ValidateConfig, validate
@@ -186,5 +196,6 @@ STAGES: list[Stage] = [
     Stage("classify", "classifying", classify_stage, config="pipeline.classify:ClassifyConfig"),
     Stage("measure", "measuring", measure_stage, remodel=True, config="pipeline.measure:MeasureConfig"),
     Stage("model", "modeling", model_stage, remodel=True, config="pipeline.model:ModelConfig"),
+    Stage("texture", "modeling", texture_stage, config="pipeline.texture:TextureConfig"),
     Stage("validate", "modeling", validate_stage, config="pipeline.validate:ValidateConfig"),
 ]

@@ -1,0 +1,72 @@
+"""The texture stage on a job folder: ``job/model/``, ``job/reconstruct/`` and the capture in,
+``job/texture/`` out."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from pipeline.stage import StageRun, open_stage, read_stage
+from pipeline.texture.bake import SEEN, UNSEEN, BakeResult, bake_texture
+from pipeline.texture.config import TextureConfig
+from pipeline.texture.inputs import capture_views, model_pose, model_surface, read_json, rig_lighting
+from pipeline.texture.output import coverage_image, texture_image, write_png, write_textured_glb
+
+STAGE = "texture"
+
+
+def _capture_dir(job_dir: Path, rec: dict[str, Any], capture_dir: Path | None) -> Path:
+    """The capture folder: the one given, the job's ``capture/``, else the one reconstruct read."""
+    if capture_dir is not None:
+        return Path(capture_dir)
+    if (job_dir / "capture").is_dir():
+        return job_dir / "capture"
+    return Path((rec.get("inputs") or {}).get("capture", job_dir / "capture"))
+
+
+def _write(st: StageRun, result: BakeResult, mesh, cfg: TextureConfig, doc: dict[str, Any]) -> None:
+    """texture.png, coverage.png and model_textured.glb into the stage's folder."""
+    tex = texture_image(result.colour, cfg.size)
+    write_png(st.dir / "texture.png", tex)
+    write_png(st.dir / "coverage.png", coverage_image(result.coverage, cfg.size))
+    size = write_textured_glb(mesh, tex, cfg.roughness, st.dir / "model_textured.glb",
+                              {"archetype": doc.get("archetype"), "parameters": doc.get("parameters")})
+    st.outputs.update({"texture": "texture.png", "coverage": "coverage.png", "textured_glb": "model_textured.glb"})
+    st.results["textured_glb_bytes"] = size
+
+
+def texture_model(job_dir: Path, config: TextureConfig | None = None, capture_dir: Path | None = None) -> dict[str, Any]:
+    """Run the texture stage on ``job_dir`` (finished ``model`` and ``reconstruct`` stages);
+    writes ``job_dir/texture``; returns its results."""
+    cfg = config or TextureConfig()
+    job_dir = Path(job_dir)
+    read_stage(job_dir, "model")
+    model_json = job_dir / "model" / "model.json"
+    doc = read_json(model_json, "the model stage")
+    pose = model_pose(doc, model_json)
+    rec = read_stage(job_dir, "reconstruct")
+    cap_dir = _capture_dir(job_dir, rec, capture_dir)
+    inputs = {"model": str(model_json), "masks": str(job_dir / "reconstruct" / "masks"), "capture": str(cap_dir)}
+    with open_stage(job_dir, STAGE, inputs=inputs, config=cfg) as st:
+        with st.timed("load"):
+            mesh, layout, notes = model_surface(job_dir, doc, cfg.bake_size)
+            cap, views = capture_views(job_dir, cap_dir, rec)
+            if cfg.shading == "none":  # the colours as the images give them
+                for v in views:
+                    v.exposure = 1.0
+            lighting, why = rig_lighting(cap) if cfg.shading == "lights" else (None, "")
+        for n in notes + ([f"shading: only each view's exposure is divided out ({why})"] if why else []):
+            st.warn(n)
+        with st.timed("bake"):
+            result = bake_texture(mesh, pose, views, cfg, lighting if cfg.shading == "lights" else None)
+        with st.timed("write"):
+            _write(st, result, mesh, cfg, doc)
+        st.timings.update({f"bake_{k}": v for k, v in result.timings.items()})
+        st.results.update({
+            "coverage": round(result.seen_share, 4), "layout": layout,
+            "shading": "lights" if lighting is not None and cfg.shading == "lights" else
+                       ("exposure" if cfg.shading != "none" else "none"),
+            "views_used": result.views_used, "views_offered": len(views), "gains": result.gains,
+            "texels": int((result.coverage > 0).sum()), "coverage_values": {"seen": SEEN, "unseen": UNSEEN, "off_model": 0},
+            "bake_s": st.timings["bake"],
+        })
+    return dict(st.results)
