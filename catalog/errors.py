@@ -19,3 +19,8 @@ class ParameterError(CatalogError, ValueError):
 
 class BuildError(CatalogError):
     """The CAD kernel could not build a valid solid from a parameter set."""
+
+
+class SubdError(CatalogError, ValueError):
+    """A subdivision cage that Catmull-Clark cannot refine: a face of fewer than three vertices,
+    an index out of range, an edge shared by more than two faces, a crease that is no edge."""
