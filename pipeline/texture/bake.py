@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -116,23 +117,31 @@ def sample_views(surf: TexelSurface, mesh: trimesh.Trimesh, pose: np.ndarray, vi
     offered = candidate_views(mesh, pose, views, cfg.min_cos)
     counts: dict[str, int] = {}
     none = np.zeros((0, 3))
-    for i, view in enumerate(views):
+
+    def prepare(i: int):
         texels = np.flatnonzero(offered[i][surf.faces])
-        pv = prepare_view(view, V, F, pose, table, cfg.sharpness_weight) if len(texels) else None
-        if pv is None:
-            counts[view.name] = 0
-            continue
-        ldir, lrad = lighting.in_product(view.turntable_deg, pose) if lighting is not None else (none, none)
-        counts[view.name] = sample_view(
-            texels, P, N, pv.Rm, pv.tm, pv.K, pv.dist, pv.centre, ldir, lrad, lighting is not None, pv.image,
-            pv.depth, pv.edge, pv.sharp, cfg.min_cos, cfg.edge_falloff_px, cfg.depth_tolerance_mm,
-            DEPTH_TOLERANCE_REL, i, s.weight, s.view, s.colour)
+        pv = prepare_view(views[i], V, F, pose, table, cfg.sharpness_weight) if len(texels) else None
+        return texels, pv
+
+    with ThreadPoolExecutor(max_workers=1) as pool:  # the next view is prepared beside the kernel
+        ahead = pool.submit(prepare, 0) if views else None
+        for i, view in enumerate(views):
+            texels, pv = ahead.result()
+            ahead = pool.submit(prepare, i + 1) if i + 1 < len(views) else None
+            if pv is None:
+                counts[view.name] = 0
+                continue
+            ldir, lrad = lighting.in_product(view.turntable_deg, pose) if lighting is not None else (none, none)
+            counts[view.name] = sample_view(
+                texels, P, N, pv.Rm, pv.tm, pv.K, pv.dist, pv.centre, ldir, lrad, lighting is not None, pv.image,
+                pv.depth, pv.edge, pv.sharp, cfg.min_cos, cfg.edge_falloff_px, cfg.depth_tolerance_mm,
+                DEPTH_TOLERANCE_REL, i, s.weight, s.view, s.colour)
     return s, counts
 
 
 def _pair_medians(s: Samples, n_views: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(view a, view b, median log luminance ratio a / b, texel count) per pair of views that see
-    common texels."""
+    """(view a, view b, (lower) median log luminance ratio a / b, texel count) per pair of views
+    that see common texels."""
     valid = s.weight > 0
     multi = np.flatnonzero(valid.sum(axis=1) >= 2)
     if len(multi) > GAIN_TEXELS:
@@ -150,10 +159,10 @@ def _pair_medians(s: Samples, n_views: int, rng: np.random.Generator) -> tuple[n
             ratios.append(np.where(swap, -r, r))
     key = np.concatenate(keys) if keys else np.zeros(0, np.int64)
     ratio = np.concatenate(ratios) if ratios else np.zeros(0)
-    order = np.argsort(key, kind="stable")
+    order = np.lexsort((ratio, key))
     key, ratio = key[order], ratio[order]
     uniq, start, count = np.unique(key, return_index=True, return_counts=True)
-    med = np.array([np.median(ratio[i:i + c]) for i, c in zip(start, count)])
+    med = ratio[start + (count - 1) // 2]  # each pair's lower median
     return uniq // n_views, uniq % n_views, med, count
 
 

@@ -16,28 +16,19 @@ sees it and how well, and keeps the view among the texel's best few:
   ``radiance * n.l * (1 - F) * 0.96 / pi`` with F the Schlick term of the half vector (the
   metallic-roughness model of glTF for a dielectric, as the simulated rig renders it).
 
-Compiled with numba (cached beside this file), parallel over texels; each texel writes only its
-own rows of the top-K arrays, kept sorted by weight, best first.
+Compiled with numba (cached beside this file) to run without the interpreter lock, so that the
+next view is prepared beside it; one thread (numba's own threads only spin on a machine whose two
+cores are busy). Each texel's top-K arrays are kept sorted by weight, best first.
 """
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 #: Diffuse albedo factor of a dielectric in the metallic-roughness model: c_diff = 0.96 base.
 DIFFUSE_FACTOR = 0.96
 #: Shading below this (in the lights' units) leaves a texel too dark to read its colour from.
 MIN_SHADING = 0.02
-
-
-@njit(cache=True, fastmath=True, error_model="numpy")
-def _bilinear(img, u, v):
-    iu = int(np.floor(u))
-    iv = int(np.floor(v))
-    fu = u - iu
-    fv = v - iv
-    return ((1 - fu) * (1 - fv) * img[iv, iu] + fu * (1 - fv) * img[iv, iu + 1]
-            + (1 - fu) * fv * img[iv + 1, iu] + fu * fv * img[iv + 1, iu + 1])
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
@@ -70,25 +61,6 @@ def _project(P, Rm, tm, K, dist):
     xd = x * radial + 2 * dist[2] * x * y + dist[3] * (r2 + 2 * x * x)
     yd = y * radial + dist[2] * (r2 + 2 * y * y) + 2 * dist[3] * x * y
     return K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2], z
-
-
-@njit(cache=True, fastmath=True, error_model="numpy")
-def _visible(depth, u, v, z, tol):
-    iu = int(np.floor(u))
-    iv = int(np.floor(v))
-    for a in range(2):
-        for b in range(2):
-            if depth[iv + a, iu + b] < z - tol:
-                return False
-    return True
-
-
-@njit(cache=True, fastmath=True, error_model="numpy")
-def _inside(edge, u, v):
-    """Whether the bilinear footprint lies inside the mask (every pixel at least 1 px in)."""
-    iu = int(np.floor(u))
-    iv = int(np.floor(v))
-    return min(edge[iv, iu], edge[iv, iu + 1], edge[iv + 1, iu], edge[iv + 1, iu + 1]) >= 1.0
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
@@ -125,15 +97,16 @@ def _keep(i, w, view, c0, c1, c2, topw, topv, topc):
     topc[i, j, 0], topc[i, j, 1], topc[i, j, 2] = c0, c1, c2
 
 
-@njit(cache=True, parallel=True, fastmath=True, error_model="numpy")
+@njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def sample_view(texels, P, N, Rm, tm, K, dist, C, ldir, lrad, lighting, image, depth, edge, sharp,
                 min_cos, falloff, tol, rel_tol, view, topw, topv, topc):  # pragma: no cover (compiled)
     """Offer view ``view`` to the texels ``texels`` (indices; module docstring). Image arrays are
     the view's crop; ``K`` is the crop's camera matrix. Returns the number of texels the view sees."""
     n = texels.shape[0]
     h, w = depth.shape
+    last = topw.shape[1] - 1
     seen = np.zeros(n, np.uint8)
-    for k in prange(n):
+    for k in range(n):
         i = texels[k]
         d0, d1, d2 = C[0] - P[i, 0], C[1] - P[i, 1], C[2] - P[i, 2]
         dn = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
@@ -143,15 +116,23 @@ def sample_view(texels, P, N, Rm, tm, K, dist, C, ldir, lrad, lighting, image, d
         u, v, z = _project(P[i], Rm, tm, K, dist)
         if z <= 0 or u < 0 or v < 0 or u >= w - 1 or v >= h - 1:
             continue
-        if not _visible(depth, u, v, z, tol + rel_tol * z):
-            continue
-        if not _inside(edge, u, v):
-            continue
+        iu = int(u)
+        iv = int(v)
+        fu = u - iu
+        fv = v - iv
+        zt = z - tol - rel_tol * z
+        if (depth[iv, iu] < zt or depth[iv, iu + 1] < zt or depth[iv + 1, iu] < zt
+                or depth[iv + 1, iu + 1] < zt):
+            continue  # the model hides the texel from this view
+        e00, e01, e10, e11 = edge[iv, iu], edge[iv, iu + 1], edge[iv + 1, iu], edge[iv + 1, iu + 1]
+        if min(e00, e01, e10, e11) < 1.0:
+            continue  # its footprint leaves the product's mask or the model's outline
+        a, b, c, d = (1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv
+        e = a * e00 + b * e01 + c * e10 + d * e11
+        sh = a * sharp[iv, iu] + b * sharp[iv, iu + 1] + c * sharp[iv + 1, iu] + d * sharp[iv + 1, iu + 1]
         res = K[0, 0] / z
-        wt = cos * res * res * min((_bilinear(edge, u, v) - 1.0) / falloff, 1.0) * _bilinear(sharp, u, v)
-        if wt <= 0:
-            continue
-        if wt <= topw[i, topw.shape[1] - 1]:
+        wt = cos * res * res * min((e - 1.0) / falloff, 1.0) * sh
+        if wt <= 0 or wt <= topw[i, last]:
             continue
         c0, c1, c2 = _bilinear3(image, u, v)
         if lighting:

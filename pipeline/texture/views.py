@@ -132,10 +132,10 @@ def _sharpness(lin: np.ndarray, inside: np.ndarray, weight: float) -> np.ndarray
     """1 + ``weight`` x the local gradient magnitude (5 px box) over its mean on the product, at most 4."""
     if weight <= 0 or not inside.any():
         return np.ones(lin.shape[:2], np.float32)
-    grey = lin.mean(axis=2)
+    grey = cv2.cvtColor(lin, cv2.COLOR_RGB2GRAY)
     g = cv2.magnitude(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3))
     g = cv2.blur(g, (5, 5))
-    ref = float(g[inside].mean())
+    ref = float(cv2.mean(g, mask=inside.astype(np.uint8))[0])
     if ref <= 1e-9:
         return np.ones(lin.shape[:2], np.float32)
     return (1.0 + weight * np.minimum(g / ref, 4.0)).astype(np.float32)

@@ -4,6 +4,7 @@ not the mesh), baked back onto a mesh of the cylinder with cylindrical texture c
 compared with the truth; visibility, unseen texels, the lighting, and bad inputs."""
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -83,7 +84,7 @@ def cameras(n: int = 8, elevations=(15.0, 45.0), distance: float = 380.0):
     return out
 
 
-def render(K, R, t, light: tuple[np.ndarray, float] | None = None, ss: int = 3):
+def render(K, R, t, light: tuple[np.ndarray, float] | None = None, ss: int = 2):
     """(image uint8 gamma 2.2, mask bool) of the cylinder (rig frame = product frame) by ray
     casting ``ss`` x ``ss`` rays a pixel (a lens and sensor blur edges too)."""
     img, hit = _cast(K, R, t, light, ss)
@@ -130,11 +131,24 @@ def _cast(K, R, t, light, ss):
     return img, side | top
 
 
-def bake_views(light=None, **kw):
+#: One light from the +X side (towards it, unit) and its radiance, for the shaded captures.
+LIGHT_DIR = np.array([0.8, 0.2, 0.56]) / np.linalg.norm([0.8, 0.2, 0.56])
+LIGHT_RADIANCE = 3.0
+
+
+@functools.lru_cache(maxsize=None)
+def _rendered(name: str, lit: bool):
+    K, R, t = next((K, R, t) for n, K, R, t in cameras() if n == name)
+    return render(K, R, t, (LIGHT_DIR, LIGHT_RADIANCE) if lit else None)
+
+
+def bake_views(lit: bool = False, names=None):
+    """The ring's views (or those named) as BakeViews, each rendered once per test session."""
     views = []
-    for name, K, R, t in cameras(**kw):
-        img, mask = render(K, R, t, light)
-        views.append(BakeView(name, K, np.zeros(5), R, t, 0.0, (lambda img=img, mask=mask: (img, mask))))
+    for name, K, R, t in cameras():
+        if names is None or name in names:
+            img, mask = _rendered(name, lit)
+            views.append(BakeView(name, K, np.zeros(5), R, t, 0.0, (lambda img=img, mask=mask: (img, mask))))
     return views
 
 
@@ -181,7 +195,7 @@ def test_checker_label_baked_back(baked):
     assert baked.coverage[rows[keep], cols[keep]].min() == SEEN
     keep &= off_edges(cols, z, CFG.bake_size)
     value = psnr(to_srgb(baked.colour[rows[keep], cols[keep]]), to_srgb(truth[keep]))
-    assert value > 30.0, value
+    assert value > 40.0, value
     # the checker's edges where the truth has them: along a row of the side, the light-dark
     # transitions of the baked texture lie within a texel of the truth's
     size = CFG.bake_size
@@ -198,7 +212,7 @@ def test_checker_label_baked_back(baked):
 
 def test_far_side_is_not_coloured_by_a_camera_that_cannot_see_it():
     # one camera on +X: the texels facing -X get no colour from it (unseen), those facing it do
-    views = [v for v in bake_views() if v.name == "e15a0"]
+    views = bake_views(names=("e15a0",))
     res = bake_texture(cylinder_mesh(), np.eye(4), views, CFG)
     rows, cols, truth, z = side_truth_at_texels(CFG.bake_size)
     u = (cols + 0.5) / CFG.bake_size
@@ -240,18 +254,16 @@ def test_unseen_base_is_flagged_and_filled(baked):
 
 def test_known_light_divided_out():
     # one light from the +X side: the shaded images baked with the light known give the albedo
-    ldir = np.array([0.8, 0.2, 0.56])
-    ldir /= np.linalg.norm(ldir)
-    rad = 3.0
-    lighting = Lighting(ldir[None, :], np.full((1, 3), rad), np.array([0.0, 0.0, 1.0]))
-    views = bake_views(light=(ldir, rad))
+    ldir = LIGHT_DIR
+    lighting = Lighting(ldir[None, :], np.full((1, 3), LIGHT_RADIANCE), np.array([0.0, 0.0, 1.0]))
+    views = bake_views(lit=True)
     cfg = TextureConfig(bake_size=256, size=256, shading="lights")
     res = bake_texture(cylinder_mesh(), np.eye(4), views, cfg, lighting)
     rows, cols, truth, z = side_truth_at_texels(cfg.bake_size)
     az = (cols + 0.5) / cfg.bake_size * 2 * math.pi
     n = np.column_stack([np.cos(az), np.sin(az), np.zeros_like(az)])
     lit = (n @ ldir > 0.3) & (z > 3) & (z < HEIGHT - 3) & off_edges(cols, z, cfg.bake_size)
-    assert psnr(to_srgb(res.colour[rows[lit], cols[lit]]), to_srgb(truth[lit])) > 28.0
+    assert psnr(to_srgb(res.colour[rows[lit], cols[lit]]), to_srgb(truth[lit])) > 40.0
     # without the light known, the same texels keep the shading: far darker where it is low
     plain = bake_texture(cylinder_mesh(), np.eye(4), views, CFG)
     assert psnr(to_srgb(plain.colour[rows[lit], cols[lit]]), to_srgb(truth[lit])) < 20.0
@@ -280,9 +292,9 @@ def test_bad_inputs_give_clear_errors():
     mesh = cylinder_mesh()
     bare = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     with pytest.raises(TextureError, match="no texture coordinates"):
-        bake_texture(bare, np.eye(4), bake_views(n=2, elevations=(15.0,)), CFG)
-    name, K, R, t = cameras(n=1, elevations=(15.0,))[0]
-    img, mask = render(K, R, t)
+        bake_texture(bare, np.eye(4), bake_views(names=("e15a0", "e15a1")), CFG)
+    name, K, R, t = cameras()[0]
+    img, mask = _rendered(name, False)
     wrong = BakeView(name, K, np.zeros(5), R, t, 0.0, lambda: (img, mask[:100]))
     with pytest.raises(TextureError, match=f"view {name}: the product mask is 320x100 px but the image is 320x240"):
         bake_texture(mesh, np.eye(4), [wrong], CFG)
