@@ -1,14 +1,15 @@
 """Distance of each archetype's subdivision cage limit surface to its CAD surface.
 
-    python benchmarks/subd_cage.py [--samples N] [--seed S] [--tolerance MM] [--levels K] [--codes C ...]
+    python benchmarks/subd_cage.py [--samples N] [--seed S] [--step MM] [--levels K] [--codes C ...]
 
 For every archetype at its defaults, and for N random parameter sets per macro family (archetype
 and parameters drawn from `--seed`): the cage (`catalog.subd.subd_cage`), once interpolating
 the quad mesh's vertices and once fitted to the CAD surface as well; its limit surface sampled
-after K subdivision steps and measured against the CAD solid tessellated to `--tolerance` mm
-(`catalog.subd_check`). Prints markdown tables (max and 95th percentile, mm; "back" is the
-largest distance of points spread over the CAD surface to the limit surface) and exits 1 when a
-default's fitted limit surface lies more than 0.2 mm from the CAD surface anywhere.
+after K subdivision steps and measured against the CAD surface sampled `--step` mm apart on
+its own surface parameters (`catalog.subd_check.CadReference`). Prints markdown tables (max
+and 95th percentile, mm; "CAD to limit" is the largest distance of points spread over the CAD
+surface to the limit surface) and exits 1 when a default's fitted limit surface lies more than
+0.2 mm from the CAD surface anywhere.
 """
 from __future__ import annotations
 
@@ -28,9 +29,9 @@ from catalog.subd_check import CadReference, cage_deviation  # noqa: E402
 TARGET_MM = 0.2
 
 
-def measure(model, tolerance: float, levels: int) -> dict:
+def measure(model, step: float, levels: int) -> dict:
     """Cage sizes and deviations of one model, interpolating and fitted."""
-    ref = CadReference(model, tolerance)
+    ref = CadReference(model, step=step)
     t0 = time.perf_counter()
     plain = subd_cage(model)
     t_plain = time.perf_counter() - t0
@@ -56,7 +57,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=3, help="random parameter sets per macro family")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--tolerance", type=float, default=0.01, help="chord tolerance of the CAD tessellation, mm")
+    ap.add_argument("--step", type=float, default=0.5, help="spacing of the CAD surface samples, mm")
     ap.add_argument("--levels", type=int, default=4, help="subdivision steps of the measured limit sampling")
     ap.add_argument("--codes", nargs="*", help="only these archetypes (defaults only)")
     args = ap.parse_args()
@@ -64,7 +65,7 @@ def main() -> int:
     worst = 0.0
     print("\n".join(h.format(what="archetype (defaults)") for h in HEADER))
     for code in codes:
-        r = measure(catalog.build(code), args.tolerance, args.levels)
+        r = measure(catalog.build(code), args.step, args.levels)
         worst = max(worst, r["fitted"].max_mm)
         print(row(code, r), flush=True)
     if not args.codes and args.samples:
@@ -76,7 +77,7 @@ def main() -> int:
             for i in range(args.samples):
                 arch = pool[int(rng.integers(len(pool)))]
                 params = arch.sample(rng)
-                print(row(f"{arch.code} #{i}", measure(arch.build(params), args.tolerance, args.levels)), flush=True)
+                print(row(f"{arch.code} #{i}", measure(arch.build(params), args.step, args.levels)), flush=True)
     print(f"\nworst fitted max over the defaults: {worst:.3f} mm (target under {TARGET_MM} mm)")
     return 0 if worst < TARGET_MM else 1
 

@@ -193,8 +193,8 @@ def test_write_obj_keeps_quads_and_writes_creases_as_comments(tmp_path):
     assert len(idx) == 2 * len(cage.creases) and set(lengths) == {2} and set(sharp) == {10.0}
 
 
-# One archetype per macro family; the CAD surface tessellated to 0.05 mm, so measured distances
-# may be up to 0.05 mm too large (the figures in docs/catalog.md: 0.01 mm, every archetype).
+# One archetype per macro family; the CAD surface sampled 2 mm apart to stay fast (coarser than
+# the 0.5 mm of the figures in docs/catalog.md, which cover every archetype).
 FAMILY_REPRESENTATIVES = ["010102", "020201", "030102", "040303", "050101"]
 
 
@@ -203,7 +203,7 @@ def test_fitted_cage_limit_lies_within_0_2_mm_of_the_cad_surface(code):
     from catalog.subd_check import CadReference, cage_deviation
 
     model = catalog.build(code)
-    ref = CadReference(model, tolerance=0.05)
+    ref = CadReference(model, tolerance=0.05, step=2.0)
     plain = cage_deviation(subd_cage(model), ref, levels=3, back_samples=5000)
     fitted = cage_deviation(subd_cage(model, reference=ref.nearest), ref, levels=3, back_samples=5000)
     assert plain.max_mm < 0.2 and plain.back_max_mm < 0.2
