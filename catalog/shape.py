@@ -37,8 +37,43 @@ class Run:
             raise BuildError(f"sections of a run must rise along Z, got z = {zs}")
 
 
-def _ring_count(sec: Section) -> int:
-    return 4 if isinstance(sec, Rect) else RING_SAMPLES
+# Detail levels of the mesh (level 0 is the full mesh; lower levels are LODs that share its UV
+# layout and texture): samples per curved ring, and the stride through the inner sections of
+# a smooth run or the inner points of a smooth profile piece (corners, ruled sections and
+# the ends of every run stay at every level).
+DETAIL_RING_SAMPLES = (RING_SAMPLES, 24, 16)
+DETAIL_STRIDE = (1, 2, 4)
+
+
+def _ring_count(sec: Section, samples: int = RING_SAMPLES) -> int:
+    return 4 if isinstance(sec, Rect) else samples
+
+
+def detail_level(detail: int) -> tuple[int, int]:
+    """(samples per curved ring, stride through inner sections) of a detail level."""
+    if isinstance(detail, bool) or not isinstance(detail, (int, np.integer)) or not 0 <= detail < len(DETAIL_STRIDE):
+        raise BuildError(f"mesh detail level must be an integer 0..{len(DETAIL_STRIDE) - 1} (0 the full mesh), got {detail!r}")
+    return DETAIL_RING_SAMPLES[detail], DETAIL_STRIDE[detail]
+
+
+def _kept(inner: Sequence[int | None], stride: int, keep: Sequence[int] = ()) -> list[int]:
+    """Indices kept at a stride: those that are no inner point (None), inner points whose
+    position in their piece is a multiple of `stride`, and every index in `keep`."""
+    forced = set(int(k) for k in keep)
+    return [i for i, k in enumerate(inner) if k is None or k % stride == 0 or i in forced]
+
+
+def _widest_inner(positions: Sequence[int], sizes) -> int | None:
+    """Of a piece's inner points (their indices), the one of the largest size (`sizes[i]`;
+    kept at every level, so that a coarser mesh keeps the overall size)."""
+    if not positions:
+        return None
+    return positions[int(np.argmax([sizes[i] for i in positions]))]
+
+
+def _section_ring(z: float, sec: Section, samples: int = RING_SAMPLES) -> np.ndarray:
+    pts = sec.points(_ring_count(sec, samples))
+    return np.column_stack([pts, np.full(len(pts), z)])
 
 
 def _cap_faces(center: int, ring: np.ndarray, up: bool) -> list[list[int]]:
@@ -90,19 +125,49 @@ class Stack:
 
     runs: list[Run]
 
-    def rings(self) -> list[np.ndarray]:
+    def _ring_stations(self) -> tuple[list[tuple[float, Section]], list[np.ndarray], list[int | None]]:
+        """The sections that make rings, bottom to top (a section equal to the one before it
+        makes none), their full-detail rings, and for each its position inside its smooth
+        run (None at a run's ends and in ruled runs, the rings every detail level keeps)."""
+        stations: list[tuple[float, Section]] = []
         out: list[np.ndarray] = []
+        inner: list[int | None] = []
         for run in self.runs:
-            for z, sec in run.stations:
-                pts = sec.points(_ring_count(sec))
-                ring = np.column_stack([pts, np.full(len(pts), z)])
+            start = len(out)
+            for k, (z, sec) in enumerate(run.stations):
+                ring = _section_ring(z, sec)
                 if out and np.allclose(out[-1], ring, atol=MERGE_TOL):
                     continue
+                stations.append((z, sec))
                 out.append(ring)
-        return out
+                inner.append(k if run.kind == "smooth" and 0 < k < len(run.stations) - 1 else None)
+            ids = [i for i in range(start, len(out)) if inner[i] is not None]
+            if ids:
+                inner[_widest_inner(ids, {i: float(np.ptp(out[i][:, 0]) + np.ptp(out[i][:, 1])) for i in ids})] = None
+        return stations, out, inner
 
-    def quad_mesh(self) -> QuadMesh:
-        return rings_to_mesh(self.rings())
+    def rings(self) -> list[np.ndarray]:
+        return self._ring_stations()[1]
+
+    def ring_ids(self, detail: int = 0, keep: Sequence[int] = ()) -> list[int]:
+        """Which of the full-detail rings (their indices in `rings()`) a detail level keeps;
+        `keep`: indices kept at every level."""
+        _, stride = detail_level(detail)
+        return _kept(self._ring_stations()[2], stride, keep)
+
+    def rings_at(self, detail: int = 0, keep: Sequence[int] = ()) -> tuple[list[np.ndarray], list[int]]:
+        """The rings of a detail level and their indices among the full-detail rings."""
+        samples, stride = detail_level(detail)
+        stations, full, inner = self._ring_stations()
+        ids = _kept(inner, stride, keep)
+        if detail == 0:
+            return [full[i] for i in ids], ids
+        return [_section_ring(*stations[i], samples) for i in ids], ids
+
+    def quad_mesh(self, detail: int = 0, keep: Sequence[int] = ()) -> QuadMesh:
+        """The quad mesh; `detail` > 0 a coarser one (`DETAIL_RING_SAMPLES`, `DETAIL_STRIDE`)
+        that keeps the full-detail rings listed in `keep`."""
+        return rings_to_mesh(self.rings_at(detail, keep)[0])
 
     def solid(self):
         import cadquery as cq
@@ -227,8 +292,38 @@ class Revolved:
             out.append(np.column_stack([pts, np.full(len(pts), z)]))
         return out
 
-    def quad_mesh(self) -> QuadMesh:
-        return rings_to_mesh(self.rings())
+    def _inner_points(self) -> list[int | None]:
+        """For each profile point, its position inside a smooth piece of the profile (None at
+        corners, ends of pieces and on straight pieces: the points every detail level keeps)."""
+        inner: list[int | None] = [None] * len(self.profile)
+        start = 0
+        for seg in self._segments():
+            if len(seg) > 2:
+                ids = list(range(start + 1, start + len(seg) - 1))
+                for i in ids:
+                    inner[i] = i - start
+                widest = _widest_inner(ids, list(self.profile[:, 0]))
+                inner[widest] = None
+            start += len(seg) - 1
+        return inner
+
+    def ring_ids(self, detail: int = 0, keep: Sequence[int] = ()) -> list[int]:
+        """Which profile points (rings) a detail level keeps; `keep`: kept at every level."""
+        _, stride = detail_level(detail)
+        return _kept(self._inner_points(), stride, keep)
+
+    def rings_at(self, detail: int = 0, keep: Sequence[int] = ()) -> tuple[list[np.ndarray], list[int]]:
+        """The rings of a detail level and their indices among the full-detail rings."""
+        samples, _ = detail_level(detail)
+        ids = self.ring_ids(detail, keep)
+        if detail == 0:
+            full = self.rings()
+            return [full[i] for i in ids], ids
+        return [_section_ring(z, Ellipse(r, r), samples) for r, z in self.profile[ids]], ids
+
+    def quad_mesh(self, detail: int = 0, keep: Sequence[int] = ()) -> QuadMesh:
+        """The quad mesh; `detail` > 0 a coarser one that keeps the rings listed in `keep`."""
+        return rings_to_mesh(self.rings_at(detail, keep)[0])
 
     def _segments(self) -> list[np.ndarray]:
         """Pieces of the profile: splines through smooth runs of segments, straight lines else."""
@@ -274,8 +369,22 @@ class ExtrudedProfile:
     depth: float
     arcs: list[tuple[int, int, int]] = field(default_factory=list)  # (start, mid, end) indices drawn as arcs in CAD
 
-    def quad_mesh(self) -> QuadMesh:
+    def point_ids(self, detail: int = 0, keep: Sequence[int] = ()) -> list[int]:
+        """Which profile points a detail level keeps: every corner, each arc's ends and crest,
+        its inner points at the level's stride; `keep`: kept at every level."""
+        _, stride = detail_level(detail)
+        inner: list[int | None] = [None] * len(self.profile)
+        for start, mid, end in self.arcs:
+            for i in range(start + 1, end):
+                if i != mid and i < len(inner):
+                    inner[i] = i - start
+        return _kept(inner, stride, keep)
+
+    def quad_mesh(self, detail: int = 0, keep: Sequence[int] = ()) -> QuadMesh:
+        """The quad mesh; `detail` > 0 a coarser one (fewer points on the arcs)."""
         p = np.asarray(self.profile, dtype=float)
+        if detail:
+            p = p[self.point_ids(detail, keep)]
         m = len(p)
         h = self.depth / 2
         front = np.column_stack([p[:, 0], np.full(m, -h), p[:, 1]])
