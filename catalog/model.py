@@ -8,7 +8,9 @@ from typing import Mapping
 
 import numpy as np
 
+from catalog import uv
 from catalog.errors import BuildError
+from catalog.mesh import QuadMesh
 from catalog.shape import Revolved, Stack
 
 # glTF is metres, Y up; the station is millimetres, Z up.
@@ -39,7 +41,9 @@ class Model:
 
     mesh : watertight `trimesh.Trimesh`, mm, product frame (base on z = 0, axis on Z), with
         `metadata['archetype']` and `metadata['parameters']`.
-    quad_mesh : the quad-dominant mesh the OBJ is written from.
+    quad_mesh : the quad-dominant mesh the OBJ is written from, with its UV layout
+        (`catalog.uv`; computed on first use). `quad_mesh_at(level)`: coarser ones (LODs) in
+        the same layout.
     solid : the cadquery solid (built on first use; importing cadquery takes seconds).
     """
 
@@ -66,8 +70,18 @@ class Model:
         return self.archetype.overall(self.params)
 
     @cached_property
-    def quad_mesh(self):
-        return self.shape.quad_mesh()
+    def quad_mesh(self) -> QuadMesh:
+        return uv.textured_mesh(self, 0)
+
+    def quad_mesh_at(self, level: int, uv_reference: uv.Reference = None) -> QuadMesh:
+        """The quad mesh at a detail level (0: `quad_mesh`; 1, 2: fewer samples per ring and
+        fewer sections, `catalog.shape.DETAIL_RING_SAMPLES`), with UVs in the same islands and
+        rectangles as level 0, so that LODs share one texture. `uv_reference`: the parameters
+        (or "defaults") the layout is made from, so that a re-modelled product keeps its UVs
+        (`catalog.uv.model_layout`); None: this model's own."""
+        if level == 0 and uv_reference is None:
+            return self.quad_mesh
+        return uv.textured_mesh(self, level, uv_reference)
 
     @cached_property
     def mesh(self):
@@ -118,7 +132,7 @@ class Model:
             paths["glb"] = p
         if "obj" in formats:
             p = out_dir / "model.obj"
-            self.quad_mesh.write_obj(p, header=f"capture-station archetype {self.code}\nunits: mm, Z up, product frame")
+            self.quad_mesh.untextured().write_obj(p, header=f"capture-station archetype {self.code}\nunits: mm, Z up, product frame")
             paths["obj"] = p
         p = out_dir / "params.json"
         p.write_text(json.dumps(self.params_record(), indent=2) + "\n")
