@@ -10,6 +10,7 @@ from PIL import Image
 
 from catalog.model import GLTF_FROM_PRODUCT  # glTF: metres, Y up
 from pipeline.texture.errors import TextureError
+from pipeline.texture.surface import corner_normals
 
 
 def srgb8(linear: np.ndarray) -> np.ndarray:
@@ -48,9 +49,22 @@ def textured_mesh(mesh: trimesh.Trimesh, texture: np.ndarray, roughness: float) 
     material = trimesh.visual.material.PBRMaterial(
         name="product", baseColorTexture=Image.fromarray(texture), baseColorFactor=[255, 255, 255, 255],
         metallicFactor=0.0, roughnessFactor=float(roughness))
-    out = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-    out.visual = trimesh.visual.TextureVisuals(uv=np.asarray(mesh.visual.uv, float), material=material)
+    V, F, uv, normals = _creased(mesh)
+    out = trimesh.Trimesh(V, F, vertex_normals=normals, process=False)
+    out.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
     return out
+
+
+def _creased(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices, faces, uv, vertex normals) of ``mesh`` split where its corners' normals differ
+    (the baker's normals, `corner_normals`: a box's edges stay sharp in any viewer, its faces
+    flat, as the texture was baked)."""
+    F = np.asarray(mesh.faces, np.int64)
+    corners = np.hstack([np.asarray(mesh.vertices, float)[F].reshape(-1, 3),
+                         np.asarray(mesh.visual.uv, float)[F].reshape(-1, 2), corner_normals(mesh).reshape(-1, 3)])
+    _, first, inverse = np.unique(np.round(corners, 6), axis=0, return_index=True, return_inverse=True)
+    c = corners[first]
+    return c[:, :3], inverse.reshape(-1, 3), c[:, 3:5], c[:, 5:8]
 
 
 def write_textured_glb(mesh: trimesh.Trimesh, texture: np.ndarray, roughness: float, path: Path,

@@ -2,6 +2,7 @@
 ``job/texture/`` out."""
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -56,8 +57,10 @@ def texture_model(job_dir: Path, config: TextureConfig | None = None, capture_di
             lighting, why = rig_lighting(cap) if cfg.shading == "lights" else (None, "")
         for n in notes + ([f"shading: only each view's exposure is divided out ({why})"] if why else []):
             st.warn(n)
+        cpu = time.process_time()
         with st.timed("bake"):
             result = bake_texture(mesh, pose, views, cfg, lighting if cfg.shading == "lights" else None)
+        cpu = time.process_time() - cpu
         with st.timed("write"):
             _write(st, result, mesh, cfg, doc)
         st.timings.update({f"bake_{k}": v for k, v in result.timings.items()})
@@ -67,6 +70,6 @@ def texture_model(job_dir: Path, config: TextureConfig | None = None, capture_di
                        ("exposure" if cfg.shading != "none" else "none"),
             "views_used": result.views_used, "views_offered": len(views), "gains": result.gains,
             "texels": int((result.coverage > 0).sum()), "coverage_values": {"seen": SEEN, "unseen": UNSEEN, "off_model": 0},
-            "bake_s": st.timings["bake"],
+            "bake_s": st.timings["bake"], "bake_cpu_s": round(cpu, 3),
         })
     return dict(st.results)

@@ -6,9 +6,9 @@ barycentric coordinates there, and from them its 3D point and normal. Texel (row
 of an S x S texture has its centre at ``u = (c + 0.5) / S``, ``v = 1 - (r + 0.5) / S`` (v up,
 trimesh's and OBJ's convention; the GLB export flips it as glTF wants).
 
-Normals are the renderer's: smooth across the mesh's edges (the vertex normal, area-weighted
-over the faces that meet at the point, whatever UV seam splits it), creased where a face bends
-more than `CREASE_DEG` from it (a box's edges).
+Normals are the renderer's: smooth across the mesh's edges (the vertex normal, the normals of the
+faces that meet at the point weighted by their angles there, whatever UV seam splits it),
+creased where a face bends more than `CREASE_DEG` from it (a box's edges).
 """
 from __future__ import annotations
 
@@ -68,11 +68,14 @@ def corner_normals(mesh: trimesh.Trimesh) -> np.ndarray:
     F = np.asarray(mesh.faces, np.int64)
     _, weld = np.unique(np.round(V, 5), axis=0, return_inverse=True)
     weld = weld.reshape(-1)
-    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # area-weighted face normals
+    cross = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     fn = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
     acc = np.zeros((int(weld.max()) + 1, 3))
-    for k in range(3):
-        np.add.at(acc, weld[F[:, k]], cross)
+    for k in range(3):  # each face's normal weighted by its angle at the corner (a box's corner: flat faces)
+        e1 = V[F[:, (k + 1) % 3]] - V[F[:, k]]
+        e2 = V[F[:, (k + 2) % 3]] - V[F[:, k]]
+        cosang = np.einsum("ij,ij->i", e1, e2) / np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-300)
+        np.add.at(acc, weld[F[:, k]], fn * np.arccos(np.clip(cosang, -1.0, 1.0))[:, None])
     vn = acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-300)
     corner = vn[weld[F]]  # (f, 3, 3)
     keep = np.einsum("fij,fj->fi", corner, fn) >= math.cos(math.radians(CREASE_DEG))
