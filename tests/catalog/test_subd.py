@@ -194,7 +194,7 @@ def test_write_obj_keeps_quads_and_writes_creases_as_comments(tmp_path):
 
 
 # One archetype per macro family; the CAD surface sampled 2 mm apart to stay fast (coarser than
-# the 0.5 mm of the figures in docs/catalog.md, which cover every archetype).
+# the 0.5 mm of the figures in docs/subd.md, which cover every archetype).
 FAMILY_REPRESENTATIVES = ["010102", "020201", "030102", "040303", "050101"]
 
 
