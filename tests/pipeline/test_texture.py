@@ -305,3 +305,97 @@ def test_bad_inputs_give_clear_errors():
 def test_stage_names_missing_inputs(tmp_path):
     with pytest.raises(StageInputError, match="stage 'model' has not finished"):
         texture_model(tmp_path)
+
+
+def _job(tmp_path, views_used=None, mask_size=None):
+    """A job folder holding what the texture stage reads: a finished model stage (model.json,
+    model.obj: the cylinder), a finished reconstruct stage (its masks) and the capture (rig.json,
+    images, capture.json), made from the ring's renders."""
+    import json
+
+    import cv2
+    import rigformat
+
+    job, cap = tmp_path / "job", tmp_path / "job" / "capture"
+    (cap / "images").mkdir(parents=True)
+    (job / "reconstruct" / "masks").mkdir(parents=True)
+    (job / "model").mkdir()
+    cams, rviews = [], []
+    for name, K, R, t in cameras():
+        img, mask = _rendered(name, False)
+        cv2.imwrite(str(cap / "images" / f"{name}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        m = mask.astype(np.uint8) * 255
+        cv2.imwrite(str(job / "reconstruct" / "masks" / f"{name}.png"), m if mask_size is None else m[:mask_size])
+        cams.append(rigformat.Camera(name, "ring", W, H, K, np.zeros(5), R, t))
+        rviews.append(rigformat.View(name, name, 0, 0.0, R, t))
+    rigformat.write_rig(cap / "rig.json", rigformat.RigDescription(tuple(cams), tuple(rviews)))
+    (cap / "capture.json").write_text(json.dumps({"views": [{"name": v.name, "exposure_relative": 1.0} for v in rviews]}))
+    trimesh.Trimesh(cylinder_mesh().vertices, cylinder_mesh().faces).export(job / "model" / "model.obj")
+    (job / "model" / "model.json").write_text(json.dumps({"archetype": "000000", "parameters": {},
+                                                          "pose_in_rig": np.eye(4).tolist(), "outputs": {"obj": "model.obj"}}))
+    for stage, results in (("model", {}), ("reconstruct", {"mode": "calibrated", "views_used": views_used or
+                                                           [v.name for v in rviews]})):
+        (job / stage / "stage.json").write_text(json.dumps({"stage": stage, "results": results, "outputs": {},
+                                                            "timings_s": {"total": 0.0}}))
+    return job
+
+
+def test_stage_writes_texture_coverage_and_a_textured_glb_that_carries_the_label(tmp_path):
+    import json
+
+    import cv2
+
+    job = _job(tmp_path)
+    cfg = TextureConfig(size=512, bake_size=256, shading="none")
+    res = texture_model(job, cfg)
+    out = job / "texture"
+    doc = json.loads((out / "stage.json").read_text())
+    assert doc["outputs"] == {"texture": "texture.png", "coverage": "coverage.png", "textured_glb": "model_textured.glb"}
+    assert res["layout"] == "charts" and any("box-projection charts" in w for w in doc["warnings"])
+    assert 0.6 < res["coverage"] < 0.95 and len(res["views_used"]) == 16
+    tex = cv2.cvtColor(cv2.imread(str(out / "texture.png")), cv2.COLOR_BGR2RGB)
+    assert tex.shape == (512, 512, 3) and cv2.imread(str(out / "coverage.png"), 0).shape == (512, 512)
+    # the GLB read back: its texture, through its own texture coordinates, gives the label where
+    # the truth has it (metres, Y up -> mm, Z up)
+    from catalog.model import GLTF_FROM_PRODUCT
+
+    glb = trimesh.load(out / "model_textured.glb", force="mesh")
+    glb.apply_transform(np.linalg.inv(GLTF_FROM_PRODUCT))
+    material = glb.visual.material
+    assert material.metallicFactor == 0.0 and material.roughnessFactor == pytest.approx(cfg.roughness)
+    image = np.asarray(material.baseColorTexture.convert("RGB"))
+    surf = texel_surface(glb, image.shape[0])
+    p = surf.points
+    side = (np.abs(np.hypot(p[:, 0], p[:, 1]) - RADIUS) < 0.5) & (p[:, 2] > 5) & (p[:, 2] < HEIGHT - 5)
+    az = np.arctan2(p[side, 1], p[side, 0])
+    u = (az / (2 * math.pi)) % 1.0 * CHECKS_U
+    v = p[side, 2] / HEIGHT * CHECKS_V
+    off = (np.abs(u - np.round(u)) > 0.15) & (np.abs(v - np.round(v)) > 0.15) & (np.abs(az) > 0.05)
+    got = image[surf.rows[side][off], surf.cols[side][off]] / 255.0
+    truth = to_srgb(truth_side(az[off], p[side, 2][off]))
+    value = psnr(got, truth)
+    assert value > 40.0, value
+
+
+def test_stage_input_errors_name_the_file(tmp_path):
+    job = _job(tmp_path, mask_size=100)
+    with pytest.raises(TextureError, match=r"mask .*e15a0\.png is 320x100 px but view e15a0's camera in rig.json is 320x240"):
+        texture_model(job, TextureConfig(size=256, bake_size=256))
+    (job / "reconstruct" / "masks" / "e15a1.png").unlink()
+    with pytest.raises(StageInputError, match=r"mask .*e15a1\.png is missing: the reconstruct stage wrote no product mask"):
+        texture_model(job, TextureConfig(size=256, bake_size=256))
+    (job / "model" / "model.json").write_text("{}")
+    with pytest.raises(StageInputError, match="no pose_in_rig"):
+        texture_model(job)
+    assert not (job / "texture").exists()
+
+
+def test_station_skips_the_stage_without_a_model(tmp_path):
+    import json
+
+    from station.stages import PipelineOptions, skip_stage, texture_stage
+
+    skip_stage(tmp_path, "model", "nothing was measured")
+    texture_stage(tmp_path, PipelineOptions())
+    doc = json.loads((tmp_path / "texture" / "stage.json").read_text())
+    assert doc["results"]["skipped"] == "no model was built"
