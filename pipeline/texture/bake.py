@@ -33,6 +33,7 @@ import trimesh
 
 from pipeline.texture.config import TextureConfig
 from pipeline.texture.kernel import sample_view
+from pipeline.texture.specular import ROUGHNESS_CANDIDATES, albedo_samples, estimate_roughness
 from pipeline.texture.surface import TexelSurface, texel_surface
 from pipeline.texture.views import BakeView, Lighting, decode_table, prepare_view
 
@@ -51,21 +52,28 @@ CANDIDATES_PER_FACE = 8
 CANDIDATE_COS_SLACK = 0.15
 #: Depth tolerance of the visibility test growing with the depth: this fraction of it.
 DEPTH_TOLERANCE_REL = 0.002
+#: Samples whose colour is more than this share specular reflection are dropped.
+SPECULAR_SHARE_MAX = 0.5
 #: Coverage image values: seen by a view; on the model but seen by none (filled).
 SEEN, UNSEEN = 255, 128
 
 
 @dataclass
 class Samples:
-    """Each texel's best views: weights (n, K) best first (0: none), view indices, linear colours."""
+    """Each texel's best views: weights (n, K) best first (0: none), view indices, linear colours
+    (n, K, 3), diffuse shading (n, K, 3; 1 without known lights) and specular reflection at each
+    roughness of `ROUGHNESS_CANDIDATES` (n, K, R; 0 without)."""
 
     weight: np.ndarray
     view: np.ndarray
     colour: np.ndarray
+    shade: np.ndarray
+    spec: np.ndarray
 
     @classmethod
     def empty(cls, n: int, k: int) -> "Samples":
-        return cls(np.zeros((n, k), np.float64), np.full((n, k), -1, np.int64), np.zeros((n, k, 3)))
+        return cls(np.zeros((n, k), np.float64), np.full((n, k), -1, np.int64), np.zeros((n, k, 3), np.float32),
+                   np.ones((n, k, 3), np.float32), np.zeros((n, k, len(ROUGHNESS_CANDIDATES)), np.float32))
 
 
 @dataclass
@@ -82,6 +90,10 @@ class BakeResult:
     """The views that colour at least one texel."""
     texels_per_view: dict[str, int]
     gains: dict[str, float]
+    roughness: float | None = None
+    """The roughness the views agree best under (`pipeline.texture.specular`); None: not estimated,
+    or the diffuse model alone fitted best."""
+    roughness_spread: dict[str, float] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -117,6 +129,7 @@ def sample_views(surf: TexelSurface, mesh: trimesh.Trimesh, pose: np.ndarray, vi
     offered = candidate_views(mesh, pose, views, cfg.min_cos)
     counts: dict[str, int] = {}
     none = np.zeros((0, 3))
+    rough = np.asarray(ROUGHNESS_CANDIDATES, float)
 
     def prepare(i: int):
         texels = np.flatnonzero(offered[i][surf.faces])
@@ -133,10 +146,19 @@ def sample_views(surf: TexelSurface, mesh: trimesh.Trimesh, pose: np.ndarray, vi
                 continue
             ldir, lrad = lighting.in_product(view.turntable_deg, pose) if lighting is not None else (none, none)
             counts[view.name] = sample_view(
-                texels, P, N, pv.Rm, pv.tm, pv.K, pv.dist, pv.centre, ldir, lrad, lighting is not None, pv.image,
-                pv.depth, pv.edge, pv.sharp, cfg.min_cos, cfg.edge_falloff_px, cfg.depth_tolerance_mm,
-                DEPTH_TOLERANCE_REL, i, s.weight, s.view, s.colour)
+                texels, P, N, pv.Rm, pv.tm, pv.K, pv.dist, pv.centre, ldir, lrad, lighting is not None, rough,
+                pv.image, pv.depth, pv.edge, pv.sharp, cfg.min_cos, cfg.edge_falloff_px, cfg.depth_tolerance_mm,
+                DEPTH_TOLERANCE_REL, i, s.weight, s.view, s.colour, s.shade, s.spec)
     return s, counts
+
+
+def _discount_specular(s: Samples, index: int) -> None:
+    """Weigh each sample by the share of its colour that is not specular reflection (at roughness
+    ROUGHNESS_CANDIDATES[index]); drop those where more than SPECULAR_SHARE_MAX is (a highlight's
+    place on the model is as exact as the model: there the albedo is least sure)."""
+    share = s.spec[..., index] / np.maximum(s.colour @ LUMINANCE.astype(np.float32), 1e-4)
+    keep = (s.weight > 0) & (share <= SPECULAR_SHARE_MAX)
+    s.weight = np.where(keep, s.weight * (1.0 - np.minimum(share, SPECULAR_SHARE_MAX)), 0.0)
 
 
 def _pair_medians(s: Samples, n_views: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -269,6 +291,11 @@ def bake_texture(mesh: trimesh.Trimesh, pose: np.ndarray, views: Sequence[BakeVi
     samples, counts = sample_views(surf, mesh, pose, views, cfg, lighting)
     times["sample"] = time.perf_counter() - t0 - times["surface"]
     t1 = time.perf_counter()
+    index, spread = (estimate_roughness(samples.weight, samples.colour, samples.shade, samples.spec)
+                     if lighting is not None and cfg.specular else (None, {}))
+    if index is not None:
+        _discount_specular(samples, index)
+    samples.colour = albedo_samples(samples.colour, samples.shade, samples.spec, index)
     fit = cfg.gain_correction and cfg.shading != "none" and len(views) > 1
     gains = estimate_gains(samples, len(views)) if fit else np.ones(len(views))
     mean, detail, seen = fuse(samples, gains, cfg)
@@ -280,4 +307,5 @@ def bake_texture(mesh: trimesh.Trimesh, pose: np.ndarray, views: Sequence[BakeVi
     used = sorted({views[int(v)].name for v in np.unique(samples.view[samples.weight > 0])})
     return BakeResult(filled, coverage, float(seen.mean()), used, counts,
                       {v.name: round(float(g), 4) for v, g in zip(views, gains)},
+                      None if index is None else ROUGHNESS_CANDIDATES[index], spread,
                       {k: round(v, 4) for k, v in times.items()})

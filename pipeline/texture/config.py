@@ -37,6 +37,8 @@ class TextureConfig(StageConfig):
                                      "view's exposure alone) or 'none'.", choices=("lights", "exposure", "none"))
     image_transfer: str = option("gamma2.2", "How the cameras encode light in the 8-bit images: 'gamma2.2' (the "
                                              "simulated rig's cameras) or 'srgb'.", choices=("gamma2.2", "srgb"))
+    specular: bool = option(True, "With the lights known: find the product's roughness from the views' agreement and "
+                                  "take the lights' specular reflection out of the colours (glTF's dielectric, F0 0.04).")
     gain_correction: bool = option(True, "Estimate a gain per view by least squares over the texels several views see "
                                          "and divide it out before fusing.")
     highlight_tolerance: float = option(0.2, "A view whose colour at a texel is brighter than the texel's median by "
@@ -44,5 +46,5 @@ class TextureConfig(StageConfig):
                                         min=0.01, max=10.0)
     photo_consistency: bool = option(True, "Also drop a view darker than the texel's median by more than "
                                            "`highlight_tolerance` (3 or more views: misregistration, occlusion).")
-    roughness: float = option(0.5, "roughnessFactor of model_textured.glb's material (metallicFactor is 0).",
-                              min=0.0, max=1.0)
+    roughness: float = option(-1.0, "roughnessFactor of model_textured.glb's material (metallicFactor is 0); -1: the "
+                                    "roughness the bake found (0.5 where it found none).", min=-1.0, max=1.0)

@@ -11,10 +11,13 @@ sees it and how well, and keeps the view among the texel's best few:
   weight falling to 0 at their edges (distance ``edge``, px);
 - weight: cosine x (focal / depth)^2 (the texel's area in pixels) x the edge term x the
   sharpness term (``sharp``: 1 + the local gradient magnitude, scaled);
-- colour: the linear image at the texel (bilinear), divided by the
-  diffuse shading of the known lights where given (``lighting``): per light,
-  ``radiance * n.l * (1 - F) * 0.96 / pi`` with F the Schlick term of the half vector (the
-  metallic-roughness model of glTF for a dielectric, as the simulated rig renders it).
+- colour: the linear image at the texel (bilinear), kept with what the known lights make of
+  it (``lighting``; glTF's metallic-roughness model for a dielectric, as the simulated rig
+  renders it): the diffuse shading, per light ``radiance * n.l * (1 - F) * 0.96 / pi`` with F
+  the Schlick term of the half vector (F0 0.04), and the specular reflection
+  ``radiance * n.l * F G D / (4 n.l n.v)`` (Smith G, GGX D) at each roughness of ``rough``:
+  the colour is ``albedo * diffuse + specular``, the roughness found later
+  (`pipeline.texture.specular`).
 
 Compiled with numba (cached beside this file) to run without the interpreter lock, so that the
 next view is prepared beside it; one thread (numba's own threads only spin on a machine whose two
@@ -83,25 +86,58 @@ def _shading(n, v0, v1, v2, ldir, lrad):
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
-def _keep(i, w, view, c0, c1, c2, topw, topv, topc):
-    """Insert a sample into texel i's top-K (sorted by weight, best first)."""
+def _specular(out, n, v0, v1, v2, ldir, lrad, rough):
+    """The specular reflection (mean of RGB) at unit normal n seen along (v0, v1, v2), at each
+    roughness of ``rough``, into ``out``."""
+    for r in range(rough.shape[0]):
+        out[r] = 0.0
+    nv = min(max(abs(n[0] * v0 + n[1] * v1 + n[2] * v2), 0.001), 1.0)
+    for k in range(ldir.shape[0]):
+        nl = min(max(n[0] * ldir[k, 0] + n[1] * ldir[k, 1] + n[2] * ldir[k, 2], 0.001), 1.0)
+        h0, h1, h2 = ldir[k, 0] + v0, ldir[k, 1] + v1, ldir[k, 2] + v2
+        hn = np.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
+        if hn < 1e-12:
+            continue
+        nh = min(max((n[0] * h0 + n[1] * h1 + n[2] * h2) / hn, 0.0), 1.0)
+        x = 1.0 - min(max((v0 * h0 + v1 * h1 + v2 * h2) / hn, 0.0), 1.0)
+        F = 0.04 + 0.96 * x * x * x * x * x
+        radiance = (lrad[k, 0] + lrad[k, 1] + lrad[k, 2]) / 3.0
+        for r in range(rough.shape[0]):
+            ro = max(rough[r], 0.04)
+            kk = (ro + 1.0) * (ro + 1.0) / 8.0
+            G = nv / (nv * (1.0 - kk) + kk) * nl / (nl * (1.0 - kk) + kk)
+            a2 = ro * ro * ro * ro
+            den = nh * nh * (a2 - 1.0) + 1.0
+            D = a2 / (np.pi * den * den)
+            out[r] += radiance * nl * F * G * D / (4.0 * nl * nv + 0.001)
+
+
+@njit(cache=True, fastmath=True, error_model="numpy")
+def _keep(i, w, view, topw, topv, topc, tops, topp):
+    """Make room for a sample in texel i's top-K (sorted by weight, best first); its slot."""
     j = topw.shape[1] - 1
     while j > 0 and topw[i, j - 1] < w:
         topw[i, j] = topw[i, j - 1]
         topv[i, j] = topv[i, j - 1]
         for c in range(3):
             topc[i, j, c] = topc[i, j - 1, c]
+            tops[i, j, c] = tops[i, j - 1, c]
+        for r in range(topp.shape[2]):
+            topp[i, j, r] = topp[i, j - 1, r]
         j -= 1
     topw[i, j] = w
     topv[i, j] = view
-    topc[i, j, 0], topc[i, j, 1], topc[i, j, 2] = c0, c1, c2
+    return j
 
 
 @njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-def sample_view(texels, P, N, Rm, tm, K, dist, C, ldir, lrad, lighting, image, depth, edge, sharp,
-                min_cos, falloff, tol, rel_tol, view, topw, topv, topc):  # pragma: no cover (compiled)
+def sample_view(texels, P, N, Rm, tm, K, dist, C, ldir, lrad, lighting, rough, image, depth, edge, sharp,
+                min_cos, falloff, tol, rel_tol, view, topw, topv, topc, tops, topp):  # pragma: no cover (compiled)
     """Offer view ``view`` to the texels ``texels`` (indices; module docstring). Image arrays are
-    the view's crop; ``K`` is the crop's camera matrix. Returns the number of texels the view sees."""
+    the view's crop; ``K`` is the crop's camera matrix. Each texel's best views keep their weight
+    (``topw``), index (``topv``), colour (``topc``), diffuse shading (``tops``, 1 without
+    ``lighting``) and specular reflection at each roughness (``topp``, 0 without). Returns the
+    number of texels the view sees."""
     n = texels.shape[0]
     h, w = depth.shape
     last = topw.shape[1] - 1
@@ -134,12 +170,19 @@ def sample_view(texels, P, N, Rm, tm, K, dist, C, ldir, lrad, lighting, image, d
         wt = cos * res * res * min((e - 1.0) / falloff, 1.0) * sh
         if wt <= 0 or wt <= topw[i, last]:
             continue
-        c0, c1, c2 = _bilinear3(image, u, v)
+        S0 = S1 = S2 = 1.0
         if lighting:
             S0, S1, S2 = _shading(N[i], d0 / dn, d1 / dn, d2 / dn, ldir, lrad)
             if (S0 + S1 + S2) / 3.0 < MIN_SHADING:
                 continue
-            c0, c1, c2 = c0 / S0, c1 / S1, c2 / S2
+        c0, c1, c2 = _bilinear3(image, u, v)
         seen[k] = 1
-        _keep(i, wt, view, c0, c1, c2, topw, topv, topc)
+        j = _keep(i, wt, view, topw, topv, topc, tops, topp)
+        topc[i, j, 0], topc[i, j, 1], topc[i, j, 2] = c0, c1, c2
+        tops[i, j, 0], tops[i, j, 1], tops[i, j, 2] = S0, S1, S2
+        if lighting:
+            _specular(topp[i, j], N[i], d0 / dn, d1 / dn, d2 / dn, ldir, lrad, rough)
+        else:
+            for r in range(topp.shape[2]):
+                topp[i, j, r] = 0.0
     return int(seen.sum())

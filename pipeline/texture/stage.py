@@ -13,6 +13,8 @@ from pipeline.texture.inputs import capture_views, model_pose, model_surface, re
 from pipeline.texture.output import coverage_image, texture_image, write_png, write_textured_glb
 
 STAGE = "texture"
+#: The textured GLB's roughness where neither the config nor the bake gives one.
+DEFAULT_ROUGHNESS = 0.5
 
 
 def _capture_dir(job_dir: Path, rec: dict[str, Any], capture_dir: Path | None) -> Path:
@@ -24,12 +26,19 @@ def _capture_dir(job_dir: Path, rec: dict[str, Any], capture_dir: Path | None) -
     return Path((rec.get("inputs") or {}).get("capture", job_dir / "capture"))
 
 
+def material_roughness(cfg: TextureConfig, result: BakeResult) -> float:
+    """The textured GLB's roughnessFactor: the configured one, else the bake's (else DEFAULT_ROUGHNESS)."""
+    if cfg.roughness >= 0:
+        return cfg.roughness
+    return result.roughness if result.roughness is not None else DEFAULT_ROUGHNESS
+
+
 def _write(st: StageRun, result: BakeResult, mesh, cfg: TextureConfig, doc: dict[str, Any]) -> None:
     """texture.png, coverage.png and model_textured.glb into the stage's folder."""
     tex = texture_image(result.colour, cfg.size)
     write_png(st.dir / "texture.png", tex)
     write_png(st.dir / "coverage.png", coverage_image(result.coverage, cfg.size))
-    size = write_textured_glb(mesh, tex, cfg.roughness, st.dir / "model_textured.glb",
+    size = write_textured_glb(mesh, tex, material_roughness(cfg, result), st.dir / "model_textured.glb",
                               {"archetype": doc.get("archetype"), "parameters": doc.get("parameters")})
     st.outputs.update({"texture": "texture.png", "coverage": "coverage.png", "textured_glb": "model_textured.glb"})
     st.results["textured_glb_bytes"] = size
@@ -70,6 +79,7 @@ def texture_model(job_dir: Path, config: TextureConfig | None = None, capture_di
                        ("exposure" if cfg.shading != "none" else "none"),
             "views_used": result.views_used, "views_offered": len(views), "gains": result.gains,
             "texels": int((result.coverage > 0).sum()), "coverage_values": {"seen": SEEN, "unseen": UNSEEN, "off_model": 0},
-            "bake_s": st.timings["bake"], "bake_cpu_s": round(cpu, 3),
+            "bake_s": st.timings["bake"], "bake_cpu_s": round(cpu, 3), "roughness": result.roughness,
+            "roughness_spread": result.roughness_spread, "material_roughness": material_roughness(cfg, result),
         })
     return dict(st.results)

@@ -84,16 +84,16 @@ def cameras(n: int = 8, elevations=(15.0, 45.0), distance: float = 380.0):
     return out
 
 
-def render(K, R, t, light: tuple[np.ndarray, float] | None = None, ss: int = 2):
+def render(K, R, t, light: tuple[np.ndarray, float] | None = None, ss: int = 2, roughness: float | None = None):
     """(image uint8 gamma 2.2, mask bool) of the cylinder (rig frame = product frame) by ray
     casting ``ss`` x ``ss`` rays a pixel (a lens and sensor blur edges too)."""
-    img, hit = _cast(K, R, t, light, ss)
+    img, hit = _cast(K, R, t, light, ss, roughness)
     img = img.reshape(H, ss, W, ss, 3).mean(axis=(1, 3))
     mask = hit.reshape(H, ss, W, ss).mean(axis=(1, 3)) >= 0.5
     return np.clip(np.rint(255 * np.clip(img, 0, 1) ** (1 / 2.2)), 0, 255).astype(np.uint8), mask
 
 
-def _cast(K, R, t, light, ss):
+def _cast(K, R, t, light, ss, roughness=None):
     """(linear colour (H ss, W ss, 3), hit) of rays through the sub-pixel centres."""
     off = (np.arange(ss) + 0.5) / ss - 0.5
     j = (np.arange(W)[:, None] + off[None, :]).ravel()[None, :]
@@ -126,8 +126,17 @@ def _cast(K, R, t, light, ss):
         h /= np.linalg.norm(h, axis=-1, keepdims=True)
         vh = np.clip(np.sum(view * h, axis=-1), 0, 1)
         fres = 0.04 + 0.96 * (1 - vh) ** 5
-        shade = rad * np.clip(n @ ldir, 0.001, 1.0) * (1 - fres) * 0.96 / math.pi
+        nl = np.clip(n @ ldir, 0.001, 1.0)
+        shade = rad * nl * (1 - fres) * 0.96 / math.pi
         img *= shade[..., None]
+        if roughness is not None:  # glTF's specular lobe of a dielectric (Smith G, GGX D)
+            nv = np.clip(np.abs(np.sum(n * view, axis=-1)), 0.001, 1.0)
+            nh = np.clip(np.sum(n * h, axis=-1), 0.0, 1.0)
+            k = (roughness + 1) ** 2 / 8
+            g = nv / (nv * (1 - k) + k) * nl / (nl * (1 - k) + k)
+            a2 = roughness ** 4
+            d = a2 / (math.pi * (nh * nh * (a2 - 1) + 1) ** 2)
+            img += (rad * nl * fres * g * d / (4 * nl * nv + 0.001) * (side | top))[..., None]
     return img, side | top
 
 
@@ -137,17 +146,17 @@ LIGHT_RADIANCE = 3.0
 
 
 @functools.lru_cache(maxsize=None)
-def _rendered(name: str, lit: bool):
+def _rendered(name: str, lit: bool, roughness: float | None = None):
     K, R, t = next((K, R, t) for n, K, R, t in cameras() if n == name)
-    return render(K, R, t, (LIGHT_DIR, LIGHT_RADIANCE) if lit else None)
+    return render(K, R, t, (LIGHT_DIR, LIGHT_RADIANCE) if lit else None, roughness=roughness)
 
 
-def bake_views(lit: bool = False, names=None):
+def bake_views(lit: bool = False, names=None, roughness: float | None = None):
     """The ring's views (or those named) as BakeViews, each rendered once per test session."""
     views = []
     for name, K, R, t in cameras():
         if names is None or name in names:
-            img, mask = _rendered(name, lit)
+            img, mask = _rendered(name, lit, roughness)
             views.append(BakeView(name, K, np.zeros(5), R, t, 0.0, (lambda img=img, mask=mask: (img, mask))))
     return views
 
@@ -269,6 +278,25 @@ def test_known_light_divided_out():
     assert psnr(to_srgb(plain.colour[rows[lit], cols[lit]]), to_srgb(truth[lit])) < 20.0
 
 
+def test_roughness_found_and_the_sheen_taken_out():
+    # a glossy label (roughness 0.25) under the known light: the bake finds the roughness from
+    # the views' agreement and the albedo comes back; the diffuse model alone leaves the sheen
+    lighting = Lighting(LIGHT_DIR[None, :], np.full((1, 3), LIGHT_RADIANCE), np.array([0.0, 0.0, 1.0]))
+    views = bake_views(lit=True, roughness=0.25)
+    cfg = TextureConfig(bake_size=256, size=256, shading="lights")
+    res = bake_texture(cylinder_mesh(), np.eye(4), views, cfg, lighting)
+    assert res.roughness == 0.25, res.roughness_spread
+    rows, cols, truth, z = side_truth_at_texels(cfg.bake_size)
+    az = (cols + 0.5) / cfg.bake_size * 2 * math.pi
+    n = np.column_stack([np.cos(az), np.sin(az), np.zeros_like(az)])
+    lit = (n @ LIGHT_DIR > 0.3) & (z > 3) & (z < HEIGHT - 3) & off_edges(cols, z, cfg.bake_size)
+    with_sheen = psnr(to_srgb(res.colour[rows[lit], cols[lit]]), to_srgb(truth[lit]))
+    diffuse = bake_texture(cylinder_mesh(), np.eye(4), views, TextureConfig(bake_size=256, size=256, specular=False),
+                           lighting)
+    without = psnr(to_srgb(diffuse.colour[rows[lit], cols[lit]]), to_srgb(truth[lit]))
+    assert with_sheen > 42.0 and with_sheen > without + 8.0, (with_sheen, without)
+
+
 def test_chart_atlas_lays_out_any_mesh():
     mesh = trimesh.creation.box((60, 40, 100))
     laid = chart_atlas(mesh, size=256)
@@ -362,7 +390,8 @@ def test_stage_writes_texture_coverage_and_a_textured_glb_that_carries_the_label
     glb = trimesh.load(out / "model_textured.glb", force="mesh")
     glb.apply_transform(np.linalg.inv(GLTF_FROM_PRODUCT))
     material = glb.visual.material
-    assert material.metallicFactor == 0.0 and material.roughnessFactor == pytest.approx(cfg.roughness)
+    assert res["roughness"] is None and res["material_roughness"] == 0.5   # no lights known: none estimated
+    assert material.metallicFactor == 0.0 and material.roughnessFactor == pytest.approx(0.5)
     image = np.asarray(material.baseColorTexture.convert("RGB"))
     surf = texel_surface(glb, image.shape[0])
     p = surf.points
