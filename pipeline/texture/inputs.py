@@ -69,38 +69,40 @@ def _rebuilt(doc: dict[str, Any], job_dir: Path):
     return catalog.get(doc["archetype"]).build(params, rotational=bool(doc.get("rotational")), free_sizes=True)
 
 
-def _catalog_layout(doc: dict[str, Any], job_dir: Path, obj: trimesh.Trimesh) -> tuple[trimesh.Trimesh | None, str]:
-    """The model with the catalog's texture layout, or None and why not."""
+def _catalog_layout(doc: dict[str, Any], job_dir: Path, obj: trimesh.Trimesh):
+    """(the model's mesh with the catalog's texture layout, why not where None, the catalog model)."""
     from catalog.mesh import QuadMesh
 
     if not hasattr(QuadMesh, "to_trimesh_uv"):
-        return None, "the catalog gives no texture layout"
+        return None, "the catalog gives no texture layout", None
     try:
-        qm = _rebuilt(doc, job_dir).quad_mesh
+        model = _rebuilt(doc, job_dir)
+        qm = model.quad_mesh
     except (PipelineError, KeyError, TypeError, ValueError, ImportError) as exc:
-        return None, f"the model could not be rebuilt from model.json ({exc})"
+        return None, f"the model could not be rebuilt from model.json ({exc})", None
     except Exception as exc:  # noqa: BLE001 - the catalog's own errors (CatalogError) and its libraries'
-        return None, f"the model could not be rebuilt from model.json ({type(exc).__name__}: {exc})"
+        return None, f"the model could not be rebuilt from model.json ({type(exc).__name__}: {exc})", None
     V = np.asarray(qm.vertices, float)
     if V.shape != obj.vertices.shape or np.max(np.abs(V - obj.vertices)) > SAME_MODEL_MM:
-        return None, "the model rebuilt from model.json is not model.obj's"
-    return qm.to_trimesh_uv(), ""
+        return None, "the model rebuilt from model.json is not model.obj's", None
+    return qm.to_trimesh_uv(), "", model
 
 
-def model_surface(job_dir: Path, doc: dict[str, Any], atlas_size: int) -> tuple[trimesh.Trimesh, str, list[str]]:
+def model_surface(job_dir: Path, doc: dict[str, Any], atlas_size: int):
     """(the model in the product frame with ``visual.uv``, which layout it has: ``catalog`` or
-    ``charts``, notes) for the job's finished model stage."""
+    ``charts``, notes, the catalog model where the layout is the catalog's, else None) for the
+    job's finished model stage."""
     path = job_dir / "model" / (doc.get("outputs") or {}).get("obj", "model.obj")
     if not path.is_file():
         raise StageInputError(f"{path} is missing: the model stage did not write the model's quad mesh")
     obj = trimesh.load(path, force="mesh", process=False)
     if not isinstance(obj, trimesh.Trimesh) or len(obj.faces) == 0:
         raise StageInputError(f"{path} holds no triangles, expected the model's quad mesh")
-    mesh, why = _catalog_layout(doc, job_dir, obj)
+    mesh, why, model = _catalog_layout(doc, job_dir, obj)
     if mesh is not None:
-        return mesh, "catalog", []
+        return mesh, "catalog", [], model
     plain = trimesh.Trimesh(obj.vertices, obj.faces, process=False)
-    return chart_atlas(plain, atlas_size), "charts", [f"texture layout: box-projection charts ({why})"]
+    return chart_atlas(plain, atlas_size), "charts", [f"texture layout: box-projection charts ({why})"], None
 
 
 def _exposures(capture_dir: Path) -> dict[str, float]:

@@ -10,7 +10,8 @@ from pipeline.stage import StageRun, open_stage, read_stage
 from pipeline.texture.bake import SEEN, UNSEEN, BakeResult, bake_texture
 from pipeline.texture.config import TextureConfig
 from pipeline.texture.inputs import capture_views, model_pose, model_surface, read_json, rig_lighting
-from pipeline.texture.output import coverage_image, texture_image, write_png, write_textured_glb
+from pipeline.texture.output import coverage_image, texture_image, write_png
+from pipeline.texture.usd import write_exports
 
 STAGE = "texture"
 #: The textured GLB's roughness where neither the config nor the bake gives one.
@@ -33,15 +34,20 @@ def material_roughness(cfg: TextureConfig, result: BakeResult) -> float:
     return result.roughness if result.roughness is not None else DEFAULT_ROUGHNESS
 
 
-def _write(st: StageRun, result: BakeResult, mesh, cfg: TextureConfig, doc: dict[str, Any]) -> None:
-    """texture.png, coverage.png and model_textured.glb into the stage's folder."""
+def _write(st: StageRun, result: BakeResult, mesh, model, cfg: TextureConfig, doc: dict[str, Any]) -> None:
+    """texture.png and coverage.png into the stage's folder, and every textured export
+    (`pipeline.texture.usd.write_exports`: the textured GLB and its levels of detail, OBJ + MTL +
+    PNG, USDZ, and where the layout is the catalog's, the subdivision cage)."""
     tex = texture_image(result.colour, cfg.size)
     write_png(st.dir / "texture.png", tex)
     write_png(st.dir / "coverage.png", coverage_image(result.coverage, cfg.size))
-    size = write_textured_glb(mesh, tex, material_roughness(cfg, result), st.dir / "model_textured.glb",
-                              {"archetype": doc.get("archetype"), "parameters": doc.get("parameters")})
-    st.outputs.update({"texture": "texture.png", "coverage": "coverage.png", "textured_glb": "model_textured.glb"})
-    st.results["textured_glb_bytes"] = size
+    rec = write_exports(st.dir, mesh, tex, model, {"archetype": doc.get("archetype"), "parameters": doc.get("parameters")},
+                        roughness=material_roughness(cfg, result), size=cfg.size)
+    st.outputs.update({"texture": "texture.png", "coverage": "coverage.png", **rec["outputs"]})
+    for note in rec["notes"]:
+        st.warn(note)
+    st.results.update({"textured_glb_bytes": rec["bytes"]["textured_glb"], "export_bytes": rec["bytes"],
+                       "textured_lods": rec["lods"]})
 
 
 def texture_model(job_dir: Path, config: TextureConfig | None = None, capture_dir: Path | None = None) -> dict[str, Any]:
@@ -58,7 +64,7 @@ def texture_model(job_dir: Path, config: TextureConfig | None = None, capture_di
     inputs = {"model": str(model_json), "masks": str(job_dir / "reconstruct" / "masks"), "capture": str(cap_dir)}
     with open_stage(job_dir, STAGE, inputs=inputs, config=cfg) as st:
         with st.timed("load"):
-            mesh, layout, notes = model_surface(job_dir, doc, cfg.bake_size)
+            mesh, layout, notes, model = model_surface(job_dir, doc, cfg.bake_size)
             cap, views = capture_views(job_dir, cap_dir, rec)
             if cfg.shading == "none":  # the colours as the images give them
                 for v in views:
@@ -71,7 +77,7 @@ def texture_model(job_dir: Path, config: TextureConfig | None = None, capture_di
             result = bake_texture(mesh, pose, views, cfg, lighting if cfg.shading == "lights" else None)
         cpu = time.process_time() - cpu
         with st.timed("write"):
-            _write(st, result, mesh, cfg, doc)
+            _write(st, result, mesh, model, cfg, doc)
         st.timings.update({f"bake_{k}": v for k, v in result.timings.items()})
         st.results.update({
             "coverage": round(result.seen_share, 4), "layout": layout,

@@ -378,7 +378,12 @@ def test_stage_writes_texture_coverage_and_a_textured_glb_that_carries_the_label
     res = texture_model(job, cfg)
     out = job / "texture"
     doc = json.loads((out / "stage.json").read_text())
-    assert doc["outputs"] == {"texture": "texture.png", "coverage": "coverage.png", "textured_glb": "model_textured.glb"}
+    # a model without the catalog's layout (box-projection charts): no levels of detail, no cage
+    assert doc["outputs"] == {"texture": "texture.png", "coverage": "coverage.png", "textured_glb": "model_textured.glb",
+                              "textured_obj": "model.obj", "textured_mtl": "model.mtl", "textured_png": "model.png",
+                              "usdz": "model.usdz"}
+    assert all((out / name).stat().st_size > 0 for name in doc["outputs"].values())
+    assert doc["results"]["textured_glb_bytes"] == (out / "model_textured.glb").stat().st_size
     assert res["layout"] == "charts" and any("box-projection charts" in w for w in doc["warnings"])
     assert 0.6 < res["coverage"] < 0.95 and len(res["views_used"]) == 16
     tex = cv2.cvtColor(cv2.imread(str(out / "texture.png")), cv2.COLOR_BGR2RGB)
