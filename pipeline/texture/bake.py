@@ -30,6 +30,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 import trimesh
+from threadpoolctl import threadpool_limits
 
 from pipeline.texture.config import TextureConfig
 from pipeline.texture.kernel import sample_view
@@ -40,7 +41,7 @@ from pipeline.texture.views import BakeView, Lighting, decode_table, prepare_vie
 #: Rec. 709 luminance of linear RGB.
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 #: Texels drawn for the gain fit (those seen by two views or more).
-GAIN_TEXELS = 60000
+GAIN_TEXELS = 30000
 #: Gains stay within [1 / GAIN_LIMIT, GAIN_LIMIT].
 GAIN_LIMIT = 2.0
 #: Pull of each view's log gain towards 0 in the fit, in view pairs' texel counts.
@@ -181,8 +182,10 @@ def _pair_medians(s: Samples, n_views: int, rng: np.random.Generator) -> tuple[n
             ratios.append(np.where(swap, -r, r))
     key = np.concatenate(keys) if keys else np.zeros(0, np.int64)
     ratio = np.concatenate(ratios) if ratios else np.zeros(0)
-    order = np.lexsort((ratio, key))
-    key, ratio = key[order], ratio[order]
+    # one float sort orders by pair, then by ratio within a pair (ratios are logs: well inside +-50)
+    composite = np.sort(key * 100.0 + np.clip(ratio, -49.0, 49.0))
+    key = np.floor((composite + 50.0) / 100.0).astype(np.int64)
+    ratio = composite - key * 100.0
     uniq, start, count = np.unique(key, return_index=True, return_counts=True)
     med = ratio[start + (count - 1) // 2]  # each pair's lower median
     return uniq // n_views, uniq % n_views, med, count
@@ -283,7 +286,15 @@ def bake_texture(mesh: trimesh.Trimesh, pose: np.ndarray, views: Sequence[BakeVi
     """Bake ``views`` onto ``mesh`` (product frame, mm, with ``visual.uv``) placed in the rig by
     ``pose`` (4 x 4, product to rig); ``lighting`` divides out the known lights' diffuse shading
     (None: the colours as the views give them, gains divided out)."""
-    cfg = cfg or TextureConfig()
+    # small products of arrays with 3-vectors and a least-squares fit of a few hundred rows:
+    # more BLAS threads than one only spin (ten times the CPU time of the gain fit)
+    with threadpool_limits(1, user_api="blas"):
+        return _bake(mesh, pose, views, cfg or TextureConfig(), lighting)
+
+
+def _bake(mesh: trimesh.Trimesh, pose: np.ndarray, views: Sequence[BakeView], cfg: TextureConfig,
+          lighting: Lighting | None) -> BakeResult:
+    """`bake_texture`'s steps (module docstring)."""
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     surf = texel_surface(mesh, cfg.bake_size)

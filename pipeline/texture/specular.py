@@ -17,7 +17,7 @@ import numpy as np
 #: Roughness values tried (glTF's perceptual roughness).
 ROUGHNESS_CANDIDATES = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)
 #: Texels (seen by 3 views or more) the roughness is chosen on.
-ROUGHNESS_TEXELS = 40000
+ROUGHNESS_TEXELS = 20000
 #: Rec. 709 luminance of linear RGB.
 _LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
