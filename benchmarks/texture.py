@@ -44,6 +44,7 @@ from pipeline.reconstruct.capture import load_capture  # noqa: E402
 from pipeline.texture import TextureConfig, bake_texture, chart_atlas, texture_model  # noqa: E402
 from pipeline.texture.inputs import capture_views, rig_lighting  # noqa: E402
 from pipeline.texture.output import texture_image, write_textured_glb  # noqa: E402
+from pipeline.texture.stage import material_roughness  # noqa: E402
 from sim.capture import resolve_product, simulate_capture  # noqa: E402
 from sim.products import APPEARANCE_KINDS  # noqa: E402
 from sim.render import _GL_TO_CV, ZFAR_MM, ZNEAR_MM, _product_mesh, build_scene  # noqa: E402
@@ -127,8 +128,9 @@ def _hull_baseline(job: Path, pose: np.ndarray, cfg: TextureConfig, out: Path) -
     laid = chart_atlas(hull, cfg.bake_size)
     res = bake_texture(laid, pose, views, cfg, lighting)
     seconds = time.perf_counter() - t0
-    size = write_textured_glb(laid, texture_image(res.colour, cfg.size), cfg.roughness, out)
-    return {"triangles": int(len(hull.faces)), "bytes": size, "bake_s": round(seconds, 2), "coverage": res.seen_share}
+    size = write_textured_glb(laid, texture_image(res.colour, cfg.size), material_roughness(cfg, res), out)
+    return {"triangles": int(len(hull.faces)), "bytes": size, "bake_s": round(seconds, 2), "coverage": res.seen_share,
+            "roughness": res.roughness}
 
 
 def _compare(scene, meshes: dict[str, trimesh.Trimesh], levels) -> dict[str, list[tuple[float, float]]]:
@@ -180,6 +182,8 @@ def run_product(kind: str, index: int, args) -> dict:
     row = {"kind": kind, "product": code, "seed": seed, "bake_s": tex["timings_s"]["bake"],
            "bake_cpu_s": tex["results"]["bake_cpu_s"], "stage_cpu_s": round(cpu_s, 2),
            "coverage": tex["results"]["coverage"], "layout": tex["results"]["layout"],
+           "roughness": tex["results"].get("roughness"),
+           "truth_roughness": json.loads((cap / "truth" / "truth.json").read_text())["appearance"]["roughness"],
            "model_triangles": model["mesh"]["triangles"],
            "model_glb_bytes": (job / "texture" / "model_textured.glb").stat().st_size, "hull": hull,
            "load_avg": round(os.getloadavg()[0], 1)}
