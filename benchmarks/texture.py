@@ -26,6 +26,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import trimesh
 
@@ -75,11 +76,12 @@ def _cameras(rig, aim_z: float):
     return out
 
 
-def _render(mesh: pyrender.Mesh, rig, levels, K, R, t) -> tuple[np.ndarray, np.ndarray]:
-    """(uint8 sRGB image, mask) of ``mesh`` (rig frame) under the rig's lights at turntable 0."""
+def _render(mesh: pyrender.Mesh, rig, levels, K, R, t, size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(uint8 sRGB image, mask) of ``mesh`` (rig frame) under the rig's lights at turntable 0;
+    ``size`` (width, height) px, else the rig's first camera's."""
     from pyrender.constants import RenderFlags
 
-    w, h = rig.cameras[0].width, rig.cameras[0].height
+    w, h = size or (rig.cameras[0].width, rig.cameras[0].height)
     scene = OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
     scene.add(mesh)
     for light in rig.lights:
@@ -146,6 +148,30 @@ def _compare(scene, meshes: dict[str, trimesh.Trimesh], levels) -> dict[str, lis
     return out
 
 
+#: The figure's views: this many pixels square, from in front of the product (the front view's
+#: side, -Y) at this elevation, framing this much of the product's height.
+FIGURE_PX = 1024
+FIGURE_ELEVATION_DEG = 10.0
+FIGURE_FRAME = 1.25
+
+
+def _figure(scene, meshes: dict[str, trimesh.Trimesh], levels, path: Path) -> None:
+    """The truth, the textured model and the textured hull side by side, each rendered at
+    `FIGURE_PX` px square from in front of the product, written to ``path`` (PNG)."""
+    top = float(scene.truth_mesh.bounds[1][2])
+    er = np.radians(FIGURE_ELEVATION_DEG)
+    eye = np.array([0.0, -np.cos(er), np.sin(er)]) * NOVEL_DISTANCE_MM + [0.0, 0.0, top / 2]
+    R, t = look_at(eye, (0.0, 0.0, top / 2))
+    f = FIGURE_PX * NOVEL_DISTANCE_MM / (FIGURE_FRAME * top)
+    K = np.array([[f, 0.0, (FIGURE_PX - 1) / 2], [0.0, f, (FIGURE_PX - 1) / 2], [0.0, 0.0, 1.0]])
+    truth = _product_mesh(scene.product, scene.appearance, scene.pose)[0]
+    images = [_render(truth, scene.rig, levels, K, R, t, (FIGURE_PX, FIGURE_PX))[0]]
+    images += [_render(pyrender.Mesh.from_trimesh(m), scene.rig, levels, K, R, t, (FIGURE_PX, FIGURE_PX))[0]
+               for m in meshes.values()]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(np.hstack(images), cv2.COLOR_RGB2BGR))
+
+
 def _rebake(job: Path) -> float:
     """Run the texture stage again on the finished job (the baker as it is now), its images
     decoded first as the chain's earlier stages leave them (`FRAMES`); the CPU seconds it took."""
@@ -179,6 +205,8 @@ def run_product(kind: str, index: int, args) -> dict:
     meshes = {"model": _glb_mesh(job / "texture" / "model_textured.glb", pose),
               "hull": _glb_mesh(work / "hull_textured.glb", pose)}
     scores = _compare(scene, meshes, levels)
+    if getattr(args, "figure", None) and kind == "label" and index == 0:
+        _figure(scene, meshes, levels, Path(args.figure))
     row = {"kind": kind, "product": code, "seed": seed, "bake_s": tex["timings_s"]["bake"],
            "bake_cpu_s": tex["results"]["bake_cpu_s"], "stage_cpu_s": round(cpu_s, 2),
            "coverage": tex["results"]["coverage"], "layout": tex["results"]["layout"],
@@ -233,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rig", default="default", help="rig preset (default, ci)")
     ap.add_argument("--out", required=True, help="work folder (captures, jobs, results.json)")
     ap.add_argument("--docs", action="store_true", help="write the table into docs/texture.md")
+    ap.add_argument("--figure", default="", help="write the first labelled product's truth, model and hull, "
+                    f"{FIGURE_PX} px each from the front, side by side to this PNG")
     args = ap.parse_args(argv)
     rows = []
     for kind in args.kinds.split(","):
