@@ -44,7 +44,8 @@ from pipeline.stage import read_stage  # noqa: E402
 from pipeline.reconstruct.capture import load_capture  # noqa: E402
 from pipeline.texture import TextureConfig, bake_texture, chart_atlas, texture_model  # noqa: E402
 from pipeline.texture.inputs import capture_views, rig_lighting  # noqa: E402
-from pipeline.texture.output import texture_image, write_textured_glb  # noqa: E402
+from pipeline.texture.exports import write_textured_glb  # noqa: E402
+from pipeline.texture.output import texture_image  # noqa: E402
 from pipeline.texture.stage import material_roughness  # noqa: E402
 from sim.capture import resolve_product, simulate_capture  # noqa: E402
 from sim.products import APPEARANCE_KINDS  # noqa: E402
@@ -120,7 +121,8 @@ def _glb_mesh(path: Path, pose: np.ndarray) -> trimesh.Trimesh:
 
 
 def _hull_baseline(job: Path, pose: np.ndarray, cfg: TextureConfig, out: Path) -> dict:
-    """The visual hull in the product frame, charted, baked and written as a GLB like the model."""
+    """The visual hull in the product frame, charted, baked and written as a GLB as the model is
+    (the same writer: JPEG texture, the same material)."""
     rec = read_stage(job, "reconstruct")
     hull = trimesh.load(job / "reconstruct" / "mesh.ply", process=False)
     hull.apply_transform(np.linalg.inv(pose))
@@ -130,7 +132,8 @@ def _hull_baseline(job: Path, pose: np.ndarray, cfg: TextureConfig, out: Path) -
     laid = chart_atlas(hull, cfg.bake_size)
     res = bake_texture(laid, pose, views, cfg, lighting)
     seconds = time.perf_counter() - t0
-    size = write_textured_glb(laid, texture_image(res.colour, cfg.size), material_roughness(cfg, res), out)
+    size = write_textured_glb(laid, texture_image(res.colour, cfg.size), out, roughness=material_roughness(cfg, res),
+                              size=cfg.size)
     return {"triangles": int(len(hull.faces)), "bytes": size, "bake_s": round(seconds, 2), "coverage": res.seen_share,
             "roughness": res.roughness}
 

@@ -20,7 +20,7 @@ The package's modules (this module re-exports their public names):
   `pipeline.texture.kernel`   the per-view sampling kernel (numba);
   `pipeline.texture.bake`     `bake_texture`: sampling, gains, fusion, filling (`BakeResult`);
   `pipeline.texture.inputs`   the job's model, views and lights;
-  `pipeline.texture.output`   texture.png, coverage.png, the textured GLB;
+  `pipeline.texture.output`   texture.png and coverage.png;
   `pipeline.texture.stage`    `texture_model`: the stage on a job folder.
 """
 from __future__ import annotations

@@ -1,16 +1,13 @@
-"""The texture stage's files: texture.png (sRGB), coverage.png and the textured GLB."""
+"""The texture stage's images: texture.png (sRGB) and coverage.png (the textured files:
+`pipeline.texture.exports` and `usd`)."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import cv2
 import numpy as np
-import trimesh
-from PIL import Image
 
-from catalog.model import GLTF_FROM_PRODUCT  # glTF: metres, Y up
 from pipeline.texture.errors import TextureError
-from pipeline.texture.surface import corner_normals
 
 
 def srgb8(linear: np.ndarray) -> np.ndarray:
@@ -41,39 +38,3 @@ def coverage_image(coverage: np.ndarray, size: int) -> np.ndarray:
     if coverage.shape[0] == size:
         return coverage
     return cv2.resize(coverage, (size, size), interpolation=cv2.INTER_NEAREST)
-
-
-def textured_mesh(mesh: trimesh.Trimesh, texture: np.ndarray, roughness: float) -> trimesh.Trimesh:
-    """``mesh`` (with ``visual.uv``) carrying ``texture`` (uint8 sRGB) as the baseColorTexture of
-    a metallic-roughness material (metallicFactor 0)."""
-    material = trimesh.visual.material.PBRMaterial(
-        name="product", baseColorTexture=Image.fromarray(texture), baseColorFactor=[255, 255, 255, 255],
-        metallicFactor=0.0, roughnessFactor=float(roughness))
-    V, F, uv, normals = _creased(mesh)
-    out = trimesh.Trimesh(V, F, vertex_normals=normals, process=False)
-    out.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
-    return out
-
-
-def _creased(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(vertices, faces, uv, vertex normals) of ``mesh`` split where its corners' normals differ
-    (the baker's normals, `corner_normals`: a box's edges stay sharp in any viewer, its faces
-    flat, as the texture was baked)."""
-    F = np.asarray(mesh.faces, np.int64)
-    corners = np.hstack([np.asarray(mesh.vertices, float)[F].reshape(-1, 3),
-                         np.asarray(mesh.visual.uv, float)[F].reshape(-1, 2), corner_normals(mesh).reshape(-1, 3)])
-    _, first, inverse = np.unique(np.round(corners, 6), axis=0, return_index=True, return_inverse=True)
-    c = corners[first]
-    return c[:, :3], inverse.reshape(-1, 3), c[:, 3:5], c[:, 5:8]
-
-
-def write_textured_glb(mesh: trimesh.Trimesh, texture: np.ndarray, roughness: float, path: Path,
-                       metadata: dict | None = None) -> int:
-    """A product-frame mesh (mm, Z up) with its texture as a GLB (metres, Y up); its size in bytes."""
-    g = textured_mesh(mesh, texture, roughness)
-    g.apply_transform(GLTF_FROM_PRODUCT)
-    if metadata:
-        g.metadata = dict(metadata)
-    data = g.export(file_type="glb")
-    Path(path).write_bytes(data)
-    return len(data)
