@@ -20,8 +20,8 @@ from station.stage_core import Stage, read_doc
 MODEL_OUTPUTS = ("step", "glb", "obj", "stl")
 #: The textured model's files (the texture stage's output keys, docs/texture.md "Exports"):
 #: texture.png, model_textured.glb, model.obj / .mtl / .png, model.usdz, the subdivision cage.
-TEXTURE_OUTPUTS = ("texture", "textured_glb", "textured_obj", "textured_mtl", "textured_png", "usdz",
-                   "cage_usda", "cage_obj")
+TEXTURE_OUTPUTS = ("texture", "textured_glb", "textured_obj", "mtl", "textured_png", "usdz",
+                   "cage_usd", "cage_obj")
 
 
 def measured_overlays(job_dir: Path) -> dict[str, list[dict[str, Any]]]:

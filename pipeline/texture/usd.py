@@ -230,12 +230,12 @@ def write_exports(out_dir: Path, mesh_uv: Any, texture: np.ndarray, model: Any =
     lods = write_lod_glbs(levels, encoded, out_dir, "model_textured", meta, roughness)
     header = "capture-station textured model" + (f" {meta['archetype']}" if meta.get("archetype") else "")
     obj = write_textured_obj(quad_mesh, texture, out_dir, "model", header + "\nunits: mm, Z up, product frame", size)
-    outputs.update({"textured_obj": obj["obj"].name, "textured_mtl": obj["mtl"].name, "textured_png": obj["png"].name})
+    outputs.update({"textured_obj": obj["obj"].name, "mtl": obj["mtl"].name, "textured_png": obj["png"].name})
     outputs["usdz"] = "model.usdz"
     write_usdz(quad_mesh, encoded, out_dir / outputs["usdz"], meta, roughness)
     if cage is not None:
-        outputs["cage_usda"] = "model_cage.usda"
-        write_cage_usd(cage, out_dir / outputs["cage_usda"], meta)
+        outputs["cage_usd"] = "model_cage.usda"
+        write_cage_usd(cage, out_dir / outputs["cage_usd"], meta)
         outputs["cage_obj"] = cage.write_obj(out_dir / "model_cage.obj", header + " subdivision cage\nunits: mm, Z up, "
                                              "product frame").name
     sizes = {k: (out_dir / name).stat().st_size for k, name in outputs.items()}

@@ -92,14 +92,18 @@ class TriggerBoxModel(LineDeviceModel):
         if self.busy:
             raise LineCommandError(LineError.BUSY)
 
+    def _check_can_fire(self) -> None:
+        """Refuse a fire while busy, with the e-stop asserted or with no channel enabled."""
+        self._idle_or_busy()
+        if self.estop_asserted:
+            raise LineCommandError(LineError.ESTOP)
+        if self.mask == 0:
+            raise LineCommandError(LineError.NO_CHANNELS)
+
     def fire(self) -> int:
         """Start a fire sequence; returns its number. Completion is `wait_done` / ``DONE <seq>``."""
         with self._lock:
-            self._idle_or_busy()
-            if self.estop_asserted:
-                raise LineCommandError(LineError.ESTOP)
-            if self.mask == 0:
-                raise LineCommandError(LineError.NO_CHANNELS)
+            self._check_can_fire()
             self.fires += 1
             seq = self._seq = self.fires
             self.busy = True
@@ -206,11 +210,7 @@ class TriggerBoxModel(LineDeviceModel):
     def _on_fire(self) -> None:
         # The acknowledgement leaves before the sequence starts, so it precedes DONE.
         with self._lock:
-            self._idle_or_busy()
-            if self.estop_asserted:
-                raise LineCommandError(LineError.ESTOP)
-            if self.mask == 0:
-                raise LineCommandError(LineError.NO_CHANNELS)
+            self._check_can_fire()
             if self._sink:
                 self._sink(f"OK {self.fires + 1}")
             self.fire()

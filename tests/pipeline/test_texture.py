@@ -380,7 +380,7 @@ def test_stage_writes_texture_coverage_and_a_textured_glb_that_carries_the_label
     doc = json.loads((out / "stage.json").read_text())
     # a model without the catalog's layout (box-projection charts): no levels of detail, no cage
     assert doc["outputs"] == {"texture": "texture.png", "coverage": "coverage.png", "textured_glb": "model_textured.glb",
-                              "textured_obj": "model.obj", "textured_mtl": "model.mtl", "textured_png": "model.png",
+                              "textured_obj": "model.obj", "mtl": "model.mtl", "textured_png": "model.png",
                               "usdz": "model.usdz"}
     assert all((out / name).stat().st_size > 0 for name in doc["outputs"].values())
     assert doc["results"]["textured_glb_bytes"] == (out / "model_textured.glb").stat().st_size

@@ -319,8 +319,8 @@ def test_write_exports_with_the_catalog_model_and_without(bottle, tmp_path):
     m, tex = bottle
     (tmp_path / "a").mkdir()
     rec = write_exports(tmp_path / "a", m.quad_mesh.to_trimesh_uv(), tex, m, {"archetype": BOTTLE}, size=512)
-    assert set(rec["outputs"]) == {"textured_glb", "textured_obj", "textured_mtl", "textured_png", "usdz",
-                                   "cage_usda", "cage_obj"}
+    assert set(rec["outputs"]) == {"textured_glb", "textured_obj", "mtl", "textured_png", "usdz",
+                                   "cage_usd", "cage_obj"}
     assert all((tmp_path / "a" / name).stat().st_size == rec["bytes"][k] for k, name in rec["outputs"].items())
     assert sorted(rec["lods"]) == ["1", "2"] and rec["notes"] == []
     assert "# crease" in (tmp_path / "a" / "model_cage.obj").read_text()
@@ -329,7 +329,7 @@ def test_write_exports_with_the_catalog_model_and_without(bottle, tmp_path):
     charts = chart_atlas(m.mesh, 512)
     (tmp_path / "b").mkdir()
     rec = write_exports(tmp_path / "b", charts, tex, None, size=512)
-    assert set(rec["outputs"]) == {"textured_glb", "textured_obj", "textured_mtl", "textured_png", "usdz"}
+    assert set(rec["outputs"]) == {"textured_glb", "textured_obj", "mtl", "textured_png", "usdz"}
     assert rec["lods"] == {} and arkit_errors(tmp_path / "b" / "model.usdz") == []
     poly = uv_polygon_mesh(charts)
     assert len(poly.vertices) == len(m.mesh.vertices) and len(poly.faces) == len(charts.faces)

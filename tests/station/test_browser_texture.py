@@ -44,7 +44,7 @@ def test_the_preview_shows_the_textured_model_else_the_grey_one(station, tmp_pat
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(f"{url}/jobs/{job.id}")
             page.locator("#viewer-canvas[data-loaded='1'][data-kind='textured_glb']").wait_for(timeout=30_000)
-            for kind in ("textured_glb", "usdz", "textured_obj", "cage_usda"):
+            for kind in ("textured_glb", "usdz", "textured_obj", "cage_usd"):
                 assert page.locator(f"#downloads a[data-kind='{kind}']").count() == 1, kind
             page.wait_for_timeout(300)                          # a few frames drawn
             assert page.evaluate(RED_SHARE) > 0.02

@@ -25,10 +25,10 @@ EXPECTED = {
     "texture": ("image/png", "SKU_1-000001-texture.png"),
     "textured_glb": ("model/gltf-binary", "SKU_1-000001-textured.glb"),
     "textured_obj": ("text/plain", "model.obj"),
-    "textured_mtl": ("text/plain", "model.mtl"),
+    "mtl": ("text/plain", "model.mtl"),
     "textured_png": ("image/png", "model.png"),
     "usdz": ("model/vnd.usdz+zip", "SKU_1-000001.usdz"),
-    "cage_usda": ("text/plain", "SKU_1-000001-cage.usda"),
+    "cage_usd": ("text/plain", "SKU_1-000001-cage.usda"),
     "cage_obj": ("text/plain", "SKU_1-000001-cage.obj"),
 }
 
@@ -77,7 +77,7 @@ def test_the_report_lists_the_textured_outputs(textured):
     rep = json.loads((folder / "report.json").read_text())
     assert set(TEXTURE_OUTPUTS) <= set(rep["outputs"]) and set(TEXTURE_OUTPUTS) == set(TEXTURE_DOWNLOADS)
     assert rep["outputs"]["glb"] == "model/model.glb" and rep["outputs"]["textured_glb"] == "texture/model_textured.glb"
-    assert rep["outputs"]["usdz"] == "texture/model.usdz" and rep["outputs"]["cage_usda"] == "texture/model_cage.usda"
+    assert rep["outputs"]["usdz"] == "texture/model.usdz" and rep["outputs"]["cage_usd"] == "texture/model_cage.usda"
     assert rep["stages"]["texture"]["outputs"]["textured_obj"] == "model.obj"
 
 
@@ -92,7 +92,7 @@ def test_downloads_return_the_files_with_their_media_types(station, textured):
         assert r.content == (folder / rep["outputs"][kind]).read_bytes(), kind
     obj = station.client.get(f"/api/v1/jobs/{jid}/outputs/textured_obj").text
     assert "mtllib model.mtl" in obj                       # the downloads keep the names the files use
-    assert "map_Kd model.png" in station.client.get(f"/api/v1/jobs/{jid}/outputs/textured_mtl").text
+    assert "map_Kd model.png" in station.client.get(f"/api/v1/jobs/{jid}/outputs/mtl").text
     assert station.client.get(f"/api/v1/jobs/{jid}/outputs/usdz").content[:2] == b"PK"
 
 

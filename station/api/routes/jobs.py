@@ -28,10 +28,10 @@ TEXTURE_DOWNLOADS = {
     "texture": ("image/png", "{stem}-texture.png"),
     "textured_glb": ("model/gltf-binary", "{stem}-textured.glb"),
     "textured_obj": ("text/plain", None),
-    "textured_mtl": ("text/plain", None),
+    "mtl": ("text/plain", None),
     "textured_png": ("image/png", None),
     "usdz": ("model/vnd.usdz+zip", "{stem}.usdz"),
-    "cage_usda": ("text/plain", "{stem}-cage.usda"),
+    "cage_usd": ("text/plain", "{stem}-cage.usda"),
     "cage_obj": ("text/plain", "{stem}-cage.obj"),
 }
 OUTPUT_KINDS = MODEL_OUTPUTS + TEXTURE_OUTPUTS
@@ -159,7 +159,7 @@ def job_file(job_id: JobId, path: JobFilePath, store: StoreDep) -> FileResponse:
 @router.get("/jobs/{job_id}/outputs/{kind}")
 def job_output(job_id: JobId, kind: str, store: StoreDep, settings: SettingsDep):
     """Download an output: step, glb, obj, stl; the textured model's texture, textured_glb,
-    textured_obj, textured_mtl, textured_png, usdz, cage_usda, cage_obj; report, or zip (the
+    textured_obj, mtl, textured_png, usdz, cage_usd, cage_obj; report, or zip (the
     whole job folder)."""
     job = _job_or_404(store, job_id)
     folder = Path(job.folder)

@@ -15,8 +15,8 @@ const REVIEWABLE = ["done", "needs_review", "rejected"];
 const MODELS = ["step", "glb", "obj", "stl"];
 // the textured model's files (station.report.TEXTURE_OUTPUTS) and their links' labels
 const TEXTURED = [["textured_glb", "textured GLB"], ["usdz", "USDZ"], ["textured_obj", "textured OBJ"],
-  ["textured_mtl", "MTL"], ["textured_png", "OBJ texture"], ["texture", "texture PNG"],
-  ["cage_usda", "SubD cage USD"], ["cage_obj", "SubD cage OBJ"]];
+  ["mtl", "MTL"], ["textured_png", "OBJ texture"], ["texture", "texture PNG"],
+  ["cage_usd", "SubD cage USD"], ["cage_obj", "SubD cage OBJ"]];
 const num = v => (typeof v === "number" && isFinite(v));
 const fmt = v => num(v) ? String(+v.toFixed(3)) : esc(v ?? "");
 
